@@ -1,0 +1,310 @@
+"""BPT encode and decode: blocked, patchified tokens for quantized triangle meshes.
+
+The stream is exactly the one of the authors' released serializer (DESIGN.md section 3).
+``encode`` takes the output of :func:`bptdata.quantize.preprocess`; ``decode`` returns
+triangles of quantized points. A malformed stream raises :class:`MalformedTokens` (what and
+where), or, with :func:`decode_lenient`, gives back what it could decode and a count of what it
+skipped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .constants import BLOCK_SIZE, OFFSET_SIZE, Vocab
+
+
+class MalformedTokens(ValueError):
+    """A token stream that does not decode; ``position`` is the token index at fault."""
+
+    def __init__(self, message: str, position: int | None = None):
+        self.position = position
+        super().__init__(message if position is None else f"{message} (at token {position})")
+
+
+# ---------------------------------------------------------------------------- patches
+
+
+def patches(faces: np.ndarray) -> list[list[int]]:
+    """Aggregate faces into patches (centre, rim...) in the reference's order.
+
+    Parameters
+    ----------
+    faces : (F, 3) int
+        Faces in the order of :func:`bptdata.quantize.preprocess`.
+
+    Returns
+    -------
+    list of vertex lists; patch ``[c, r1, ..., rn]`` stands for faces ``(c, r_i, r_i+1)``.
+    """
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    nf = len(faces)
+    if nf == 0:
+        return []
+    nv = int(faces.max()) + 1
+    flat = faces.reshape(-1)
+    counts = np.bincount(flat, minlength=nv).tolist()
+    # faces of each vertex, in face order (CSR)
+    order = np.argsort(flat, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(np.bincount(flat, minlength=nv))]).tolist()
+    incident = (order // 3).tolist()
+    fl = faces.tolist()
+    visited = [False] * nf
+    result = []
+    nxt = 0
+    while True:
+        while nxt < nf and visited[nxt]:
+            nxt += 1
+        if nxt == nf:
+            break
+        face = fl[nxt]
+        # 2. centre: corner with the most unvisited faces, ties to the earliest corner
+        centre = face[0]
+        if counts[face[1]] > counts[centre]:
+            centre = face[1]
+        if counts[face[2]] > counts[centre]:
+            centre = face[2]
+        # 3. the centre's unvisited faces as sorted (u, v, face) with u < v
+        pairs = []
+        for fi in incident[starts[centre] : starts[centre + 1]]:
+            if visited[fi]:
+                continue
+            a, b, c = fl[fi]
+            if a == centre:
+                u, v = b, c
+            elif b == centre:
+                u, v = c, a
+            else:
+                u, v = a, b
+            pairs.append((u, v, fi) if u < v else (v, u, fi))
+        pairs.sort()
+        # pairs containing each rim vertex, in sorted order
+        by_vertex: dict[int, list[int]] = {}
+        for k, (u, v, _) in enumerate(pairs):
+            by_vertex.setdefault(u, []).append(k)
+            by_vertex.setdefault(v, []).append(k)
+        # 4. start: the smallest rim vertex in exactly one pair, else u of the first pair
+        ends = [x for x, ks in by_vertex.items() if len(ks) == 1]
+        start = min(ends) if ends else pairs[0][0]
+        # 5. walk
+        used = [False] * len(pairs)
+        rim = [start]
+        walked = []
+        cur = start
+        while True:
+            for k in by_vertex[cur]:
+                if not used[k]:
+                    break
+            else:
+                break
+            used[k] = True
+            u, v, fi = pairs[k]
+            cur = v if u == cur else u
+            rim.append(cur)
+            walked.append(fi)
+        # 6. orientation from the last face (in face order) on (centre, rim[0], rim[1])
+        r0, r1 = rim[0], rim[1]
+        lo, hi = (r0, r1) if r0 < r1 else (r1, r0)
+        decider = max(fi for u, v, fi in pairs if u == lo and v == hi)
+        a, b, c = fl[decider]
+        if (a, b, c) not in ((centre, r0, r1), (r0, r1, centre), (r1, centre, r0)):
+            rim.reverse()
+        # 7. bookkeeping
+        for fi in walked:
+            visited[fi] = True
+            a, b, c = fl[fi]
+            counts[a] -= 1
+            counts[b] -= 1
+            counts[c] -= 1
+        result.append([centre, *rim])
+    return result
+
+
+# ---------------------------------------------------------------------------- encode
+
+
+def encode(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    block_size: int = BLOCK_SIZE,
+    offset_size: int = OFFSET_SIZE,
+) -> np.ndarray:
+    """BPT tokens of a quantized mesh.
+
+    Parameters
+    ----------
+    vertices : (V, 3) int
+        Quantized coordinates in ``[0, block_size * offset_size)``, axis order (x, y, z).
+    faces : (F, 3) int
+        Faces in the reference order (as :func:`bptdata.quantize.preprocess` returns them).
+    block_size, offset_size : int
+        Blocks per axis and offsets per block per axis (8 and 16 in the reference).
+
+    Returns
+    -------
+    (T,) int32 token ids in ``[0, Vocab(block_size, offset_size).size)``, no BOS/EOS.
+    """
+    vocab = Vocab(block_size, offset_size)
+    v = np.asarray(vertices, dtype=np.int64).reshape(-1, 3)
+    if len(v) and (v.min() < 0 or v.max() >= vocab.resolution):
+        raise ValueError(f"vertex coordinates must lie in [0, {vocab.resolution})")
+    hi = v // offset_size
+    lo = v % offset_size
+    blocks = ((hi[:, 0] * block_size + hi[:, 1]) * block_size + hi[:, 2]).tolist()
+    offsets = (vocab.offset_start + (lo[:, 0] * offset_size + lo[:, 1]) * offset_size + lo[:, 2]).tolist()
+    patch_start = vocab.patch_start
+    out: list[int] = []
+    for i, patch in enumerate(patches(faces)):
+        centre = patch[0]
+        prev = blocks[centre]
+        out.append(prev if i == 0 else patch_start + prev)
+        out.append(offsets[centre])
+        force = i > 0  # first rim vertex after a patch-start always repeats its block
+        for x in patch[1:]:
+            b = blocks[x]
+            if force or b != prev:
+                out.append(b)
+                prev = b
+                force = False
+            out.append(offsets[x])
+    return np.asarray(out, dtype=np.int32)
+
+
+# ---------------------------------------------------------------------------- decode
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """What :func:`decode_lenient` could read: triangles (F, 3, 3) and a count skipped."""
+
+    triangles: np.ndarray
+    skipped: int
+
+
+def _decode(tokens, vocab: Vocab, lenient: bool) -> Decoded:
+    t = np.asarray(tokens).reshape(-1)
+    if t.size == 0:
+        if lenient:
+            return Decoded(np.zeros((0, 3, 3), np.int16), 0)
+        raise MalformedTokens("empty token stream")
+    if not np.issubdtype(t.dtype, np.integer):
+        raise MalformedTokens(f"tokens must be integers, got dtype {t.dtype}")
+    bs, os_ = vocab.block_size, vocab.offset_size
+    nb, off0, ps0, size = vocab.num_blocks, vocab.offset_start, vocab.patch_start, vocab.size
+
+    def block_xyz(b):
+        return (b // (bs * bs)) * os_, ((b // bs) % bs) * os_, (b % bs) * os_
+
+    tris: list[tuple] = []
+    skipped = 0
+    patch: list[tuple] = []
+    patch_pos = 0
+    block = None  # current block origin
+    pending = -1  # position of a block token still waiting for its offset
+
+    def fail(msg, pos):
+        raise MalformedTokens(msg, pos)
+
+    def close(pos):
+        nonlocal skipped
+        if not patch:
+            return
+        if len(patch) < 3:
+            if not lenient:
+                fail(f"patch with {len(patch)} vertices (a patch needs at least 3)", patch_pos)
+            skipped += 1
+            return
+        c = patch[0]
+        for r1, r2 in zip(patch[1:-1], patch[2:]):
+            if c == r1 or r1 == r2 or c == r2:
+                if not lenient:
+                    fail("degenerate face (a vertex repeated)", patch_pos)
+                skipped += 1
+                continue
+            tris.append((c, r1, r2))
+
+    for pos, tok in enumerate(t.tolist()):
+        if tok < 0 or tok >= size:
+            if not lenient:
+                fail(f"token id {tok} outside the vocabulary [0, {size})", pos)
+            skipped += 1
+            continue
+        if tok < nb or tok >= ps0:  # block or patch-start block
+            if pending >= 0:
+                if not lenient:
+                    fail("block token not followed by an offset", pending)
+                skipped += 1
+            if tok >= ps0:
+                close(pos)
+                patch = []
+                patch_pos = pos
+                tok -= ps0
+            block = block_xyz(tok)
+            pending = pos
+        else:  # offset
+            if block is None:
+                if not lenient:
+                    fail("offset token before any block token", pos)
+                skipped += 1
+                continue
+            o = tok - off0
+            patch.append((block[0] + o // (os_ * os_), block[1] + (o // os_) % os_, block[2] + o % os_))
+            pending = -1
+    if pending >= 0:
+        if not lenient:
+            fail("stream ends with a block token and no offset", pending)
+        skipped += 1
+    close(len(t))
+    tri = np.asarray(tris, dtype=np.int16).reshape(-1, 3, 3)
+    return Decoded(tri, skipped)
+
+
+def decode(tokens, block_size: int = BLOCK_SIZE, offset_size: int = OFFSET_SIZE) -> np.ndarray:
+    """Triangles of a BPT stream.
+
+    Parameters
+    ----------
+    tokens : (T,) int
+        Token ids, no BOS/EOS.
+
+    Returns
+    -------
+    (F, 3, 3) int16: quantized (x, y, z) of each face's corners, in stream order.
+
+    Raises
+    ------
+    MalformedTokens
+        On an empty stream, an offset before any block, a block without its offset, a patch
+        of fewer than three vertices, a degenerate face or an id outside the vocabulary.
+    """
+    return _decode(tokens, Vocab(block_size, offset_size), lenient=False).triangles
+
+
+def decode_lenient(
+    tokens, block_size: int = BLOCK_SIZE, offset_size: int = OFFSET_SIZE
+) -> Decoded:
+    """Like :func:`decode`, but skip what is malformed and count it instead of raising."""
+    return _decode(tokens, Vocab(block_size, offset_size), lenient=True)
+
+
+def triangles_to_mesh(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge equal corner points: (F, 3, 3) triangles to (vertices (V, 3), faces (F, 3))."""
+    tri = np.asarray(triangles).reshape(-1, 3)
+    if len(tri) == 0:
+        return np.zeros((0, 3), np.int16), np.zeros((0, 3), np.int32)
+    verts, inverse = np.unique(tri, axis=0, return_inverse=True)
+    return verts.astype(np.int16), inverse.reshape(-1, 3).astype(np.int32)
+
+
+def mesh_triangles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F, 3, 3) corner coordinates of a mesh's faces."""
+    return np.asarray(vertices)[np.asarray(faces, dtype=np.int64)]
+
+
+def face_set(triangles: np.ndarray) -> set[tuple]:
+    """Faces as a set of unordered corner triples, for comparing meshes up to order."""
+    tri = np.asarray(triangles).reshape(-1, 3, 3)
+    keys = [tuple(sorted(map(tuple, t))) for t in tri.tolist()]
+    return set(keys)
