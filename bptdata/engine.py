@@ -1,0 +1,68 @@
+"""Run a stage's units: in a local process pool (default) or as Ray tasks.
+
+Both engines call the same ``fn(unit, *args)``, which does the unit's work and writes its files
+with :func:`bptdata.dataset.write_unit`; the engine only schedules and reports progress, so both
+give identical shards.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+from tqdm import tqdm
+
+from .dataset import Unit
+
+ENGINES = ("local", "ray")
+
+
+def run_units(
+    fn: Callable[..., dict],
+    units: Sequence[Unit],
+    args: tuple = (),
+    *,
+    workers: int = 1,
+    engine: str = "local",
+    address: str | None = None,
+    desc: str = "units",
+    total_items: int | None = None,
+    unit: str = "file",
+) -> list[dict]:
+    """Run ``fn(unit, *args)`` for every unit and return the markers it returned, in unit order.
+
+    Progress goes to stderr in items (``len(unit.items)``) per second.
+    """
+    if engine not in ENGINES:
+        raise ValueError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
+    total = total_items if total_items is not None else sum(len(u.items) for u in units)
+    bar = tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True, disable=None)
+    results: dict[int, dict] = {}
+    try:
+        if engine == "ray":
+            from .ray_engine import run_units_ray
+
+            for u, marker in run_units_ray(fn, units, args, workers=workers, address=address):
+                results[u.index] = marker
+                bar.update(len(u.items))
+        elif workers <= 1:
+            for u in units:
+                results[u.index] = fn(u, *args)
+                bar.update(len(u.items))
+        else:
+            # fork keeps start-up cheap; the workers are non-daemonic, so a unit may run its
+            # own supervised child process (ingest does, to survive native crashes)
+            ctx = mp.get_context("fork")
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+                futures = {pool.submit(fn, u, *args): u for u in units}
+                pending = set(futures)
+                while pending:
+                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for fut in finished:
+                        u = futures[fut]
+                        results[u.index] = fut.result()
+                        bar.update(len(u.items))
+    finally:
+        bar.close()
+    return [results[u.index] for u in units]

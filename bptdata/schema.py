@@ -1,0 +1,79 @@
+"""Column layouts of bptdata's datasets, in one place (documented in the README).
+
+A *meshes* dataset (``bptdata ingest``) holds quantized meshes and their metrics; a *training*
+dataset (``bptdata tokenize``) adds BPT tokens and surface points. Both have a rejects table with
+the same layout. Nested integer triples are ``list<fixed_size_list<.., 3>>`` so every reader
+(pyarrow, pandas, polars, DuckDB, Hugging Face datasets) sees an (N, 3) shape.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+
+TRIPLE_I16 = pa.list_(pa.list_(pa.int16(), 3))
+TRIPLE_I32 = pa.list_(pa.list_(pa.int32(), 3))
+TRIPLE_F16 = pa.list_(pa.list_(pa.float16(), 3))
+
+#: columns every meshes-dataset row starts with; the ingest metrics follow them
+MESH_FIELDS = [
+    pa.field("uid", pa.string()),  # hash of the canonical quantized mesh
+    pa.field("source", pa.string()),  # path relative to its input root, POSIX separators
+    pa.field("vertices", TRIPLE_I16),  # (V, 3) quantized 0..127, x y z, reference order
+    pa.field("faces", TRIPLE_I32),  # (F, 3) vertex indices, reference order
+    pa.field("num_vertices", pa.int32()),
+    pa.field("num_faces", pa.int32()),
+]
+
+#: columns of a training-dataset row
+TRAIN_FIELDS = [
+    pa.field("uid", pa.string()),
+    pa.field("source", pa.string()),
+    pa.field("tokens", pa.list_(pa.int16())),  # BPT ids < 5120 fit int16
+    pa.field("num_tokens", pa.int32()),
+    pa.field("num_faces", pa.int32()),
+    pa.field("num_vertices", pa.int32()),
+    pa.field("ratio", pa.float32()),  # num_tokens / (9 * num_faces)
+    pa.field("vertices", TRIPLE_I16),
+    pa.field("faces", TRIPLE_I32),
+    pa.field("points", TRIPLE_F16),  # (N, 3) surface points in [-1, 1]
+    pa.field("normals", TRIPLE_F16),  # (N, 3) unit face normals of the points
+]
+
+REJECT_SCHEMA = pa.schema(
+    [
+        pa.field("source", pa.string()),
+        pa.field("stage", pa.string()),  # discover, load, quantize, filter, dedup, tokenize
+        pa.field("reason", pa.string()),  # short code, e.g. too_long, duplicate, load_error
+        pa.field("detail", pa.string()),  # human-readable specifics
+        pa.field("metrics", pa.string()),  # JSON object of what was measured, "{}" if nothing
+    ]
+)
+
+
+def triples_column(arrays: list[np.ndarray], type_: pa.DataType) -> pa.Array:
+    """A column of (N_i, 3) arrays as ``list<fixed_size_list<.., 3>>``, built without Python loops."""
+    value_type = type_.value_type.value_type
+    np_type = value_type.to_pandas_dtype()
+    lengths = np.array([len(a) for a in arrays], dtype=np.int32)
+    offsets = np.zeros(len(arrays) + 1, dtype=np.int32)
+    np.cumsum(lengths, out=offsets[1:])
+    flat = (
+        np.concatenate([np.asarray(a, dtype=np_type).reshape(-1) for a in arrays])
+        if arrays
+        else np.zeros(0, np_type)
+    )
+    inner = pa.FixedSizeListArray.from_arrays(pa.array(flat, type=value_type), 3)
+    return pa.ListArray.from_arrays(pa.array(offsets), inner, type=type_)
+
+
+def column_to_arrays(column: pa.ChunkedArray | pa.Array, dtype=None) -> list[np.ndarray]:
+    """Inverse of :func:`triples_column`: a nested-triples column to a list of (N_i, 3) arrays."""
+    if isinstance(column, pa.ChunkedArray):
+        column = column.combine_chunks()
+    # ``offsets`` honour a slice of the column; ``values`` is the whole child array
+    offsets = column.offsets.to_numpy()
+    flat = column.values.flatten().to_numpy(zero_copy_only=False).reshape(-1, 3)
+    if dtype is not None:
+        flat = flat.astype(dtype, copy=False)
+    return [flat[offsets[i] : offsets[i + 1]] for i in range(len(offsets) - 1)]
