@@ -26,8 +26,12 @@ def main():
 
 @main.command()
 @click.argument("files", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False))
-@click.option("--tokens", "tokens_out", type=click.Path(dir_okay=False),
-              help="Write the tokens as .npy (int32); with several FILES, FILE stem is appended.")
+@click.option(
+    "--tokens",
+    "tokens_out",
+    type=click.Path(dir_okay=False),
+    help="Write the tokens as .npy (int32); with several FILES, FILE stem is appended.",
+)
 def encode(files, tokens_out):
     """Encode mesh FILES with the reference preprocessing and BPT; print their sizes.
 
@@ -56,7 +60,9 @@ def encode(files, tokens_out):
             continue
         tokens = bpt_encode(q.vertices, q.faces)
         ratio = len(tokens) / (9 * len(q.faces))
-        click.echo(f"{path:<48} {len(q.faces):>8} {len(q.vertices):>8} {len(tokens):>8} {ratio:>7.3f}")
+        click.echo(
+            f"{path:<48} {len(q.faces):>8} {len(q.vertices):>8} {len(tokens):>8} {ratio:>7.3f}"
+        )
         if tokens_out:
             out = tokens_out
             if len(files) > 1:
@@ -70,8 +76,15 @@ def encode(files, tokens_out):
 
 @main.command()
 @click.argument("tokens", type=click.Path(exists=True, dir_okay=False))
-@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Mesh file to write (.obj, .ply, .glb, ...).")
-@click.option("--lenient", is_flag=True, help="Skip malformed parts of the stream instead of failing.")
+@click.option(
+    "--out",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="Mesh file to write (.obj, .ply, .glb, ...).",
+)
+@click.option(
+    "--lenient", is_flag=True, help="Skip malformed parts of the stream instead of failing."
+)
 def decode(tokens, out, lenient):
     """Decode a BPT token file (.npy) into a mesh in the normalized cube [-1, 1].
 

@@ -153,7 +153,9 @@ def encode(
     hi = v // offset_size
     lo = v % offset_size
     blocks = ((hi[:, 0] * block_size + hi[:, 1]) * block_size + hi[:, 2]).tolist()
-    offsets = (vocab.offset_start + (lo[:, 0] * offset_size + lo[:, 1]) * offset_size + lo[:, 2]).tolist()
+    offsets = (
+        vocab.offset_start + (lo[:, 0] * offset_size + lo[:, 1]) * offset_size + lo[:, 2]
+    ).tolist()
     patch_start = vocab.patch_start
     out: list[int] = []
     for i, patch in enumerate(patches(faces)):
@@ -250,7 +252,9 @@ def _decode(tokens, vocab: Vocab, lenient: bool) -> Decoded:
                 skipped += 1
                 continue
             o = tok - off0
-            patch.append((block[0] + o // (os_ * os_), block[1] + (o // os_) % os_, block[2] + o % os_))
+            patch.append(
+                (block[0] + o // (os_ * os_), block[1] + (o // os_) % os_, block[2] + o % os_)
+            )
             pending = -1
     if pending >= 0:
         if not lenient:
@@ -282,9 +286,7 @@ def decode(tokens, block_size: int = BLOCK_SIZE, offset_size: int = OFFSET_SIZE)
     return _decode(tokens, Vocab(block_size, offset_size), lenient=False).triangles
 
 
-def decode_lenient(
-    tokens, block_size: int = BLOCK_SIZE, offset_size: int = OFFSET_SIZE
-) -> Decoded:
+def decode_lenient(tokens, block_size: int = BLOCK_SIZE, offset_size: int = OFFSET_SIZE) -> Decoded:
     """Like :func:`decode`, but skip what is malformed and count it instead of raising."""
     return _decode(tokens, Vocab(block_size, offset_size), lenient=True)
 

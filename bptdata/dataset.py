@@ -107,7 +107,9 @@ def rejects_table(rows: list[dict]) -> pa.Table:
         cols["reason"].append(str(r["reason"]))
         cols["detail"].append(str(r.get("detail", "")))
         m = r.get("metrics") or {}
-        cols["metrics"].append(m if isinstance(m, str) else json.dumps(_jsonable(m), sort_keys=True))
+        cols["metrics"].append(
+            m if isinstance(m, str) else json.dumps(_jsonable(m), sort_keys=True)
+        )
     return pa.table(cols, schema=REJECT_SCHEMA)
 
 
@@ -123,7 +125,9 @@ def _jsonable(obj):
     return obj
 
 
-def write_unit(out: str | os.PathLike, index: int, result: UnitResult, row_group_size: int = ROW_GROUP_ROWS) -> dict:
+def write_unit(
+    out: str | os.PathLike, index: int, result: UnitResult, row_group_size: int = ROW_GROUP_ROWS
+) -> dict:
     """Write one unit's shard and rejects atomically, then its done marker; return the marker."""
     out = Path(out)
     (out / UNITS_DIR).mkdir(parents=True, exist_ok=True)
@@ -218,7 +222,11 @@ def finalize(out: str | os.PathLike, manifest: dict, num_units: int) -> dict:
         "reasons": dict(sorted(reasons.items())),
     }
     manifest["shards"] = shards
-    manifest["rejects"] = {"path": REJECTS, "rows": rej.num_rows, "sha256": sha256_file(out / REJECTS)}
+    manifest["rejects"] = {
+        "path": REJECTS,
+        "rows": rej.num_rows,
+        "sha256": sha256_file(out / REJECTS),
+    }
     write_json_atomic(_jsonable(manifest), out / MANIFEST)
     return manifest
 
@@ -227,7 +235,9 @@ def merged_counters(out: str | os.PathLike) -> dict:
     """Sum of every finished unit's additive counters (timings and the like)."""
     total: Counter = Counter()
     for m in done_units(out).values():
-        total.update({k: v for k, v in m.get("counters", {}).items() if isinstance(v, (int, float))})
+        total.update(
+            {k: v for k, v in m.get("counters", {}).items() if isinstance(v, (int, float))}
+        )
     return dict(total)
 
 
@@ -257,7 +267,12 @@ def read_rejects(path: str | os.PathLike) -> pa.Table:
     return pq.read_table(Path(path) / REJECTS)
 
 
-_TRIPLE_COLUMNS = {"vertices": np.int16, "faces": np.int32, "points": np.float32, "normals": np.float32}
+_TRIPLE_COLUMNS = {
+    "vertices": np.int16,
+    "faces": np.int32,
+    "points": np.float32,
+    "normals": np.float32,
+}
 
 
 def iter_batches(
