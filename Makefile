@@ -15,9 +15,9 @@ $(BIN)/activate:
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 
-install: $(BIN)/activate ## create .venv and install bptdata with the train and dev extras (CPU torch)
+install: $(BIN)/activate ## create .venv and install bptdata with the train, ray and dev extras (CPU torch)
 	$(BIN)/pip install -q "torch==2.13.0"
-	$(BIN)/pip install -q -e ".[train,dev]"
+	$(BIN)/pip install -q -e ".[train,ray,dev]"
 
 test: install ## run the test suite (corpus tests skip when ../shared is absent)
 	$(PYTHON) -m pytest -q

@@ -1,0 +1,154 @@
+"""Run a stage's units as Ray tasks: the same ``fn(unit, *args)`` the local engine calls.
+
+Each task calls ``fn(unit, *args)``, which writes the unit's shard, rejects and done marker with
+:func:`bptdata.dataset.write_unit` into the stage's output folder, and returns the marker. Ray only
+schedules; the bytes a unit writes depend on the unit alone, so the shards equal the local
+engine's.
+
+On a cluster of several machines every worker writes into the output folder itself, so ``--out``
+(and the input folders) must be on a filesystem that every node mounts at the same path (NFS,
+Lustre, a cloud file store...), given as an absolute path; every node also needs the same version
+of bptdata installed. See the README section "Scale-out on Ray".
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Iterator, Sequence
+
+from .dataset import Unit
+
+#: object store of a Ray instance started here: tasks pass only unit lists and small markers
+LOCAL_OBJECT_STORE_BYTES = 128 << 20
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError as exc:
+        raise ImportError(
+            "--engine ray needs Ray: pip install 'bptdata[ray]' (or pip install ray)"
+        ) from exc
+    return ray
+
+
+def _call_unit(fn: Callable[..., dict], unit: Unit, args: tuple) -> dict:
+    """What one Ray task runs (module level, so workers import it by name)."""
+    return fn(unit, *args)
+
+
+def start_local_ray(workers: int) -> str:
+    """Start a Ray instance on this machine with ``workers`` CPUs; return its temporary folder.
+
+    The dashboard is off, worker output is not forwarded to this process, the object store is
+    small (:data:`LOCAL_OBJECT_STORE_BYTES`), and Ray's session files go to a fresh folder under
+    the system temp dir (short, as Ray's socket paths must be) that the caller removes after
+    ``ray.shutdown()``.
+    """
+    ray = _import_ray()
+    # Ray's unix socket paths must stay under 107 bytes: keep the folder name short
+    tmp = tempfile.mkdtemp(prefix="bptray-", dir="/tmp" if os.path.isdir("/tmp") else None)
+    try:
+        ray.init(
+            num_cpus=workers,
+            include_dashboard=False,
+            log_to_driver=False,
+            logging_level=logging.ERROR,
+            object_store_memory=LOCAL_OBJECT_STORE_BYTES,
+            _temp_dir=tmp,
+        )
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return tmp
+
+
+def run_units_ray(
+    fn: Callable[..., dict],
+    units: Sequence[Unit],
+    args: tuple = (),
+    *,
+    workers: int = 1,
+    address: str | None = None,
+) -> Iterator[tuple[Unit, dict]]:
+    """Run ``fn(unit, *args)`` for every unit as a Ray task; yield ``(unit, marker)`` as they finish.
+
+    Parameters
+    ----------
+    fn : callable
+        A module-level function (workers import it by name) that does one unit's work, writes
+        its files and returns its done marker; the same function the local engine calls.
+    units : sequence of Unit
+        The units to run; they are submitted in order.
+    args : tuple
+        Extra arguments of ``fn``, shipped to the cluster once (``ray.put``).
+    workers : int
+        Most tasks in flight at once; also the CPU count of a Ray instance started here.
+    address : str or None
+        None: reuse this process's Ray connection if it has one, else start a local Ray
+        instance (and shut it down when done). An address (``"auto"``, ``"HOST:6379"``,
+        ``"ray://HOST:10001"``): connect to that running cluster and disconnect when done.
+
+    Yields
+    ------
+    (Unit, dict)
+        Each unit with the marker ``fn`` returned, in completion order.
+
+    Raises
+    ------
+    Exception
+        The first exception a unit raised (the original type, chained to Ray's error); the
+        units still in flight are cancelled. Finished units keep their files, so the same
+        command run again resumes.
+    """
+    ray = _import_ray()
+    workers = max(1, int(workers))
+    owned = False
+    tmp = None
+    if ray.is_initialized():
+        if address is not None:
+            raise RuntimeError(
+                f"Ray is already connected in this process; cannot connect to {address!r} too"
+            )
+    elif address is None:
+        tmp = start_local_ray(workers)
+        owned = True
+    else:
+        ray.init(address=address, log_to_driver=False, logging_level=logging.ERROR)
+        owned = True
+
+    pending: dict = {}
+    try:
+        task = ray.remote(num_cpus=1)(_call_unit)
+        fn_ref = ray.put(fn)
+        args_ref = ray.put(tuple(args))
+        todo = list(units)
+        todo.reverse()  # pop() from the end submits in unit order
+        while todo or pending:
+            while todo and len(pending) < workers:
+                u = todo.pop()
+                pending[task.remote(fn_ref, u, args_ref)] = u
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                u = pending.pop(ref)
+                try:
+                    marker = ray.get(ref)
+                except ray.exceptions.RayTaskError as exc:
+                    cause = getattr(exc, "cause", None)
+                    if isinstance(cause, Exception):
+                        raise cause from exc
+                    raise
+                yield u, marker
+    finally:
+        for ref in pending:
+            try:
+                ray.cancel(ref, force=True)
+            except Exception:  # noqa: BLE001 - best effort on the way out
+                pass
+        if owned:
+            ray.shutdown()
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)

@@ -1,0 +1,191 @@
+"""The Ray engine: same units, same bytes as the local engine, on a real local Ray instance."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+import trimesh
+
+from bptdata.codec import encode
+from bptdata.dataset import Unit, UnitResult, finalize, prepare_output, write_unit
+from bptdata.engine import run_units
+from bptdata.quantize import preprocess
+from bptdata.schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
+
+ray = pytest.importorskip("ray")
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="session")
+def ray_session():
+    """One local Ray instance for the whole test session (start-up takes seconds)."""
+    import shutil
+
+    from bptdata.ray_engine import start_local_ray
+
+    if ray.is_initialized():
+        yield ray.get_runtime_context().gcs_address
+        return
+    tmp = start_local_ray(2)
+    try:
+        yield ray.get_runtime_context().gcs_address
+    finally:
+        ray.shutdown()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def tiny_unit(unit: Unit, out: str) -> dict:
+    """A miniature stage: each item is a seed -> a transformed primitive, quantized and encoded.
+
+    Seeds divisible by 5 are rejected with a reason, like a real stage's filter.
+    """
+    verts, faces, tokens, rejects, sources = [], [], [], [], []
+    for seed in unit.items:
+        rng = np.random.default_rng(seed)
+        if seed % 5 == 0:
+            rejects.append({"source": f"s{seed}", "stage": "filter", "reason": "fifth"})
+            continue
+        mesh = (
+            trimesh.creation.box(extents=rng.uniform(0.2, 2.0, 3))
+            if seed % 2
+            else (
+                trimesh.creation.cylinder(radius=rng.uniform(0.2, 1), height=1.0, sections=7 + seed)
+            )
+        )
+        mesh.apply_translation(rng.normal(size=3))
+        q = preprocess(mesh.vertices, mesh.faces)
+        verts.append(q.vertices)
+        faces.append(q.faces)
+        tokens.append(encode(q.vertices, q.faces).astype(np.int16))
+        sources.append(f"s{seed}")
+    table = None
+    if sources:
+        table = pa.Table.from_arrays(
+            [
+                pa.array(sources),
+                pa.array(sources),
+                triples_column(verts, TRIPLE_I16),
+                triples_column(faces, TRIPLE_I32),
+                pa.array([len(v) for v in verts], pa.int32()),
+                pa.array([len(f) for f in faces], pa.int32()),
+                pa.array([t.tolist() for t in tokens], pa.list_(pa.int16())),
+            ],
+            schema=pa.schema([*MESH_FIELDS, pa.field("tokens", pa.list_(pa.int16()))]),
+        )
+    res = UnitResult(table, rejects, counters={}, discovered=len(unit.items))
+    return write_unit(out, unit.index, res)
+
+
+def failing_unit(unit: Unit, out: str) -> dict:
+    if unit.index == 2:
+        raise ValueError(f"unit {unit.index}: bad input file x.obj")
+    return tiny_unit(unit, out)
+
+
+def run_tiny(out: Path, engine: str, workers: int, fn=tiny_unit) -> dict:
+    units = [Unit(i, list(range(i * 4, i * 4 + 4))) for i in range(5)]
+    prepare_output(out, {"stage": "tiny"})
+    markers = run_units(fn, units, (str(out),), workers=workers, engine=engine)
+    assert [m["unit"] for m in markers] == list(range(5))
+    return finalize(out, {"kind": "tiny"}, len(units))
+
+
+def folder_bytes(path: Path) -> dict[str, bytes]:
+    """Every file of a finished dataset folder (shards, rejects, manifest, unit markers)."""
+    return {
+        str(p.relative_to(path)): p.read_bytes()
+        for p in sorted(path.rglob("*"))
+        if p.is_file() and p.name != "run.json"
+    }
+
+
+def test_ray_and_local_give_identical_bytes(tmp_path, ray_session):
+    run_tiny(tmp_path / "local", "local", 2)
+    manifest = run_tiny(tmp_path / "ray", "ray", 2)
+    local, remote = folder_bytes(tmp_path / "local"), folder_bytes(tmp_path / "ray")
+    assert sorted(local) == sorted(remote)
+    assert local == remote
+    assert manifest["counts"] == {
+        "discovered": 20,
+        "kept": 16,
+        "rejected": 4,
+        "reasons": {"fifth": 4},
+    }
+    assert len(manifest["shards"]) == 5
+
+
+def test_ray_one_worker_and_resume_skip(tmp_path, ray_session):
+    m1 = run_tiny(tmp_path / "a", "ray", 1)
+    m2 = run_tiny(tmp_path / "b", "local", 1)
+    assert json.dumps(m1, sort_keys=True) == json.dumps(m2, sort_keys=True)
+
+
+def test_ray_unit_error_keeps_its_type_and_message(tmp_path, ray_session):
+    with pytest.raises(ValueError, match="bad input file x.obj"):
+        run_tiny(tmp_path / "f", "ray", 2, fn=failing_unit)
+    # the other units' files are complete, so a resume has less to do
+    done = sorted((tmp_path / "f" / "_units").glob("[0-9]*.json"))
+    assert 1 <= len(done) <= 4
+
+
+def test_ray_address_while_connected_is_refused(ray_session):
+    from bptdata.ray_engine import run_units_ray
+
+    with pytest.raises(RuntimeError, match="already connected"):
+        list(run_units_ray(tiny_unit, [], (), workers=1, address="127.0.0.1:1"))
+
+
+_SCRIPT = textwrap.dedent(
+    """
+    import os, sys, json, glob
+    sys.path.insert(0, {root!r})
+    import ray
+    from bptdata.engine import run_units
+    from bptdata.dataset import Unit, prepare_output, finalize
+    from tests.test_ray_engine import tiny_unit
+    out, address = sys.argv[1], (sys.argv[2] if len(sys.argv) > 2 else None)
+    before = set(glob.glob("/tmp/bptray-*"))
+    units = [Unit(i, list(range(i * 4, i * 4 + 4))) for i in range(5)]
+    prepare_output(out, {{"stage": "tiny"}})
+    run_units(tiny_unit, units, (out,), workers=2, engine="ray", address=address)
+    finalize(out, {{"kind": "tiny"}}, 5)
+    print(json.dumps({{"initialized": ray.is_initialized(),
+                      "leftover": sorted(set(glob.glob("/tmp/bptray-*")) - before)}}))
+    """
+)
+
+
+def _run_script(tmp_path: Path, out: Path, *extra: str) -> dict:
+    script = tmp_path / "drive.py"
+    script.write_text(_SCRIPT.format(root=str(ROOT)))
+    proc = subprocess.run(
+        [sys.executable, str(script), str(out), *extra],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.slow
+def test_ray_connects_to_a_running_cluster_and_starts_its_own(tmp_path, ray_session):
+    """A fresh process: with an address it joins the running instance; without one it starts
+    (and afterwards stops and removes) its own. Both give the local engine's bytes."""
+    run_tiny(tmp_path / "local", "local", 1)
+    want = folder_bytes(tmp_path / "local")
+    joined = _run_script(tmp_path, tmp_path / "joined", ray_session)
+    assert joined == {"initialized": False, "leftover": []}
+    assert folder_bytes(tmp_path / "joined") == want
+    own = _run_script(tmp_path, tmp_path / "own")
+    assert own == {"initialized": False, "leftover": []}
+    assert folder_bytes(tmp_path / "own") == want
