@@ -117,5 +117,64 @@ def decode(tokens, out, lenient):
     click.echo(f"{out}: {len(f)} faces, {len(v)} vertices")
 
 
+@main.command()
+@click.argument("meshes_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Training dataset.")
+@click.option(
+    "--max-len",
+    default=9600,
+    show_default=True,
+    type=click.IntRange(min=0),
+    help="Reject sequences longer than this as too_long; 0 keeps every length.",
+)
+@click.option(
+    "--points",
+    "num_points",
+    default=50_000,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="Surface points (with normals) stored per mesh.",
+)
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1))
+@click.option("--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True)
+@click.option("--address", default=None, help="Ray cluster address (with --engine ray).")
+@click.option(
+    "--shard-rows",
+    default=128,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="Input meshes per unit, hence the most rows in one training shard.",
+)
+@click.option("--seed", default=0, show_default=True, help="Mixed into every uid's point seed.")
+def tokenize(meshes_dir, out, max_len, num_points, workers, engine, address, shard_rows, seed):
+    """Tokenize a meshes dataset (bptdata ingest) into a training dataset.
+
+    \b
+    For each mesh: BPT tokens (rejected as too_long beyond --max-len), then --points
+    area-weighted surface points with normals, seeded by the mesh uid. Re-run the same
+    command to resume a killed run; the shards are the same for any --workers.
+    Example:
+      bptdata tokenize data/meshes --out data/train --max-len 9600 --workers 4
+    """
+    from .dataset import DatasetError
+    from .tokenize_stage import TokenizeError, summary, tokenize_dataset
+
+    try:
+        manifest = tokenize_dataset(
+            meshes_dir,
+            out,
+            max_len=max_len,
+            num_points=num_points,
+            workers=workers,
+            engine=engine,
+            address=address,
+            shard_rows=shard_rows,
+            seed=seed,
+        )
+    except (DatasetError, TokenizeError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(summary(manifest))
+
+
 if __name__ == "__main__":
     main()

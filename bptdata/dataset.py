@@ -295,7 +295,12 @@ def iter_records(path: str | os.PathLike, columns: list[str] | None = None) -> I
     >>> for rec in iter_records("data/train", columns=["uid", "tokens"]):  # doctest: +SKIP
     ...     print(rec["uid"], rec["tokens"].shape)
     """
-    for batch in iter_batches(path, columns):
+    yield from _records(iter_batches(path, columns))
+
+
+def _records(batches) -> Iterator[dict]:
+    """Record batches to per-row dicts of numpy arrays (see :func:`iter_records`)."""
+    for batch in batches:
         cols = {}
         for name in batch.schema.names:
             col = batch.column(name)
@@ -309,3 +314,44 @@ def iter_records(path: str | os.PathLike, columns: list[str] | None = None) -> I
                 cols[name] = col.to_pylist()
         for i in range(batch.num_rows):
             yield {name: values[i] for name, values in cols.items()}
+
+
+def read_rows(
+    shard: str | os.PathLike, start: int, stop: int, columns: list[str] | None = None
+) -> pa.Table:
+    """Rows ``[start, stop)`` of one shard, reading only the row groups that hold them."""
+    pf = pq.ParquetFile(shard)
+    groups, first, pos = [], None, 0
+    for g in range(pf.metadata.num_row_groups):
+        n = pf.metadata.row_group(g).num_rows
+        if pos + n > start and pos < stop:
+            groups.append(g)
+            first = pos if first is None else first
+        pos += n
+    if not groups:
+        return (
+            pf.schema_arrow.empty_table().select(columns)
+            if columns
+            else pf.schema_arrow.empty_table()
+        )
+    table = pf.read_row_groups(groups, columns=columns)
+    return table.slice(start - first, stop - start)
+
+
+def load_record(path: str | os.PathLike, uid: str, columns: list[str] | None = None) -> dict:
+    """One row of a dataset by uid, as :func:`iter_records` gives it (random access).
+
+    Scans only the ``uid`` column of each shard, then reads the one row group that holds the
+    row (training shards keep row groups small for this).
+
+    Raises
+    ------
+    KeyError
+        When no row has this uid.
+    """
+    for shard in shard_paths(path):
+        uids = pq.read_table(shard, columns=["uid"]).column("uid").to_pylist()
+        if uid in uids:
+            i = uids.index(uid)
+            return next(_records(read_rows(shard, i, i + 1, columns).to_batches()))
+    raise KeyError(f"{path}: no row with uid {uid!r}")

@@ -1,0 +1,374 @@
+"""The tokenize stage: a meshes dataset to a training dataset (BPT tokens and surface points).
+
+For each row of a meshes dataset (``bptdata ingest``), in input order: BPT-encode the quantized
+mesh (:func:`bptdata.codec.encode`), reject it as ``too_long`` when the sequence exceeds
+``max_len``, then sample ``num_points`` area-weighted surface points with their face normals
+(:func:`bptdata.points.sample_surface`, seeded from the uid). Kept rows carry the tokens, the
+quantized mesh (so a trainer can augment and re-tokenize) and the points; columns in
+:data:`bptdata.schema.TRAIN_FIELDS`.
+
+Work is split into units of ``shard_rows`` consecutive input rows (the same units whatever the
+worker count); each unit writes one shard through :func:`bptdata.dataset.write_unit`, so a
+killed run re-run with the same arguments resumes and gives byte-identical shards.
+
+Points and normals are stored as float16 (as the authors' release does): 6 bytes a point instead
+of 12. Values in ``[-1, 1]`` keep 11 significant bits, so a coordinate is off by at most
+``2**-12`` (2.4e-4) below 0.5 in magnitude and ``2**-11`` (4.9e-4) above, well inside one 7-bit
+quantization cell (2 / 128 = 1.6e-2); a stored normal is within about 0.05 degrees of the
+exact unit normal (measured by ``bench/bench_tokenize.py`` and tested).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from . import __version__
+from .codec import encode
+from .constants import MAX_TOKENS, NUM_POINTS, QUANT_BITS
+from .dataset import (
+    Unit,
+    UnitResult,
+    done_units,
+    finalize,
+    load_manifest,
+    manifest_sha256,
+    merged_counters,
+    prepare_output,
+    read_rows,
+    write_unit,
+)
+from .engine import run_units
+from .points import NoSurface, sample_surface, uid_seed
+from .schema import (
+    TRAIN_FIELDS,
+    TRIPLE_F16,
+    TRIPLE_I16,
+    TRIPLE_I32,
+    column_to_arrays,
+    triples_column,
+)
+
+STAGE = "tokenize"
+#: input rows per unit, hence at most this many rows per training shard. With 50k float16
+#: points a row is about 0.6 MB, so a shard is at most about 75 MB.
+SHARD_ROWS = 128
+#: rows per Parquet row group of a training shard: reading one mesh at random decodes at most
+#: this many rows (about 5 MB with 50k points)
+TRAIN_ROW_GROUP_ROWS = 8
+TRAIN_SCHEMA = pa.schema(TRAIN_FIELDS)
+_INPUT_COLUMNS = ["uid", "source", "vertices", "faces"]
+
+
+@dataclass(frozen=True)
+class TokenizeConfig:
+    """Everything that decides the training dataset's bytes (recorded in its manifest).
+
+    Attributes
+    ----------
+    max_len : int
+        Longest token sequence kept; longer ones are rejected ``too_long``. 0 keeps all.
+    num_points : int
+        Surface points (and normals) stored per mesh.
+    shard_rows : int
+        Input rows per unit; each unit writes one shard of at most this many rows.
+    row_group_rows : int
+        Rows per Parquet row group of a shard (small, for random access).
+    seed : int
+        Mixed with each uid into the seed of its points (:func:`bptdata.points.uid_seed`).
+    bits : int
+        Quantization bits of the meshes dataset (7 in the reference).
+    """
+
+    max_len: int = MAX_TOKENS
+    num_points: int = NUM_POINTS
+    shard_rows: int = SHARD_ROWS
+    row_group_rows: int = TRAIN_ROW_GROUP_ROWS
+    seed: int = 0
+    bits: int = QUANT_BITS
+
+
+class TokenizeError(ValueError):
+    """Bad arguments or an unreadable meshes dataset; the message says which and why."""
+
+
+# ---------------------------------------------------------------------------- one mesh
+
+
+def tokenize_mesh(
+    uid: str, vertices: np.ndarray, faces: np.ndarray, config: TokenizeConfig
+) -> tuple[dict | None, tuple[str, str, dict] | None]:
+    """Tokens and points of one quantized mesh, or the reason it is rejected.
+
+    Parameters
+    ----------
+    uid : str
+        The mesh's uid (seeds its points).
+    vertices : (V, 3) int16
+        Quantized coordinates in ``[0, 2**bits)``.
+    faces : (F, 3) int32
+        Faces in the reference order.
+    config : TokenizeConfig
+
+    Returns
+    -------
+    (row, None) with ``row`` holding tokens (T,) int16, points (N, 3) and normals (N, 3)
+    float32; or (None, (reason, detail, metrics)) for a rejected mesh. Reasons: ``empty_mesh``,
+    ``bad_mesh`` (indices or coordinates out of range), ``encode_error``, ``too_long``,
+    ``no_surface`` (every face has zero area).
+    """
+    nv, nf = len(vertices), len(faces)
+    metrics = {"num_vertices": nv, "num_faces": nf}
+    if nf == 0 or nv == 0:
+        return None, ("empty_mesh", f"{nv} vertices, {nf} faces", metrics)
+    res = 1 << config.bits
+    if faces.min() < 0 or faces.max() >= nv:
+        detail = f"face index out of range [0, {nv}): min {faces.min()}, max {faces.max()}"
+        return None, ("bad_mesh", detail, metrics)
+    if vertices.min() < 0 or vertices.max() >= res:
+        detail = f"coordinate out of range [0, {res}): min {vertices.min()}, max {vertices.max()}"
+        return None, ("bad_mesh", detail, metrics)
+    try:
+        tokens = encode(vertices, faces)
+    except Exception as exc:  # one bad mesh never stops the run
+        return None, ("encode_error", f"{type(exc).__name__}: {exc}", metrics)
+    metrics["num_tokens"] = len(tokens)
+    if config.max_len and len(tokens) > config.max_len:
+        detail = f"{len(tokens)} tokens > max_len {config.max_len}"
+        return None, ("too_long", detail, metrics)
+    try:
+        points, normals, _ = sample_surface(
+            vertices, faces, config.num_points, uid_seed(uid, config.seed), config.bits
+        )
+    except NoSurface as exc:
+        return None, ("no_surface", str(exc), metrics)
+    return {"tokens": tokens.astype(np.int16), "points": points, "normals": normals}, None
+
+
+# ---------------------------------------------------------------------------- one unit
+
+
+@dataclass(frozen=True)
+class InputShard:
+    """One shard of the meshes dataset: its path and its row count."""
+
+    path: str
+    rows: int
+
+
+def _unit_slices(shards: Sequence[InputShard], start: int, stop: int):
+    """(shard path, local start, local stop) pieces covering global rows [start, stop)."""
+    pos = 0
+    for s in shards:
+        lo, hi = max(start, pos), min(stop, pos + s.rows)
+        if lo < hi:
+            yield s.path, lo - pos, hi - pos
+        pos += s.rows
+
+
+def _train_table(rows: list[dict]) -> pa.Table:
+    tok = [r["tokens"] for r in rows]
+    offsets = np.zeros(len(tok) + 1, dtype=np.int32)
+    np.cumsum([len(t) for t in tok], out=offsets[1:])
+    flat = np.concatenate(tok) if tok else np.zeros(0, np.int16)
+    tokens = pa.ListArray.from_arrays(pa.array(offsets), pa.array(flat, type=pa.int16()))
+    num_tokens = np.array([len(t) for t in tok], dtype=np.int32)
+    num_faces = np.array([len(r["faces"]) for r in rows], dtype=np.int32)
+    cols = {
+        "uid": pa.array([r["uid"] for r in rows], pa.string()),
+        "source": pa.array([r["source"] for r in rows], pa.string()),
+        "tokens": tokens,
+        "num_tokens": pa.array(num_tokens),
+        "num_faces": pa.array(num_faces),
+        "num_vertices": pa.array(np.array([len(r["vertices"]) for r in rows], np.int32)),
+        "ratio": pa.array((num_tokens / np.maximum(9 * num_faces, 1)).astype(np.float32)),
+        "vertices": triples_column([r["vertices"] for r in rows], TRIPLE_I16),
+        "faces": triples_column([r["faces"] for r in rows], TRIPLE_I32),
+        "points": triples_column([r["points"] for r in rows], TRIPLE_F16),
+        "normals": triples_column([r["normals"] for r in rows], TRIPLE_F16),
+    }
+    return pa.Table.from_pydict(cols, schema=TRAIN_SCHEMA)
+
+
+def tokenize_unit(
+    unit: Unit, shards: Sequence[InputShard], out: str, config: TokenizeConfig
+) -> dict:
+    """Tokenize one unit (global input rows ``unit.items``) and write it; return its marker.
+
+    Top-level and picklable: the local pool and the Ray engine both call it. Every input row
+    ends as a kept row or a reject row (stage ``tokenize``) whose metrics name its uid.
+    """
+    t0 = time.perf_counter()
+    start, stop = unit.items[0], unit.items[-1] + 1
+    kept: list[dict] = []
+    rejects: list[dict] = []
+    seconds = {"read_s": 0.0, "encode_sample_s": 0.0}
+    for path, lo, hi in _unit_slices(shards, start, stop):
+        t = time.perf_counter()
+        table = read_rows(path, lo, hi, _INPUT_COLUMNS)
+        uids = table.column("uid").to_pylist()
+        sources = table.column("source").to_pylist()
+        verts = column_to_arrays(table.column("vertices"), np.int16)
+        faces = column_to_arrays(table.column("faces"), np.int32)
+        seconds["read_s"] += time.perf_counter() - t
+        t = time.perf_counter()
+        for uid, source, v, f in zip(uids, sources, verts, faces):
+            try:
+                row, rejected = tokenize_mesh(uid, v, f, config)
+            except Exception as exc:  # anything unforeseen is this mesh's reject, not a crash
+                row, rejected = None, ("tokenize_error", f"{type(exc).__name__}: {exc}", {})
+            if row is None:
+                reason, detail, metrics = rejected
+                rejects.append(
+                    {
+                        "source": source,
+                        "stage": STAGE,
+                        "reason": reason,
+                        "detail": f"{source}: {detail}",
+                        "metrics": {"uid": uid, **metrics},
+                    }
+                )
+            else:
+                kept.append({"uid": uid, "source": source, "vertices": v, "faces": f, **row})
+        seconds["encode_sample_s"] += time.perf_counter() - t
+    table = _train_table(kept) if kept else None
+    seconds["unit_s"] = time.perf_counter() - t0  # timings go to the marker, not the manifest
+    result = UnitResult(table, rejects, seconds, discovered=stop - start)
+    return write_unit(out, unit.index, result, row_group_size=config.row_group_rows)
+
+
+# ---------------------------------------------------------------------------- the stage
+
+
+def plan_units(total_rows: int, shard_rows: int) -> list[Unit]:
+    """Units of ``shard_rows`` consecutive global input rows (the last may be shorter)."""
+    return [
+        Unit(i, list(range(s, min(s + shard_rows, total_rows))))
+        for i, s in enumerate(range(0, total_rows, shard_rows))
+    ]
+
+
+def tokenize_dataset(
+    meshes_dir: str | os.PathLike,
+    out: str | os.PathLike,
+    max_len: int = MAX_TOKENS,
+    num_points: int = NUM_POINTS,
+    workers: int = 1,
+    engine: str = "local",
+    address: str | None = None,
+    shard_rows: int = SHARD_ROWS,
+    row_group_rows: int = TRAIN_ROW_GROUP_ROWS,
+    seed: int = 0,
+) -> dict:
+    """Turn a meshes dataset into a training dataset; resume a killed run of the same arguments.
+
+    Parameters
+    ----------
+    meshes_dir : path-like
+        A finished meshes dataset (``bptdata ingest --out``).
+    out : path-like
+        The training dataset folder to write (or resume).
+    max_len : int
+        Longest token sequence kept (paper: 9600); longer ones are rejected ``too_long`` with
+        their length in the detail. 0 disables the limit.
+    num_points : int
+        Surface points with normals stored per mesh (paper: 50000).
+    workers : int
+        Processes (local engine) or concurrent tasks (Ray); the output does not depend on it.
+    engine : {"local", "ray"}
+        Where units run (:func:`bptdata.engine.run_units`).
+    address : str, optional
+        Ray cluster address (``engine="ray"`` only).
+    shard_rows : int
+        Input rows per unit, hence the most rows in a training shard.
+    row_group_rows : int
+        Rows per Parquet row group of a training shard.
+    seed : int
+        Mixed into every mesh's point seed (0 by default).
+
+    Returns
+    -------
+    dict
+        The manifest written to ``out/manifest.json`` (counts, shards with sha256, the resolved
+        configuration, the source dataset's manifest sha256), plus ``"timings"`` (seconds,
+        summed over units; not in the file).
+
+    Raises
+    ------
+    TokenizeError
+        On bad arguments.
+    bptdata.dataset.DatasetError
+        When ``meshes_dir`` is not a finished dataset, or ``out`` holds another run.
+    """
+    if max_len < 0:
+        raise TokenizeError(f"max_len must be >= 0 (0 disables the limit), got {max_len}")
+    if num_points < 1:
+        raise TokenizeError(f"num_points must be >= 1, got {num_points}")
+    if shard_rows < 1 or row_group_rows < 1:
+        raise TokenizeError("shard_rows and row_group_rows must be >= 1")
+    config = TokenizeConfig(max_len, num_points, shard_rows, row_group_rows, seed)
+    meshes_dir = Path(meshes_dir)
+    src = load_manifest(meshes_dir)
+    src_sha = manifest_sha256(meshes_dir)
+    shards = [InputShard(str(meshes_dir / s["path"]), int(s["rows"])) for s in src["shards"]]
+    total = sum(s.rows for s in shards)
+    units = plan_units(total, shard_rows)
+    fingerprint = {
+        "stage": STAGE,
+        "version": __version__,
+        "config": asdict(config),
+        "meshes_manifest_sha256": src_sha,
+    }
+    out = prepare_output(out, fingerprint)
+    done = done_units(out)
+    todo = [u for u in units if u.index not in done]
+    run_units(
+        tokenize_unit,
+        todo,
+        (shards, str(out), config),
+        workers=workers,
+        engine=engine,
+        address=address,
+        desc="tokenize",
+        total_items=sum(len(u.items) for u in todo),
+        unit="mesh",
+    )
+    manifest = {
+        "kind": "train",
+        "stage": STAGE,
+        "version": __version__,
+        "config": asdict(config),
+        "inputs": {
+            "meshes_dir": str(meshes_dir.resolve()),
+            "meshes_manifest_sha256": src_sha,
+            "rows": total,
+        },
+        "schema": [f"{f.name}: {f.type}" for f in TRAIN_FIELDS],
+    }
+    manifest = finalize(out, manifest, len(units))
+    manifest["timings"] = merged_counters(out)
+    return manifest
+
+
+def summary(manifest: dict) -> str:
+    """A closing summary of a tokenize run: kept, rejected per reason, shards, timings."""
+    c = manifest["counts"]
+    lines = [
+        f"tokenize: {c['discovered']} meshes -> {c['kept']} kept, {c['rejected']} rejected; "
+        f"{len(manifest['shards'])} shard(s)"
+    ]
+    for reason, n in c["reasons"].items():
+        lines.append(f"  rejected {reason}: {n}")
+    t = manifest.get("timings") or {}
+    if t:
+        lines.append(
+            "  seconds (summed over units): "
+            + ", ".join(f"{k[:-2]} {v:.1f}" for k, v in sorted(t.items()) if k.endswith("_s"))
+        )
+    return "\n".join(lines)
