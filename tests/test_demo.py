@@ -1,0 +1,96 @@
+"""The demo corpus: what it writes loads (or fails to load) as its labels say."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import trimesh
+
+from bptdata.demo import BUILDERS, generate_corpus, lattice_surface, noisy_scan
+from bptdata.load import LoadError, load_mesh
+from bptdata.quantize import preprocess
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    return generate_corpus(tmp_path_factory.mktemp("demo") / "corpus", seed=0)
+
+
+def _edge_cv(v: np.ndarray, f: np.ndarray) -> float:
+    e = np.linalg.norm(v[f[:, [1, 2, 0]]] - v[f], axis=-1).ravel()
+    return float(e.std() / e.mean())
+
+
+def test_corpus_files_and_labels(corpus):
+    labels = corpus.labels()
+    assert len(corpus.artist) == 33 and len(corpus.scan) == 6 and len(corpus.broken) == 4
+    assert len(corpus.duplicate) == 1
+    files = sorted(str(p.relative_to(corpus.root)) for p in corpus.root.rglob("*") if p.is_file())
+    assert files == sorted([*labels, "labels.csv"])
+    with open(corpus.root / "labels.csv", newline="") as fh:
+        assert {r["path"]: r["kind"] for r in csv.DictReader(fh)} == labels
+    exts = {p.rsplit(".", 1)[1] for p in corpus.artist}
+    assert exts == {"glb", "obj"}
+    kinds = {p.split("/")[1].split("-")[0] for p in corpus.artist}
+    assert kinds == set(BUILDERS)
+
+
+def test_artist_assets_load_and_glb_scenes_have_nodes(corpus):
+    sizes = set()
+    for rel in corpus.artist:
+        raw = load_mesh(corpus.root / rel)
+        q = preprocess(raw.vertices, raw.faces)
+        assert 40 <= len(q.faces) <= 2000, rel
+        sizes.add((len(q.faces), len(q.vertices)))
+        # artist meshes mix long and short edges; scans do not
+        assert _edge_cv(raw.vertices, raw.faces) > 0.3, rel
+        if rel.endswith(".glb"):
+            scene = trimesh.load(corpus.root / rel, process=False)
+            assert isinstance(scene, trimesh.Scene) and len(scene.graph.nodes_geometry) >= 2
+    assert len(sizes) >= 20  # seeds vary the assets, not just their names
+
+
+def test_duplicate_has_the_same_bytes(corpus):
+    dup = corpus.duplicate[0]
+    original = "artist/" + dup.rsplit("/", 1)[1]
+    assert (corpus.root / dup).read_bytes() == (corpus.root / original).read_bytes()
+
+
+def test_scan_like_meshes_are_dense_and_uniform(corpus):
+    for rel in corpus.scan:
+        raw = load_mesh(corpus.root / rel)
+        assert len(raw.faces) >= 8000, rel
+        assert _edge_cv(raw.vertices, raw.faces) < 0.25, rel
+
+
+def test_lattice_surface_is_closed_and_on_the_lattice():
+    m = lattice_surface(3, grid=24)
+    assert m.is_watertight and m.is_winding_consistent and m.volume > 0  # outward-facing
+    assert np.allclose(m.vertices * 24, np.round(m.vertices * 24))
+
+
+def test_noisy_scan_is_closed_and_dense():
+    m = noisy_scan(1, subdivisions=4)
+    assert len(m.faces) == 5120 and m.is_watertight and m.volume > 0
+
+
+def test_broken_files_fail_to_load_with_a_reason(corpus):
+    for rel in corpus.broken:
+        with pytest.raises(LoadError) as info:
+            load_mesh(corpus.root / rel)
+        assert info.value.reason and rel.rsplit("/", 1)[1] in str(info.value)
+
+
+def test_same_seed_same_bytes_other_seed_other_shapes(tmp_path, corpus):
+    again = generate_corpus(tmp_path / "again", seed=0)
+    other = generate_corpus(tmp_path / "other", seed=1)
+    for rel in corpus.labels():
+        assert (again.root / rel).read_bytes() == (corpus.root / rel).read_bytes(), rel
+    changed = [
+        rel
+        for rel in corpus.artist + corpus.scan
+        if (other.root / rel).read_bytes() != (corpus.root / rel).read_bytes()
+    ]
+    assert len(changed) == len(corpus.artist) + len(corpus.scan)
