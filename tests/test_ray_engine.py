@@ -189,3 +189,22 @@ def test_ray_connects_to_a_running_cluster_and_starts_its_own(tmp_path, ray_sess
     own = _run_script(tmp_path, tmp_path / "own")
     assert own == {"initialized": False, "leftover": []}
     assert folder_bytes(tmp_path / "own") == want
+
+
+def _dataset_files(d: Path) -> dict[str, bytes]:
+    """A finished dataset's files (shards, rejects, manifest); unit markers hold timings."""
+    return {p.name: p.read_bytes() for p in sorted(d.iterdir()) if p.is_file()}
+
+
+def test_tokenize_ray_equals_local(tmp_path, ray_session):
+    from bptdata.tokenize_stage import tokenize_dataset
+
+    from .datasets import synthetic_dataset
+
+    meshes = synthetic_dataset(tmp_path / "meshes", 12, shard_rows=4)
+    kw = dict(max_len=300, num_points=256, shard_rows=3)
+    local = tokenize_dataset(meshes, tmp_path / "local", workers=2, **kw)
+    remote = tokenize_dataset(meshes, tmp_path / "ray", workers=2, engine="ray", **kw)
+    assert local["counts"] == remote["counts"] and local["counts"]["kept"] > 0
+    assert local["counts"]["rejected"] > 0  # too_long rows take the reject path too
+    assert _dataset_files(tmp_path / "local") == _dataset_files(tmp_path / "ray")
