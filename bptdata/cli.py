@@ -176,5 +176,42 @@ def tokenize(meshes_dir, out, max_len, num_points, workers, engine, address, sha
     click.echo(summary(manifest))
 
 
+@main.command()
+@click.argument("sources", nargs=-1, required=True, type=click.Path(exists=True))
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Dataset folder.")
+@click.option(
+    "--pipeline",
+    default="default",
+    show_default=True,
+    help="Preset name in pipelines/ (default, reference) or a path to a TOML file.",
+)
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Workers.")
+@click.option(
+    "--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True
+)
+@click.option("--address", default=None, help="Ray cluster address (with --engine ray).")
+def ingest(sources, out, pipeline, workers, engine, address):
+    """Walk SOURCES and write a curated, de-duplicated meshes dataset to --out.
+
+    \b
+    Every file ends up kept (a Parquet row) or rejected with a reason (rejects.parquet);
+    re-running the same command resumes. Prints a summary table of the outcomes.
+    Example:
+      bptdata ingest assets/ more-assets/ --out data/meshes --workers 4
+      bptdata ingest assets/ --out data/meshes-ref --pipeline reference
+    """
+    from .dataset import DatasetError
+    from .ingest import ingest as run_ingest
+    from .ingest import summary_table
+    from .pipeline import PipelineError
+
+    try:
+        manifest = run_ingest(list(sources), out, pipeline, workers, engine, address)
+    except (PipelineError, DatasetError, FileNotFoundError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(summary_table(manifest))
+    click.echo(f"wrote {out} ({len(manifest['shards'])} shards)")
+
+
 if __name__ == "__main__":
     main()

@@ -89,3 +89,199 @@ def load_mesh(path: str | os.PathLike, resolver=None) -> RawMesh:
     if len(raw.faces) == 0:
         raise LoadError(path, "no_faces", "the file holds no triangle faces")
     return raw
+
+
+# ---------------------------------------------------------------------------- safe loading
+
+
+class UnsafeReference(ValueError):
+    """A file referenced from a mesh (glTF buffer, OBJ mtllib, texture) lies outside its folder."""
+
+
+class SafeResolver(trimesh.resolvers.FilePathResolver):
+    """A trimesh resolver that reads only files inside the loaded file's directory.
+
+    Absolute names, URLs, names that climb out with ``..`` and symlinks that point outside are
+    refused (:class:`UnsafeReference`) and listed in ``refused``; nothing is opened for them.
+    Unlike trimesh's own resolver it never falls back to the bare file name.
+    """
+
+    def __init__(self, source: str | os.PathLike, refused: list | None = None, root=None):
+        super().__init__(os.fspath(source))
+        self.root = os.path.realpath(root if root is not None else self.parent)
+        self.refused: list[str] = refused if refused is not None else []
+
+    def namespaced(self, namespace: str) -> SafeResolver:
+        return SafeResolver(os.path.join(self.parent, namespace), self.refused, self.root)
+
+    def check(self, name: str) -> str:
+        """The real path ``name`` refers to, or :class:`UnsafeReference` (recorded)."""
+        name = str(name).strip()
+        bad = None
+        if not name:
+            bad = "empty name"
+        elif "://" in name or name.startswith(("data:", "file:")):
+            bad = "a URL"
+        elif (
+            os.path.isabs(name)
+            or name.startswith(("~", "\\"))
+            or (len(name) > 1 and name[1] == ":")
+        ):
+            bad = "an absolute path"
+        else:
+            try:
+                real = os.path.realpath(os.path.join(self.parent, name), strict=False)
+            except (OSError, RuntimeError, ValueError) as exc:
+                bad = f"unresolvable ({type(exc).__name__})"
+            else:
+                if os.path.commonpath([real, self.root]) != self.root:
+                    bad = "outside the file's folder"
+        if bad:
+            self.refused.append(name)
+            raise UnsafeReference(f"refused to read {name!r}: {bad}")
+        return real
+
+    def get(self, name: str):
+        real = self.check(name)
+        if not os.path.isfile(real):
+            raise FileNotFoundError(name)
+        with open(real, "rb") as fh:
+            return fh.read()
+
+    def keys(self):  # listing the folder is not needed to load a mesh
+        return iter(())
+
+
+def _ply_faces(head: bytes) -> int | None:
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
+        return None
+    for line in head[:end].splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[0] == b"element" and parts[1] == b"face":
+            return int(parts[2])
+    return 0
+
+
+def _off_faces(head: bytes) -> int | None:
+    lines = [ln.split(b"#")[0].strip() for ln in head.splitlines()]
+    lines = [ln for ln in lines if ln]
+    if not lines or not lines[0].upper().endswith(b"OFF"):
+        return None
+    rest = lines[0][3:].split() if len(lines[0]) > 3 else []
+    counts = rest or (lines[1].split() if len(lines) > 1 else [])
+    return int(counts[1]) if len(counts) >= 2 else None
+
+
+def _gltf_faces(doc: dict) -> int:
+    """Triangles a glTF document instantiates (meshes times the nodes that place them)."""
+    accessors = doc.get("accessors", [])
+    per_mesh = []
+    for mesh in doc.get("meshes", []):
+        n = 0
+        for prim in mesh.get("primitives", []):
+            idx = prim.get("indices")
+            acc = idx if idx is not None else prim.get("attributes", {}).get("POSITION")
+            if isinstance(acc, int) and 0 <= acc < len(accessors):
+                n += int(accessors[acc].get("count", 0)) // 3
+        per_mesh.append(n)
+    nodes = doc.get("nodes", [])
+    total, visits = 0, 0
+    stack = [n for s in doc.get("scenes", []) for n in s.get("nodes", [])]
+    if not stack:
+        stack = list(range(len(nodes)))
+    while stack:
+        i = stack.pop()
+        visits += 1
+        if visits > 1_000_000 or not isinstance(i, int) or not 0 <= i < len(nodes):
+            return 1 << 62  # a node graph this big (or broken) is refused
+        node = nodes[i]
+        m = node.get("mesh")
+        if isinstance(m, int) and 0 <= m < len(per_mesh):
+            total += per_mesh[m]
+        stack.extend(node.get("children", []))
+    return total
+
+
+def precheck_faces(path: str | os.PathLike) -> int | None:
+    """Triangles a file declares, read from its header without parsing the geometry.
+
+    Covers binary STL, PLY, OFF, OBJ (``f`` lines; polygons count once), GLB and glTF. Returns
+    None when the format is not covered or the header cannot be read (the loader decides).
+    """
+    import json
+    import struct
+
+    path = os.fspath(path)
+    name = path.lower()
+    size = os.path.getsize(path)
+    try:
+        with open(path, "rb") as fh:
+            if name.endswith(".obj"):
+                data = fh.read()
+                return data.count(b"\nf ") + data.startswith(b"f ")
+            head = fh.read(65536)
+            if name.endswith(".stl"):
+                if len(head) >= 84 and not head[:5].lower() == b"solid":
+                    n = struct.unpack("<I", head[80:84])[0]
+                    return n if 84 + 50 * n == size else None
+                return None
+            if name.endswith(".ply"):
+                return _ply_faces(head)
+            if name.endswith(".off"):
+                return _off_faces(head)
+            if name.endswith(".gltf"):
+                fh.seek(0)
+                return _gltf_faces(json.loads(fh.read()))
+            if name.endswith(".glb"):
+                if len(head) < 20 or head[:4] != b"glTF":
+                    return None
+                length = struct.unpack("<I", head[12:16])[0]
+                fh.seek(20)
+                return _gltf_faces(json.loads(fh.read(length)))
+    except (OSError, ValueError, struct.error, AttributeError, TypeError):
+        return None
+    return None
+
+
+def load_mesh_safe(path: str | os.PathLike, max_faces: int | None = None) -> tuple[RawMesh, list]:
+    """:func:`load_mesh` with a :class:`SafeResolver` and array checks.
+
+    Returns the mesh and the references the resolver refused (the caller decides whether that
+    rejects the file).
+
+    Raises
+    ------
+    LoadError
+        ``too_many_faces``, ``load_error``, ``no_faces``, ``nonfinite_coords``,
+        ``index_out_of_range``; ``unsafe_reference`` when a refused reference made loading fail.
+    """
+    path = os.fspath(path)
+    if max_faces is not None:
+        declared = precheck_faces(path)
+        if declared is not None and declared > max_faces:
+            raise LoadError(path, "too_many_faces", f"header declares {declared} > {max_faces}")
+    resolver = SafeResolver(path)
+    try:
+        raw = load_mesh(path, resolver=resolver)
+    except LoadError as exc:
+        if resolver.refused:
+            raise LoadError(path, "unsafe_reference", "; ".join(resolver.refused)) from exc
+        cause = exc.__cause__
+        if isinstance(cause, IndexError) and "out of bounds" in str(cause):
+            raise LoadError(path, "index_out_of_range", exc.detail) from exc
+        if isinstance(cause, MemoryError):
+            raise LoadError(path, "out_of_memory", exc.detail) from exc
+        raise
+    if max_faces is not None and len(raw.faces) > max_faces:
+        raise LoadError(path, "too_many_faces", f"{len(raw.faces)} faces > {max_faces}")
+    bad = ~np.isfinite(raw.vertices).all(axis=1)
+    if bad.any():
+        raise LoadError(path, "nonfinite_coords", f"{int(bad.sum())} vertices with NaN or inf")
+    if raw.faces.min() < 0 or raw.faces.max() >= len(raw.vertices):
+        raise LoadError(
+            path,
+            "index_out_of_range",
+            f"face indices span [{raw.faces.min()}, {raw.faces.max()}], {len(raw.vertices)} vertices",
+        )
+    return raw, list(resolver.refused)

@@ -1,0 +1,451 @@
+"""``bptdata ingest``: folders of 3D assets to a curated, de-duplicated meshes dataset.
+
+The stage of DESIGN.md section 1: discover files (sorted), then per file, in a supervised child
+process, load safely, normalize + quantize + clean, measure and filter; then de-duplicate in the
+order of discovery and write Parquet shards, a rejects table and a manifest.
+
+Two passes keep the output deterministic for any worker count and across a kill and resume:
+
+1. every unit (``files_per_unit`` consecutive discovered entries) is processed independently and
+   written, atomically, to ``OUT/_stage`` (rows carry their uid);
+2. the main process walks the units in order, keeps the first row of each uid and rejects later
+   ones as ``duplicate``; a unit without duplicates is hard-linked into ``OUT`` as it is, one with
+   duplicates is rewritten. Then :func:`bptdata.dataset.finalize` writes the manifest and
+   ``_stage`` is removed.
+
+Example
+-------
+>>> from bptdata.ingest import ingest
+>>> manifest = ingest(["assets/"], "data/meshes", pipeline="default", workers=2)  # doctest: +SKIP
+>>> manifest["counts"]["kept"], manifest["counts"]["reasons"]  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import stat
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from . import __version__
+from .dataset import (
+    UNITS_DIR,
+    Unit,
+    UnitResult,
+    done_units,
+    finalize,
+    merged_counters,
+    prepare_output,
+    shard_name,
+    write_json_atomic,
+    write_unit,
+)
+from .engine import run_units
+from .filters import apply_filters
+from .load import LoadError, load_mesh_safe
+from .metrics import METRIC_FIELDS, METRIC_NAMES, measure
+from .pipeline import DiscoverConfig, Pipeline, load_pipeline
+from .quantize import preprocess
+from .record import MeshRecord, Reject
+from .sandbox import get_sandbox
+from .schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
+
+#: the columns of a meshes-dataset shard: schema.MESH_FIELDS then the metrics
+MESHES_SCHEMA = pa.schema(MESH_FIELDS + METRIC_FIELDS)
+STAGE_DIR = "_stage"
+#: per-file timing counters (seconds), summed over a unit
+STAGES = ("load", "quantize", "metrics", "filter", "ipc", "write")
+
+
+def mesh_uid(vertices: np.ndarray, faces: np.ndarray) -> str:
+    """Hash of the canonical quantized mesh: blake2b-128 of its int16 vertices and int32 faces.
+
+    Parameters
+    ----------
+    vertices : (V, 3) int
+    faces : (F, 3) int
+    """
+    h = hashlib.blake2b(digest_size=16)
+    v = np.ascontiguousarray(vertices, dtype="<i2")
+    f = np.ascontiguousarray(faces, dtype="<i4")
+    h.update(np.array([len(v), len(f)], dtype="<i8").tobytes())
+    h.update(v.tobytes())
+    h.update(f.tobytes())
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------- discover
+
+
+def _has_extension(name: str, extensions: tuple[str, ...]) -> bool:
+    low = name.lower()
+    return any(low.endswith("." + e) for e in extensions)
+
+
+def discover(roots: list[str], cfg: DiscoverConfig, max_file_bytes: int) -> tuple[list, str]:
+    """Every entry under ``roots``, sorted, as unit items, and a fingerprint of what was seen.
+
+    An item is ``[root_index, relative_posix_path, reason, detail]``: ``reason`` is ``""`` for
+    a file to load, else why it is rejected without being opened (``unsupported_format``,
+    ``not_a_file``, ``symlink_loop``, ``broken_symlink``, ``unsafe_reference``, ``empty_file``,
+    ``too_large_file``). Symlinked folders are not followed. Nothing under a root is skipped.
+    """
+    items: list = []
+    seen = hashlib.sha256()
+
+    def add(ri, rel, reason="", detail="", st=None):
+        items.append([ri, rel, reason, detail])
+        seen.update(json.dumps([ri, rel, reason, st and (st.st_size, st.st_mtime_ns)]).encode())
+
+    def visit_file(ri, root_real, path, rel, is_link):
+        if is_link:
+            try:
+                real = os.path.realpath(path, strict=True)
+            except OSError as exc:
+                if exc.errno == 40:  # ELOOP
+                    return add(ri, rel, "symlink_loop", "symlink resolves to itself")
+                return add(ri, rel, "broken_symlink", f"symlink target missing ({exc.strerror})")
+            except RuntimeError:
+                return add(ri, rel, "symlink_loop", "symlink resolves to itself")
+            if os.path.commonpath([real, root_real]) != root_real:
+                return add(ri, rel, "unsafe_reference", "symlink points outside the input root")
+            if os.path.isdir(real):
+                return add(ri, rel, "not_a_file", "symlink to a folder (not followed)")
+        try:
+            st = os.stat(path)
+        except OSError as exc:
+            return add(ri, rel, "load_error", f"cannot stat: {exc.strerror}")
+        if not stat.S_ISREG(st.st_mode):
+            return add(ri, rel, "not_a_file", "not a regular file (device, FIFO or socket)")
+        if not _has_extension(rel, cfg.extensions):
+            ext = os.path.splitext(rel)[1] or "(none)"
+            return add(ri, rel, "unsupported_format", f"extension {ext} is not a mesh format", st)
+        if st.st_size == 0:
+            return add(ri, rel, "empty_file", "zero bytes", st)
+        if st.st_size > max_file_bytes:
+            return add(ri, rel, "too_large_file", f"{st.st_size} bytes > {max_file_bytes}", st)
+        add(ri, rel, "", "", st)
+
+    def walk(ri, root_real, folder, prefix):
+        try:
+            entries = sorted(os.scandir(folder), key=lambda e: e.name)
+        except OSError as exc:
+            return add(ri, prefix.rstrip("/") or ".", "load_error", f"cannot list: {exc.strerror}")
+        for e in entries:
+            rel = prefix + e.name
+            if e.is_symlink():
+                visit_file(ri, root_real, e.path, rel, True)
+            elif e.is_dir(follow_symlinks=False):
+                if _has_extension(e.name, cfg.extensions):
+                    add(ri, rel, "not_a_file", "a folder named like a mesh file")
+                walk(ri, root_real, e.path, rel + "/")
+            else:
+                visit_file(ri, root_real, e.path, rel, False)
+
+    for ri, root in enumerate(roots):
+        if os.path.isdir(root):
+            walk(ri, os.path.realpath(root), root, "")
+        else:  # a single file given as SRC: its folder is the root
+            folder = os.path.realpath(os.path.dirname(root))
+            visit_file(ri, folder, root, os.path.basename(root), os.path.islink(root))
+    return items, seen.hexdigest()
+
+
+# ---------------------------------------------------------------------------- per file
+
+
+def _reject(stage: str, reason: str, detail: str, metrics: dict | None = None) -> dict:
+    return {
+        "status": "reject",
+        "stage": stage,
+        "reason": reason,
+        "detail": detail,
+        "metrics": metrics or {},
+    }
+
+
+def process_file(path: str, cfg: Pipeline) -> dict:
+    """Load, quantize, measure and filter one file (runs in the sandbox child).
+
+    Returns ``{"status": "keep", uid, vertices, faces, metrics, t}`` or
+    ``{"status": "reject", stage, reason, detail, metrics}``; ``t`` has seconds per stage.
+    """
+    t0 = time.perf_counter()
+    try:
+        raw, refused = load_mesh_safe(path, cfg.load.max_faces)
+    except LoadError as exc:
+        return _reject("load", exc.reason, exc.detail)
+    except MemoryError:
+        return _reject("load", "out_of_memory", "over the memory limit while loading")
+    if refused and cfg.load.unsafe_reference == "reject":
+        return _reject("load", "unsafe_reference", "refused: " + "; ".join(refused))
+    t1 = time.perf_counter()
+    q = preprocess(raw.vertices, raw.faces, cfg.quantize.bits, cfg.quantize.drop_duplicate_faces)
+    if len(q.faces) == 0:
+        return _reject(
+            "quantize",
+            "quantization_collapse",
+            f"all {len(raw.faces)} faces degenerate at {cfg.quantize.bits} bits",
+        )
+    duplicates = len(raw.faces) - q.collapsed - len(q.faces)
+    t2 = time.perf_counter()
+    try:
+        m = measure(
+            q.vertices,
+            q.faces,
+            raw.vertices,
+            len(raw.faces),
+            q.collapsed,
+            duplicates,
+            cfg.metrics.decimate_fraction,
+            cfg.metrics.decimate_min_faces,
+            cfg.metrics.topology,
+        )
+    except Exception as exc:  # a native metric library failing on odd input
+        return _reject("metrics", "metrics_error", f"{type(exc).__name__}: {exc}")
+    m["refused_references"] = len(refused)
+    m["num_vertices"] = len(q.vertices)
+    m["num_faces"] = len(q.faces)
+    t3 = time.perf_counter()
+    verdict = apply_filters(m, cfg.filters)
+    t4 = time.perf_counter()
+    if verdict:
+        return _reject("filter", verdict[0], verdict[1], m)
+    return {
+        "status": "keep",
+        "uid": mesh_uid(q.vertices, q.faces),
+        "vertices": q.vertices,
+        "faces": q.faces,
+        "metrics": m,
+        "t": {"load": t1 - t0, "quantize": t2 - t1, "metrics": t3 - t2, "filter": t4 - t3},
+    }
+
+
+def records_table(records: list[MeshRecord]) -> pa.Table | None:
+    """Kept records as a table of :data:`MESHES_SCHEMA` (None when empty)."""
+    if not records:
+        return None
+    cols = {
+        "uid": pa.array([r.uid for r in records], pa.string()),
+        "source": pa.array([r.source for r in records], pa.string()),
+        "vertices": triples_column([r.vertices for r in records], TRIPLE_I16),
+        "faces": triples_column([r.faces for r in records], TRIPLE_I32),
+        "num_vertices": pa.array([len(r.vertices) for r in records], pa.int32()),
+        "num_faces": pa.array([len(r.faces) for r in records], pa.int32()),
+    }
+    for f in METRIC_FIELDS:
+        cols[f.name] = pa.array([r.metrics[f.name] for r in records], f.type, from_pandas=True)
+    return pa.table(cols, schema=MESHES_SCHEMA)
+
+
+def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline) -> dict:
+    """Process one unit's files and write them to the staging dataset ``stage`` (engine fn)."""
+    box = get_sandbox(cfg.load.max_memory_mb)
+    records: list[MeshRecord] = []
+    rejects: list[dict] = []
+    t: Counter = Counter()
+    for root_i, rel, reason, detail in unit.items:
+        if reason:
+            rejects.append(Reject(rel, "discover", reason, detail).as_row())
+            continue
+        start = time.perf_counter()
+        out = box.call(process_file, (os.path.join(roots[root_i], rel), cfg), cfg.load.timeout_s)
+        wall = time.perf_counter() - start
+        t["files"] += 1
+        if out.status == "ok":
+            res = out.value
+            if res["status"] == "keep":
+                t.update(res["t"])
+                t["ipc"] += max(0.0, wall - sum(res["t"].values()))
+                records.append(
+                    MeshRecord(res["uid"], rel, res["vertices"], res["faces"], res["metrics"])
+                )
+            else:
+                t["rejected_seconds"] += wall
+                rejects.append(
+                    Reject(rel, res["stage"], res["reason"], res["detail"], res["metrics"]).as_row()
+                )
+        elif out.status in ("timeout", "crashed"):
+            t["rejected_seconds"] += wall
+            rejects.append(Reject(rel, "load", out.status, out.detail).as_row())
+        else:
+            rejects.append(Reject(rel, "load", "internal_error", out.detail).as_row())
+    start = time.perf_counter()
+    table = records_table(records)
+    counters = {k: float(v) for k, v in sorted(t.items())}
+    marker = write_unit(stage, unit.index, UnitResult(table, rejects, counters, len(unit.items)))
+    # the write's own time joins the counters of the marker just written (rewritten atomically)
+    marker["counters"]["write"] = time.perf_counter() - start
+    write_json_atomic(marker, Path(stage) / UNITS_DIR / f"{unit.index:05d}.json")
+    return marker
+
+
+# ---------------------------------------------------------------------------- dedup + commit
+
+
+def _link(src: Path, dst: Path) -> None:
+    tmp = dst.with_name(dst.name + ".tmp")
+    if tmp.exists():
+        tmp.unlink()
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+def commit_units(out: Path, stage: Path, units: list[Unit], dedup: bool) -> int:
+    """Move staged units into ``out`` in unit order, rejecting later copies of a uid.
+
+    Returns the number of duplicates found in units not committed before.
+    """
+    final = done_units(out)
+    staged = done_units(stage)
+    seen: dict[str, str] = {}
+    found = 0
+    for u in units:
+        i = u.index
+        if i in final:
+            if dedup and final[i]["shard"]:
+                t = pq.read_table(out / shard_name(i), columns=["uid", "source"])
+                for uid, src in zip(t.column("uid").to_pylist(), t.column("source").to_pylist()):
+                    seen.setdefault(uid, src)
+            continue
+        marker = staged[i]
+        table = pq.read_table(stage / shard_name(i)) if marker["shard"] else None
+        dup_rows = []
+        if dedup and table is not None:
+            keep = []
+            for j, (uid, src) in enumerate(
+                zip(table.column("uid").to_pylist(), table.column("source").to_pylist())
+            ):
+                if uid in seen:
+                    dup_rows.append((j, f"same quantized mesh as {seen[uid]} (kept)"))
+                    keep.append(False)
+                else:
+                    seen[uid] = src
+                    keep.append(True)
+        if not dup_rows:
+            if marker["shard"]:
+                _link(stage / shard_name(i), out / shard_name(i))
+            rej = f"rejects-{i:05d}.parquet"
+            _link(stage / UNITS_DIR / rej, out / UNITS_DIR / rej)
+            _link(stage / UNITS_DIR / f"{i:05d}.json", out / UNITS_DIR / f"{i:05d}.json")
+            continue
+        found += len(dup_rows)
+        rejects = pq.read_table(stage / UNITS_DIR / f"rejects-{i:05d}.parquet").to_pylist()
+        rows = table.to_pylist()
+        for j, detail in dup_rows:
+            r = rows[j]
+            metrics = {k: r[k] for k in ["uid", "num_vertices", "num_faces", *METRIC_NAMES]}
+            rejects.append(Reject(r["source"], "dedup", "duplicate", detail, metrics).as_row())
+        kept = table.filter(pa.array(keep))
+        result = UnitResult(
+            kept if kept.num_rows else None, rejects, marker["counters"], marker["discovered"]
+        )
+        write_unit(out, i, result)
+    return found
+
+
+# ---------------------------------------------------------------------------- the stage
+
+
+def ingest(
+    sources: list[str | os.PathLike],
+    out: str | os.PathLike,
+    pipeline: str | os.PathLike | Pipeline = "default",
+    workers: int = 1,
+    engine: str = "local",
+    address: str | None = None,
+) -> dict:
+    """Ingest every file under ``sources`` into the meshes dataset ``out``; return the manifest.
+
+    Parameters
+    ----------
+    sources : list of path-like
+        Folders (walked recursively, sorted) or single files.
+    out : path-like
+        Dataset folder; re-running the same command resumes and skips finished units.
+    pipeline : str, path-like or Pipeline
+        A preset name (``default``, ``reference``), a TOML path, or a resolved configuration.
+    workers : int
+        Parallel unit workers (each with its own sandbox child).
+    engine, address : str
+        ``local`` process pool or ``ray`` (``address`` of the cluster).
+
+    Returns
+    -------
+    dict
+        The manifest (``counts`` with ``discovered``, ``kept``, ``rejected`` and ``reasons``;
+        ``shards`` with rows and sha256), plus ``timings`` (seconds per stage, not on disk).
+
+    Raises
+    ------
+    FileNotFoundError
+        When a source does not exist.
+    bptdata.dataset.DatasetError
+        When ``out`` holds a run with another configuration or input.
+    """
+    cfg = pipeline if isinstance(pipeline, Pipeline) else load_pipeline(pipeline)
+    roots = []
+    for s in sources:
+        if not os.path.lexists(s):
+            raise FileNotFoundError(f"{s}: no such file or folder")
+        roots.append(os.path.abspath(s))
+    items, seen = discover(roots, cfg.discover, cfg.load.max_file_bytes)
+    n = cfg.discover.files_per_unit
+    units = [Unit(k // n, items[k : k + n]) for k in range(0, len(items), n)]
+    config = cfg.to_dict()
+    fingerprint = {"kind": "meshes", "config": config, "inputs": roots, "entries": seen}
+    out = prepare_output(out, fingerprint)
+    stage = prepare_output(out / STAGE_DIR, fingerprint)
+    final, staged = done_units(out), done_units(stage)
+    todo = [u for u in units if u.index not in final and u.index not in staged]
+    start = time.perf_counter()
+    run_units(
+        ingest_unit,
+        todo,
+        (str(stage), roots, cfg),
+        workers=workers,
+        engine=engine,
+        address=address,
+        desc="ingest",
+        unit="file",
+    )
+    process_wall = time.perf_counter() - start
+    start = time.perf_counter()
+    commit_units(out, stage, units, cfg.dedup.enabled)
+    manifest = {
+        "kind": "meshes",
+        "bptdata_version": __version__,
+        "pipeline": cfg.name,
+        "config": config,
+        "inputs": roots,
+        "columns": MESHES_SCHEMA.names,
+    }
+    manifest = finalize(out, manifest, len(units))
+    shutil.rmtree(stage, ignore_errors=True)
+    timings = merged_counters(out)
+    timings["wall_process"] = process_wall
+    timings["wall_commit"] = time.perf_counter() - start
+    manifest["timings"] = timings
+    return manifest
+
+
+def summary_table(manifest: dict) -> str:
+    """The closing summary: discovered, kept, and rejected per reason."""
+    c = manifest["counts"]
+    lines = [f"{'outcome':<28} {'files':>7}", f"{'discovered':<28} {c['discovered']:>7}"]
+    lines.append(f"{'kept':<28} {c['kept']:>7}")
+    lines.append(f"{'rejected':<28} {c['rejected']:>7}")
+    for reason, k in sorted(c["reasons"].items(), key=lambda kv: (-kv[1], kv[0])):
+        lines.append(f"  {reason:<26} {k:>7}")
+    return "\n".join(lines)

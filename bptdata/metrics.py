@@ -1,0 +1,336 @@
+"""Per-mesh measurements that separate artist meshes from scans and marching-cubes output.
+
+Each function is pure and vectorized over a quantized mesh: ``vertices`` (V, 3) integers in
+``[0, 2**bits)`` and ``faces`` (F, 3) indices, every vertex referenced (what
+:func:`bptdata.quantize.preprocess` returns). :func:`measure` gathers them into one flat dict whose
+keys are :data:`METRIC_FIELDS`, the metric columns of a meshes dataset (DESIGN.md section 5).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pyarrow as pa
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+#: the metric columns of a meshes dataset, in order (after schema.MESH_FIELDS)
+METRIC_FIELDS = [
+    pa.field("faces_raw", pa.int32()),  # triangles as loaded (scene flattened)
+    pa.field("vertices_raw", pa.int32()),  # vertices as loaded
+    pa.field("collapsed_faces", pa.int32()),  # faces quantization made degenerate
+    pa.field("collapsed_share", pa.float32()),  # collapsed_faces / faces_raw
+    pa.field("duplicate_faces", pa.int32()),  # faces dropped as repeats after quantization
+    pa.field("num_edges", pa.int32()),  # unique undirected edges
+    pa.field("boundary_edges", pa.int32()),  # edges with one face
+    pa.field("nonmanifold_edges", pa.int32()),  # edges with three or more faces
+    pa.field("nonmanifold_edge_share", pa.float32()),  # nonmanifold_edges / num_edges
+    pa.field("components", pa.int32()),  # connected parts (by shared vertices)
+    pa.field("edge_length_cv", pa.float32()),  # std / mean of edge lengths
+    pa.field("valence_mean", pa.float32()),  # mean vertex valence (edges per vertex)
+    pa.field("valence_std", pa.float32()),  # spread of vertex valence
+    pa.field("valence6_share", pa.float32()),  # share of vertices of valence 6
+    pa.field("flat_vertex_share", pa.float32()),  # interior vertices whose faces are coplanar
+    pa.field("lattice_share", pa.float32()),  # vertices with >= 2 raw coords on a regular grid
+    pa.field("decimation_residual", pa.float32()),  # mean error after decimation / bbox diag
+    pa.field("nonmanifold_vertices", pa.int32()),  # pymeshlab; -1 when not measured
+    pa.field("genus", pa.int32()),  # pymeshlab (-1: not a closed 2-manifold or not measured)
+    pa.field("holes", pa.int32()),  # pymeshlab (-1: not a 2-manifold or not measured)
+    pa.field("refused_references", pa.int32()),  # references outside the folder not read
+]
+METRIC_NAMES = [f.name for f in METRIC_FIELDS]
+
+#: 1 - |sum of unit normals| / count below this: the faces around a vertex are coplanar
+FLAT_TOL = 1e-9
+#: a raw coordinate within this fraction of the grid step of a grid plane is on the lattice
+LATTICE_TOL = 1e-3
+
+
+def unique_edges(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """Undirected edges of ``faces`` and how many faces share each.
+
+    Parameters
+    ----------
+    faces : (F, 3) int
+    num_vertices : int
+
+    Returns
+    -------
+    edges : (E, 2) int64, ``edges[:, 0] < edges[:, 1]``
+    counts : (E,) int64
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e.sort(axis=1)
+    key = e[:, 0] * num_vertices + e[:, 1]
+    ukey, counts = np.unique(key, return_counts=True)
+    return np.stack([ukey // num_vertices, ukey % num_vertices], axis=1), counts
+
+
+def count_components(edges: np.ndarray, num_vertices: int) -> int:
+    """Connected parts of the vertex graph given by ``edges`` (E, 2)."""
+    if num_vertices == 0:
+        return 0
+    ones = np.ones(len(edges), dtype=np.int8)
+    graph = coo_matrix((ones, (edges[:, 0], edges[:, 1])), shape=(num_vertices, num_vertices))
+    n, _ = connected_components(graph, directed=False)
+    return int(n)
+
+
+def edge_length_cv(vertices: np.ndarray, edges: np.ndarray) -> float:
+    """Coefficient of variation (std / mean) of edge lengths: ~0.3 for scans, >1 for artist meshes."""
+    if len(edges) == 0:
+        return math.nan
+    v = np.asarray(vertices, dtype=np.float64)
+    d = v[edges[:, 0]] - v[edges[:, 1]]
+    length = np.sqrt((d * d).sum(axis=1))
+    mean = length.mean()
+    return float(length.std() / mean) if mean > 0 else math.nan
+
+
+def valence_stats(edges: np.ndarray, num_vertices: int) -> tuple[float, float, float]:
+    """Mean, standard deviation and valence-6 share of vertex valence."""
+    if num_vertices == 0:
+        return math.nan, math.nan, math.nan
+    val = np.bincount(edges.reshape(-1), minlength=num_vertices)
+    return float(val.mean()), float(val.std()), float((val == 6).mean())
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit normals (F, 3) float64; zero rows for zero-area faces."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    norm = np.sqrt((n * n).sum(axis=1))
+    ok = norm > 0
+    n[ok] /= norm[ok, None]
+    n[~ok] = 0.0
+    return n
+
+
+def flat_vertex_share(
+    vertices: np.ndarray, faces: np.ndarray, edges: np.ndarray, counts: np.ndarray
+) -> float:
+    """Share of interior vertices whose incident faces all lie in one plane.
+
+    Such a vertex could be removed without changing the surface: artist meshes have almost
+    none, marching cubes and remeshers fill flat regions with them (over-tessellation).
+    """
+    nv = len(vertices)
+    if nv == 0 or len(faces) == 0:
+        return math.nan
+    n = face_normals(vertices, faces)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1)
+    nn = np.repeat(n, 3, axis=0)
+    s = np.stack([np.bincount(f, weights=nn[:, k], minlength=nv) for k in range(3)], axis=1)
+    k = np.bincount(f, minlength=nv)
+    boundary = np.zeros(nv, dtype=bool)
+    boundary[edges[counts == 1].reshape(-1)] = True
+    interior = (~boundary) & (k >= 3)
+    if not interior.any():
+        return 0.0
+    mag = np.sqrt((s * s).sum(axis=1))
+    flat = interior & (mag >= k * (1.0 - FLAT_TOL))
+    return float(flat.sum() / interior.sum())
+
+
+def lattice_share(raw_vertices: np.ndarray, min_levels: int = 8) -> float:
+    """Share of vertices with at least two raw coordinates on one regular grid per axis.
+
+    Raw marching-cubes output puts every vertex on a grid edge, so two of its three coordinates
+    are grid values. Per axis, the grid step is the median gap between coordinate values that
+    at least three vertices share; an axis with fewer than ``min_levels`` such values has no grid.
+
+    Parameters
+    ----------
+    raw_vertices : (V, 3) float
+        Coordinates as loaded (before quantization).
+    """
+    v = np.asarray(raw_vertices, dtype=np.float64)
+    if len(v) == 0:
+        return math.nan
+    lo = v.min(axis=0)
+    extent = float((v.max(axis=0) - lo).max())
+    if not extent > 0:
+        return 0.0
+    u = (v - lo) / extent
+    on = np.zeros(len(v), dtype=np.int8)
+    for axis in range(3):
+        x = np.round(u[:, axis], 9)
+        vals, cnt = np.unique(x, return_counts=True)
+        levels = vals[cnt >= 3]
+        if len(levels) < min_levels:
+            continue
+        h = float(np.median(np.diff(levels)))
+        if not h > 0:
+            continue
+        r = (x - levels[0]) / h
+        on += (np.abs(r - np.round(r)) < LATTICE_TOL).astype(np.int8)
+    return float((on >= 2).mean())
+
+
+def closest_point_distance(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """Distance from each point (N, 3) to its triangle (N, 3, 3) (Ericson's region test)."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    ab, ac, ap = b - a, c - a, points - a
+    d1 = (ab * ap).sum(1)
+    d2 = (ac * ap).sum(1)
+    bp = points - b
+    d3 = (ab * bp).sum(1)
+    d4 = (ac * bp).sum(1)
+    cp = points - c
+    d5 = (ab * cp).sum(1)
+    d6 = (ac * cp).sum(1)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    denom = va + vb + vc
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = vb / denom
+        w = vc / denom
+        res = a + ab * v[:, None] + ac * w[:, None]  # inside the face
+        t_ab = d1 / (d1 - d3)
+        t_ac = d2 / (d2 - d6)
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+    cases = [
+        ((d1 <= 0) & (d2 <= 0), a),
+        ((d3 >= 0) & (d4 <= d3), b),
+        ((d6 >= 0) & (d5 <= d6), c),
+        ((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + ab * t_ab[:, None]),
+        ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + ac * t_ac[:, None]),
+        ((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), b + (c - b) * t_bc[:, None]),
+    ]
+    done = np.zeros(len(points), dtype=bool)
+    for mask, where in cases:
+        m = mask & ~done
+        res[m] = where[m]
+        done |= m
+    bad = ~np.isfinite(res).all(axis=1)  # zero-area triangle: nearest corner
+    if bad.any():
+        dist = np.stack([np.linalg.norm(points - t, axis=1) for t in (a, b, c)], axis=1)
+        res[bad] = tri[bad, dist[bad].argmin(axis=1)]
+    return np.linalg.norm(points - res, axis=1)
+
+
+def decimation_residual(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    fraction: float = 0.1,
+    k: int = 6,
+    max_points: int = 4096,
+) -> float:
+    """Mean distance of the vertices to a quadric decimation to ``fraction`` of the faces.
+
+    Relative to the bounding-box diagonal. Over-tessellated meshes (scans, remeshes) lose almost
+    nothing; low-poly artist meshes lose a lot. Uses fast-simplification; the distance of each
+    vertex is to the nearest of the ``k`` decimated faces whose centroids are closest, over at
+    most ``max_points`` vertices taken at an even stride (deterministic).
+    """
+    import fast_simplification
+
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if len(f) < 4:
+        return math.nan
+    dv, df = fast_simplification.simplify(
+        v.astype(np.float32), f.astype(np.int32), target_reduction=1.0 - fraction
+    )
+    diag = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+    if len(df) == 0 or not diag > 0:
+        return math.nan
+    dv = np.asarray(dv, dtype=np.float64)
+    tri = dv[np.asarray(df, dtype=np.int64)]
+    if len(v) > max_points:
+        v = v[np.linspace(0, len(v) - 1, max_points).astype(np.int64)]
+    kk = min(k, len(tri))
+    _, idx = cKDTree(tri.mean(axis=1)).query(v, k=kk)
+    idx = np.asarray(idx).reshape(len(v), kk)
+    pts = np.repeat(v, kk, axis=0)
+    d = closest_point_distance(pts, tri[idx.reshape(-1)]).reshape(len(v), kk).min(axis=1)
+    return float(d.mean() / diag)
+
+
+def topology(vertices: np.ndarray, faces: np.ndarray) -> dict:
+    """pymeshlab's topological measures: non-manifold vertices, genus, holes."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(
+        pymeshlab.Mesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int32))
+    )
+    m = ms.get_topological_measures()
+    return {
+        "nonmanifold_vertices": int(m["non_two_manifold_vertices"]),
+        "genus": int(m["genus"]),
+        "holes": int(m["number_holes"]),
+    }
+
+
+def measure(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    raw_vertices: np.ndarray,
+    faces_raw: int,
+    collapsed: int,
+    duplicate_faces: int = 0,
+    decimate_fraction: float = 0.1,
+    decimate_min_faces: int = 2000,
+    with_topology: bool = True,
+) -> dict:
+    """Every metric of :data:`METRIC_FIELDS` for one quantized mesh.
+
+    Parameters
+    ----------
+    vertices : (V, 3) int
+        Quantized vertices, every one referenced.
+    faces : (F, 3) int
+        Quantized faces.
+    raw_vertices : (V0, 3) float
+        Vertices as loaded (for the lattice measure).
+    faces_raw : int
+        Faces as loaded.
+    collapsed, duplicate_faces : int
+        Faces quantization made degenerate, and repeats dropped after it.
+    decimate_fraction, decimate_min_faces : float, int
+        The decimation residual is measured at this fraction of the faces, on meshes with at
+        least this many faces (NaN below).
+    with_topology : bool
+        Also run pymeshlab's topological measures (else -1).
+    """
+    nv, nf = len(vertices), len(faces)
+    edges, counts = unique_edges(faces, max(nv, 1))
+    ne = len(edges)
+    nonman = int((counts > 2).sum())
+    vmean, vstd, v6 = valence_stats(edges, nv)
+    out = {
+        "faces_raw": int(faces_raw),
+        "vertices_raw": int(len(raw_vertices)),
+        "collapsed_faces": int(collapsed),
+        "collapsed_share": float(collapsed / faces_raw) if faces_raw else math.nan,
+        "duplicate_faces": int(duplicate_faces),
+        "num_edges": ne,
+        "boundary_edges": int((counts == 1).sum()),
+        "nonmanifold_edges": nonman,
+        "nonmanifold_edge_share": float(nonman / ne) if ne else math.nan,
+        "components": count_components(edges, nv),
+        "edge_length_cv": edge_length_cv(vertices, edges),
+        "valence_mean": vmean,
+        "valence_std": vstd,
+        "valence6_share": v6,
+        "flat_vertex_share": flat_vertex_share(vertices, faces, edges, counts),
+        "lattice_share": lattice_share(raw_vertices),
+        "decimation_residual": (
+            decimation_residual(vertices, faces, decimate_fraction)
+            if nf >= decimate_min_faces
+            else math.nan
+        ),
+        "nonmanifold_vertices": -1,
+        "genus": -1,
+        "holes": -1,
+        "refused_references": 0,
+    }
+    if with_topology and nf:
+        out.update(topology(vertices, faces))
+    return out

@@ -1,0 +1,225 @@
+"""Ingest pipeline configuration: a preset TOML file resolved into one frozen dataclass.
+
+Presets live in the top-level ``pipelines/`` folder (``default.toml``, ``reference.toml``); any
+other TOML file with the same sections can be passed by path. Every key has a default here, so a
+file may set only what it changes; an unknown key is an error naming the file and the key.
+
+Example
+-------
+>>> from bptdata.pipeline import load_pipeline
+>>> cfg = load_pipeline("reference")
+>>> cfg.quantize.drop_duplicate_faces, cfg.dedup.enabled, cfg.filters.rules
+(False, False, ())
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+#: where the presets are found: the project's top-level pipelines/ (editable install),
+#: then a copy packaged beside the module
+PRESET_DIRS = (
+    Path(__file__).resolve().parent.parent / "pipelines",
+    Path(__file__).resolve().parent / "pipelines",
+)
+
+#: file extensions handed to trimesh (lower case; compressed archives included)
+MESH_EXTENSIONS = (
+    "3dxml",
+    "3mf",
+    "ctm",
+    "dae",
+    "glb",
+    "gltf",
+    "obj",
+    "off",
+    "ply",
+    "stl",
+    "xaml",
+    "zae",
+    "zip",
+    "bz2",
+    "tar.gz",
+    "tar.bz2",
+)
+
+
+class PipelineError(ValueError):
+    """A preset that cannot be found or read; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class DiscoverConfig:
+    extensions: tuple[str, ...] = MESH_EXTENSIONS
+    files_per_unit: int = 16
+
+
+@dataclass(frozen=True)
+class LoadConfig:
+    max_file_bytes: int = 256 * 1024 * 1024
+    max_faces: int = 500_000
+    timeout_s: float = 60.0
+    max_memory_mb: int = 8192
+    unsafe_reference: str = "reject"  # or "drop": load the geometry without the reference
+
+
+@dataclass(frozen=True)
+class QuantizeConfig:
+    bits: int = 7
+    drop_duplicate_faces: bool = True
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    decimate_fraction: float = 0.1
+    decimate_min_faces: int = 2000
+    topology: bool = False
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    rules: tuple[str, ...] = (
+        "too_few_faces",
+        "quantization_collapse",
+        "nonmanifold",
+        "too_many_parts",
+        "dense_uniform",
+        "mc_lattice",
+        "overtessellated",
+    )
+    min_faces: int = 4
+    max_collapsed_share: float = 0.6
+    max_nonmanifold_edge_share: float = 0.5
+    max_components: int = 2000
+    dense_min_faces: int = 1000
+    dense_max_edge_cv: float = 0.40
+    dense_max_valence_std: float = 1.5
+    lattice_min_faces: int = 1000
+    max_lattice_share: float = 0.5
+    overtessellated_min_faces: int = 2000
+    min_decimation_residual: float = 0.0045
+    overtessellated_max_edge_cv: float = 0.65
+
+
+@dataclass(frozen=True)
+class DedupConfig:
+    enabled: bool = True
+
+
+@dataclass(frozen=True)
+class Pipeline:
+    """A fully resolved ingest configuration (what the manifest records)."""
+
+    name: str = "default"
+    discover: DiscoverConfig = field(default_factory=DiscoverConfig)
+    load: LoadConfig = field(default_factory=LoadConfig)
+    quantize: QuantizeConfig = field(default_factory=QuantizeConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    filters: FilterConfig = field(default_factory=FilterConfig)
+    dedup: DedupConfig = field(default_factory=DedupConfig)
+
+    def to_dict(self) -> dict:
+        """The configuration as plain JSON-able data (tuples become lists)."""
+        return dataclasses.asdict(self)
+
+
+_SECTIONS = {
+    "discover": DiscoverConfig,
+    "load": LoadConfig,
+    "quantize": QuantizeConfig,
+    "metrics": MetricsConfig,
+    "filters": FilterConfig,
+    "dedup": DedupConfig,
+}
+
+
+def preset_names() -> list[str]:
+    """Names of the presets shipped in ``pipelines/``."""
+    names = set()
+    for d in PRESET_DIRS:
+        if d.is_dir():
+            names.update(p.stem for p in d.glob("*.toml"))
+    return sorted(names)
+
+
+def find_pipeline(name_or_path: str | os.PathLike) -> Path:
+    """The TOML file of a preset name (``default``) or an existing path."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise PipelineError(f"{p}: no such pipeline file")
+        return p
+    for d in PRESET_DIRS:
+        cand = d / f"{name_or_path}.toml"
+        if cand.is_file():
+            return cand
+    raise PipelineError(
+        f"unknown pipeline {str(name_or_path)!r}; presets: {', '.join(preset_names())} "
+        "(or pass a path to a .toml file)"
+    )
+
+
+def _coerce(path: Path, section: str, cls, values: dict):
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    out = {}
+    for key, value in values.items():
+        if key not in fields:
+            raise PipelineError(
+                f"{path}: unknown key [{section}] {key}; known: {', '.join(fields)}"
+            )
+        default = getattr(cls(), key)
+        if isinstance(default, tuple):
+            if not isinstance(value, list):
+                raise PipelineError(f"{path}: [{section}] {key} must be a list")
+            value = tuple(value)
+        elif isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise PipelineError(f"{path}: [{section}] {key} must be true or false")
+        elif isinstance(default, (int, float)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise PipelineError(f"{path}: [{section}] {key} must be a number")
+            value = type(default)(value)
+        elif isinstance(default, str) and not isinstance(value, str):
+            raise PipelineError(f"{path}: [{section}] {key} must be a string")
+        out[key] = value
+    return cls(**out)
+
+
+def load_pipeline(name_or_path: str | os.PathLike = "default") -> Pipeline:
+    """Read a preset by name or a TOML file by path into a frozen :class:`Pipeline`.
+
+    Raises
+    ------
+    PipelineError
+        When the file is missing, is not valid TOML, or holds an unknown key or a bad value.
+    """
+    path = find_pipeline(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise PipelineError(f"{path}: cannot read pipeline: {exc}") from exc
+    name = data.pop("name", path.stem)
+    parts = {}
+    for section, values in data.items():
+        if section not in _SECTIONS:
+            raise PipelineError(
+                f"{path}: unknown section [{section}]; known: {', '.join(_SECTIONS)}"
+            )
+        if not isinstance(values, dict):
+            raise PipelineError(f"{path}: [{section}] must be a table")
+        parts[section] = _coerce(path, section, _SECTIONS[section], values)
+    cfg = Pipeline(name=str(name), **parts)
+    from .filters import RULES  # late: filters imports nothing from here at module level
+
+    unknown = [r for r in cfg.filters.rules if r not in RULES]
+    if unknown:
+        raise PipelineError(f"{path}: unknown filter rule(s) {unknown}; known: {', '.join(RULES)}")
+    if cfg.load.unsafe_reference not in ("reject", "drop"):
+        raise PipelineError(f'{path}: [load] unsafe_reference must be "reject" or "drop"')
+    if cfg.discover.files_per_unit < 1:
+        raise PipelineError(f"{path}: [discover] files_per_unit must be >= 1")
+    return cfg

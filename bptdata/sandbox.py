@@ -1,0 +1,152 @@
+"""A supervised child process for work that may crash or hang (native mesh libraries).
+
+:class:`Sandbox` keeps one forked child per process and sends it ``fn(*args)`` calls over a pipe.
+A call that runs past its timeout gets the child killed (``timeout``); a child that dies (a
+segfault or abort in native code, the memory limit) gives ``crashed``. Either way the next call
+starts a fresh child, so one bad file costs one file. Forking once per worker, not per file, keeps
+the cost per call to a pipe round trip.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass
+class Outcome:
+    """How a sandboxed call ended: ``status`` is ``ok``, ``error``, ``timeout`` or ``crashed``."""
+
+    status: str
+    value: Any = None
+    detail: str = ""
+
+
+def _serve(conn, max_memory_mb: int) -> None:
+    if max_memory_mb > 0:
+        try:
+            import resource
+
+            limit = max_memory_mb * 1024 * 1024
+            resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+        except (ImportError, ValueError, OSError):
+            pass
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    while True:
+        try:
+            fn, args = conn.recv()
+        except (EOFError, OSError):
+            return  # parent gone
+        try:
+            msg = ("ok", fn(*args))
+        except MemoryError:
+            msg = ("error", "MemoryError: over the memory limit")
+        except BaseException as exc:  # report everything, keep serving
+            msg = ("error", f"{type(exc).__name__}: {exc}")
+        try:
+            conn.send(msg)
+        except (OSError, ValueError, TypeError) as exc:
+            try:
+                conn.send(("error", f"result not sendable: {type(exc).__name__}: {exc}"))
+            except OSError:
+                return
+
+
+def _signal_name(code: int | None) -> str:
+    if code is None:
+        return "unknown exit"
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit status {code}"
+
+
+class Sandbox:
+    """One persistent forked child running calls with a hard wall-clock timeout.
+
+    Parameters
+    ----------
+    max_memory_mb : int
+        Address-space limit of the child (``RLIMIT_AS``); 0 for none.
+    """
+
+    def __init__(self, max_memory_mb: int = 0):
+        self.max_memory_mb = max_memory_mb
+        self._proc = None
+        self._conn = None
+        self.restarts = 0
+
+    def _start(self) -> None:
+        ctx = mp.get_context("fork")
+        parent, child = ctx.Pipe(duplex=True)
+        proc = ctx.Process(target=_serve, args=(child, self.max_memory_mb), daemon=True)
+        proc.start()
+        child.close()
+        self._proc, self._conn = proc, parent
+
+    def _kill(self) -> None:
+        if self._proc is not None:
+            if self._proc.is_alive():
+                self._proc.kill()
+            self._proc.join(5)
+            self._conn.close()
+            self._proc = self._conn = None
+            self.restarts += 1
+
+    def close(self) -> None:
+        """Stop the child (it also exits by itself when this process goes away)."""
+        if self._proc is not None:
+            self._conn.close()
+            self._proc.join(1)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join(1)
+            self._proc = self._conn = None
+
+    def call(self, fn, args: tuple, timeout: float) -> Outcome:
+        """Run ``fn(*args)`` in the child; never raises for what happens inside it.
+
+        ``fn`` must be a module-level function (it is pickled by name).
+        """
+        if self._proc is None or not self._proc.is_alive() or self._proc.pid is None:
+            if self._proc is not None:
+                self._kill()
+            self._start()
+        try:
+            self._conn.send((fn, args))
+        except (OSError, BrokenPipeError) as exc:
+            code = self._proc.exitcode
+            self._kill()
+            return Outcome(
+                "crashed", detail=f"child gone before the call ({exc}; {_signal_name(code)})"
+            )
+        if not self._conn.poll(timeout):
+            self._kill()
+            return Outcome("timeout", detail=f"no result within {timeout:g} s; child killed")
+        try:
+            status, value = self._conn.recv()
+        except (EOFError, OSError):
+            self._proc.join(5)
+            code = self._proc.exitcode
+            self._kill()
+            return Outcome("crashed", detail=f"worker child {_signal_name(code)}")
+        if status == "ok":
+            return Outcome("ok", value)
+        return Outcome("error", detail=value)
+
+
+_SANDBOXES: dict[tuple[int, int], Sandbox] = {}
+
+
+def get_sandbox(max_memory_mb: int = 0) -> Sandbox:
+    """This process's sandbox (one per process and memory limit; a forked process gets its own)."""
+    key = (os.getpid(), max_memory_mb)
+    box = _SANDBOXES.get(key)
+    if box is None:
+        box = _SANDBOXES[key] = Sandbox(max_memory_mb)
+    return box
