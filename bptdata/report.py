@@ -1,0 +1,336 @@
+"""The HTML report of ``bptdata stats --report OUT``: tables, PNG plots and mesh thumbnails.
+
+``OUT/index.html`` shows the tables of :func:`bptdata.stats.render_terminal`, plots made with
+matplotlib (Agg backend: histograms of faces, vertices, tokens and ratios, the AVD@t curves, ratio
+against faces, the tokenizer comparison) and thumbnails from :mod:`bptdata.render`: a grid of
+sampled kept meshes and, per reject reason, a sample of rejected ones, so a curator can check the
+filter by eye. Rejected rows carry no geometry; their source file is re-loaded and preprocessed
+when the dataset's input folder can be found (see :func:`find_reject_geometry`), else the page
+shows the reason and says why there is no picture.
+"""
+
+from __future__ import annotations
+
+import html
+import os
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from .dataset import MANIFEST, load_manifest, shard_paths
+from .render import save_thumbnail
+from .schema import column_to_arrays
+from .stats import LABELS, TOKEN_LIMITS, render_terminal
+
+IMG = "img"
+
+
+# ---------------------------------------------------------------------------- geometry look-up
+
+
+def read_row(shard: str | os.PathLike, row: int, columns: list[str]) -> dict:
+    """One row of a shard by position, reading only the row group that holds it."""
+    pf = pq.ParquetFile(shard)
+    pos = 0
+    for g in range(pf.metadata.num_row_groups):
+        n = pf.metadata.row_group(g).num_rows
+        if pos <= row < pos + n:
+            table = pf.read_row_group(g, columns=columns).slice(row - pos, 1)
+            return {
+                c: column_to_arrays(table.column(c))[0]
+                if c in ("vertices", "faces")
+                else table.column(c)[0].as_py()
+                for c in columns
+            }
+        pos += n
+    raise IndexError(f"{shard}: no row {row}")
+
+
+def _input_roots(manifest: dict) -> list[Path]:
+    """Folders named in a manifest's ``inputs`` (any nesting of strings, lists and dicts)."""
+    found: list[Path] = []
+
+    def walk(x):
+        if isinstance(x, str):
+            p = Path(x)
+            if p.is_dir() and p not in found:
+                found.append(p)
+        elif isinstance(x, dict):
+            for v in x.values():
+                walk(v)
+        elif isinstance(x, (list, tuple)):
+            for v in x:
+                walk(v)
+
+    walk(manifest.get("inputs"))
+    return found
+
+
+def _find_in_dataset(dataset: Path, source: str):
+    """(vertices, faces) of the row with ``source`` in a dataset folder, or None."""
+    try:
+        shards = shard_paths(dataset)
+    except Exception:
+        return None
+    for shard in shards:
+        pf = pq.ParquetFile(shard)
+        sources = pf.read(columns=["source"]).column("source").to_pylist()
+        if source in sources:
+            row = read_row(shard, sources.index(source), ["vertices", "faces"])
+            return row["vertices"], row["faces"]
+    return None
+
+
+def find_reject_geometry(dataset_dir: str | os.PathLike, source: str, _depth: int = 0):
+    """Geometry of a rejected input, for its thumbnail.
+
+    Looks through the folders the dataset's manifest names as inputs: a bptdata dataset among
+    them (a training dataset's meshes dataset) is searched for a row with this ``source``; an
+    asset folder holding ``source`` has it re-loaded with :func:`bptdata.load.load_mesh` and
+    :func:`bptdata.quantize.preprocess`.
+
+    Returns
+    -------
+    ((V, 3) vertices, (F, 3) faces) or ``(None, why)`` with a short reason for the page.
+    """
+    from .load import load_mesh
+    from .quantize import preprocess
+
+    try:
+        manifest = load_manifest(dataset_dir)
+    except Exception as exc:  # noqa: BLE001 - shown on the page
+        return None, f"no manifest ({exc})"
+    roots = _input_roots(manifest)
+    if not roots:
+        return None, "the manifest names no input folder that exists here"
+    for root in roots:
+        if (root / MANIFEST).exists() and _depth < 2:
+            got = _find_in_dataset(root, source)
+            if got is not None:
+                return got
+            got = find_reject_geometry(root, source, _depth + 1)
+            if got[0] is not None:
+                return got
+            continue
+        path = root / source
+        if path.is_file():
+            try:
+                raw = load_mesh(path)
+                q = preprocess(raw.vertices, raw.faces)
+            except Exception as exc:  # noqa: BLE001 - a reject may well not load
+                return None, f"could not re-load {source}: {exc}"
+            if len(q.faces) == 0:
+                return None, "no faces left after quantization"
+            return q.vertices, q.faces
+    return None, "source file not found under the input folder(s)"
+
+
+# ---------------------------------------------------------------------------- plots
+
+
+def _plots(stats: dict, img: Path) -> list[tuple[str, str]]:
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    made = []
+
+    def save(fig, name, title):
+        fig.tight_layout()
+        fig.savefig(img / name, dpi=100)
+        plt.close(fig)
+        made.append((f"{IMG}/{name}", title))
+
+    d = stats["distributions"]
+    for key, xlabel in (("faces", "faces"), ("vertices", "vertices"), ("tokens", "BPT tokens")):
+        h = d[key]["hist"]
+        fig, ax = plt.subplots(figsize=(5, 3.2))
+        ax.stairs(h["counts"], h["edges"], fill=True, color="#5b84c4")
+        ax.set_xscale("log")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("meshes")
+        nz = np.flatnonzero(h["counts"])
+        if len(nz):
+            lo, hi = h["edges"][nz[0]], h["edges"][nz[-1] + 1]
+            if key == "tokens":
+                hi = max(hi, 2 * max(TOKEN_LIMITS.values()))
+            ax.set_xlim(max(lo / 2, 0.5), hi * 2)
+        if key == "tokens":
+            for label, lim in TOKEN_LIMITS.items():
+                ax.axvline(lim, color="#c44", lw=0.8, ls="--")
+                ax.text(lim, ax.get_ylim()[1], label, fontsize=7, color="#c44",
+                        rotation=90, va="top", ha="right")  # fmt: skip
+        save(fig, f"hist_{key}.png", f"{xlabel} per mesh")
+    h = d["ratio"]["hist"]
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.stairs(h["counts"], h["edges"], fill=True, color="#5b9c6c")
+    ax.set_xlim(0, 0.7)
+    ax.set_xlabel("tokens / (9 x faces)")
+    ax.set_ylabel("meshes")
+    if stats["ratio"]["total"] is not None:
+        ax.axvline(stats["ratio"]["total"], color="k", lw=1, label="total")
+        ax.legend(fontsize=8)
+    save(fig, "hist_ratio.png", "compression ratio per mesh")
+
+    sc = stats["scatter"]
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.scatter(sc["faces"], sc["ratio"], s=4, alpha=0.5, color="#5b84c4")
+    ax.set_xscale("log")
+    ax.set_xlabel("faces")
+    ax.set_ylabel("tokens / (9 x faces)")
+    save(fig, "ratio_vs_faces.png", "compression ratio against faces")
+
+    avd = stats["avd"]["pairs"]
+    if avd:
+        fig, ax = plt.subplots(figsize=(5.5, 3.5))
+        t = stats["avd"]["t"]
+        for name, curve in avd.items():
+            y = [np.nan if c is None else c for c in curve]
+            ax.plot(t, y, label=LABELS[name], ls="--" if name.endswith("_zyx") else "-")
+        ax.set_xlabel("t (previous vertices)")
+        ax.set_ylabel("AVD@t (quantized units)")
+        ax.legend(fontsize=7)
+        save(fig, "avd.png", "AVD@t: mean distance to the t previous vertices")
+    rows = stats["tokenizers"]["rows"]
+    if rows:
+        fig, ax = plt.subplots(figsize=(5.5, 3.2))
+        names = [r["label"] for r in rows]
+        ax.barh(names, [r["ratio"] for r in rows], color="#8a6bbf")
+        for i, r in enumerate(rows):
+            ax.text(r["ratio"], i, f" {r['ratio']:.3f}", va="center", fontsize=8)
+        ax.invert_yaxis()
+        ax.set_xlim(0, 1.15)
+        ax.set_xlabel("tokens / (9 x faces)")
+        save(fig, "tokenizers.png", "compression ratio by tokenizer")
+    return made
+
+
+# ---------------------------------------------------------------------------- page
+
+
+_CSS = """
+body{font-family:system-ui,sans-serif;margin:24px;color:#222;max-width:1280px}
+h1{font-size:20px} h2{font-size:17px;margin-top:28px;border-bottom:1px solid #ddd}
+pre{background:#f6f6f6;padding:10px;font-size:12px;overflow-x:auto}
+.plots img{width:420px;margin:4px;border:1px solid #eee}
+.grid{display:flex;flex-wrap:wrap;gap:8px}
+figure{margin:0;width:180px;font-size:11px;word-break:break-all}
+figure img{width:176px;height:176px;border:1px solid #ddd;background:#fff}
+.missing{width:176px;height:176px;border:1px dashed #bbb;display:flex;align-items:center;
+justify-content:center;text-align:center;color:#777;padding:4px;box-sizing:border-box}
+.note{color:#666;font-size:13px}
+"""
+
+
+def write_report(
+    stats: dict,
+    out: str | os.PathLike,
+    *,
+    thumb_size: int = 176,
+    max_reject_thumbs: int = 6,
+) -> Path:
+    """Write ``out/index.html`` with plots and thumbnails for the result of ``compute_stats``.
+
+    Parameters
+    ----------
+    stats : dict
+        What :func:`bptdata.stats.compute_stats` returned; its ``dataset`` folder must still
+        exist (thumbnails read their rows from it).
+    out : path-like
+        Folder to write (created); images go to ``out/img/``.
+    thumb_size : int
+        Thumbnail width and height in pixels.
+    max_reject_thumbs : int
+        Rejected meshes shown per reason.
+
+    Returns
+    -------
+    Path of ``index.html``.
+    """
+    out = Path(out)
+    img = out / IMG
+    img.mkdir(parents=True, exist_ok=True)
+    dataset = Path(stats["dataset"])
+    esc = html.escape
+    parts = [
+        "<!doctype html><html><head><meta charset='utf-8'>",
+        f"<title>bptdata stats: {esc(dataset.name)}</title><style>{_CSS}</style></head><body>",
+        f"<h1>bptdata stats: {esc(str(dataset))} ({esc(stats['kind'])} dataset)</h1>",
+        "<h2>Summary</h2>",
+        f"<pre>{esc(render_terminal(stats))}</pre>",
+        "<h2>Plots</h2><div class='plots'>",
+    ]
+    for src, title in _plots(stats, img):
+        parts.append(f"<img src='{esc(src)}' alt='{esc(title)}' title='{esc(title)}'>")
+    parts.append("</div>")
+
+    # kept meshes
+    kept = stats["samples"]["kept"]
+    parts.append(f"<h2>Kept meshes ({len(kept)} sampled of {stats['counts']['rows_read']:,})</h2>")
+    parts.append("<div class='grid'>")
+    for k, s in enumerate(kept):
+        cap = f"{s['source']}<br>{s['num_faces']:,} faces, {s['num_tokens']:,} tokens"
+        try:
+            row = read_row(dataset / s["shard"], s["row"], ["vertices", "faces"])
+            name = f"kept-{k:03d}.png"
+            save_thumbnail(row["vertices"], row["faces"], img / name, thumb_size)
+            parts.append(
+                f"<figure><img src='{IMG}/{name}' alt='{esc(s['source'])}'>"
+                f"<figcaption>{esc(s['source'])}<br>{s['num_faces']:,} faces, "
+                f"{s['num_tokens']:,} tokens</figcaption></figure>"
+            )
+        except Exception as exc:  # noqa: BLE001 - one bad row must not sink the page
+            parts.append(
+                f"<figure><div class='missing'>no thumbnail: {esc(str(exc))}</div>"
+                f"<figcaption>{cap}</figcaption></figure>"
+            )
+    parts.append("</div>")
+
+    # rejected meshes per reason
+    rej = stats["samples"]["rejected"]
+    parts.append("<h2>Rejected meshes by reason</h2>")
+    if not rej:
+        parts.append("<p class='note'>No rejects.</p>")
+    counts = stats["counts"]["reasons"]
+    no_geometry = 0
+    for reason, items in rej.items():
+        parts.append(
+            f"<h3>{esc(reason)} ({counts.get(reason, len(items)):,} rejected, "
+            f"{min(len(items), max_reject_thumbs)} shown)</h3><div class='grid'>"
+        )
+        for k, s in enumerate(items[:max_reject_thumbs]):
+            cap = f"{esc(s['source'])}<br>{esc(s['stage'])}: {esc(s['detail'])}"
+            v, f = find_reject_geometry(dataset, s["source"])
+            if v is not None:
+                name = f"reject-{_slug(reason)}-{k:02d}.png"
+                try:
+                    save_thumbnail(v, f, img / name, thumb_size)
+                    parts.append(
+                        f"<figure><img src='{IMG}/{name}' alt='{esc(s['source'])}'>"
+                        f"<figcaption>{cap}</figcaption></figure>"
+                    )
+                    continue
+                except Exception as exc:  # noqa: BLE001
+                    f = f"render failed: {exc}"
+            no_geometry += 1
+            parts.append(
+                f"<figure><div class='missing'>no thumbnail: {esc(str(f))}</div>"
+                f"<figcaption>{cap}</figcaption></figure>"
+            )
+        parts.append("</div>")
+    if no_geometry:
+        parts.append(
+            "<p class='note'>Rejected rows hold no geometry. A thumbnail is drawn only when the "
+            "source file is found under an input folder named in the manifest (or in the meshes "
+            f"dataset a training dataset was made from); {no_geometry} shown without one.</p>"
+        )
+    parts.append("</body></html>\n")
+    index = out / "index.html"
+    index.write_text("\n".join(parts), encoding="utf-8")
+    return index
+
+
+def _slug(s: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in s)[:40]
