@@ -213,5 +213,51 @@ def ingest(sources, out, pipeline, workers, engine, address):
     click.echo(f"wrote {out} ({len(manifest['shards'])} shards)")
 
 
+@main.command()
+@click.argument("dataset", type=click.Path(exists=True, file_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print the statistics as JSON.")
+@click.option(
+    "--report",
+    "report_dir",
+    type=click.Path(file_okay=False),
+    help="Write an HTML report (plots, mesh thumbnails) to this folder: REPORT/index.html.",
+)
+@click.option(
+    "--no-compare",
+    is_flag=True,
+    help="Skip the tokenizer comparison and AVD@t (the slow part on big datasets).",
+)
+@click.option("--limit", type=int, help="Read only the first LIMIT kept meshes.")
+@click.option("--samples", default=24, show_default=True, help="Kept meshes shown as thumbnails.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the sampled meshes.")
+def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed):
+    """Statistics of a meshes or training DATASET: outcomes, sizes, compression, AVD@t.
+
+    \b
+    Streams the shards (memory bounded whatever the size) and prints counts per outcome and
+    reject reason, face/vertex/token distributions, the share within 4k/8k/9600/16k tokens,
+    the compression ratio, a tokenizer comparison (vanilla, block-only, AMT, BPT) and AVD@t.
+    Examples:
+      bptdata stats data/train
+      bptdata stats data/meshes --json > stats.json
+      bptdata stats data/train --report report/    # then open report/index.html
+    """
+    from .dataset import DatasetError
+    from .stats import compute_stats, render_terminal, to_json
+
+    try:
+        result = compute_stats(
+            dataset, compare=not no_compare, limit=limit, samples=samples, seed=seed
+        )
+    except DatasetError as exc:
+        raise click.ClickException(str(exc)) from exc
+    if report_dir:
+        from .report import write_report
+
+        index = write_report(result, report_dir)
+        click.echo(f"report: {index}", err=True)
+    click.echo(to_json(result) if as_json else render_terminal(result), nl=not as_json)
+
+
 if __name__ == "__main__":
     main()
