@@ -78,8 +78,17 @@ def _rejects_path(out: Path, index: int) -> Path:
     return out / UNITS_DIR / f"rejects-{index:05d}.parquet"
 
 
-def write_parquet_atomic(table: pa.Table, path: Path, row_group_size: int = ROW_GROUP_ROWS) -> None:
-    """Write ``table`` to ``path`` through a temporary name and a rename (never half a file)."""
+def write_parquet_atomic(
+    table: pa.Table,
+    path: Path,
+    row_group_size: int = ROW_GROUP_ROWS,
+    use_dictionary: bool | list[str] = True,
+) -> None:
+    """Write ``table`` to ``path`` through a temporary name and a rename (never half a file).
+
+    ``use_dictionary`` as in :func:`pyarrow.parquet.write_table`; columns of unique values
+    (float points, uids) write faster and smaller without it.
+    """
     tmp = path.with_name(path.name + ".tmp")
     pq.write_table(
         table,
@@ -88,6 +97,7 @@ def write_parquet_atomic(table: pa.Table, path: Path, row_group_size: int = ROW_
         compression="zstd",
         write_statistics=False,
         store_schema=True,
+        use_dictionary=use_dictionary,
     )
     os.replace(tmp, path)
 
@@ -126,7 +136,11 @@ def _jsonable(obj):
 
 
 def write_unit(
-    out: str | os.PathLike, index: int, result: UnitResult, row_group_size: int = ROW_GROUP_ROWS
+    out: str | os.PathLike,
+    index: int,
+    result: UnitResult,
+    row_group_size: int = ROW_GROUP_ROWS,
+    use_dictionary: bool | list[str] = True,
 ) -> dict:
     """Write one unit's shard and rejects atomically, then its done marker; return the marker."""
     out = Path(out)
@@ -136,7 +150,7 @@ def write_unit(
     if result.table is not None and result.table.num_rows:
         rows = result.table.num_rows
         path = out / shard_name(index)
-        write_parquet_atomic(result.table, path, row_group_size)
+        write_parquet_atomic(result.table, path, row_group_size, use_dictionary)
         shard = {"path": path.name, "rows": rows, "sha256": sha256_file(path)}
     rej = rejects_table(result.rejects)
     write_parquet_atomic(rej, _rejects_path(out, index))

@@ -69,7 +69,8 @@ def sample_surface(
     """Sample ``count`` points uniformly by area on a quantized mesh, with their face normals.
 
     Each point picks a face with probability proportional to its area (zero-area faces never),
-    then a uniform point inside it (two uniforms folded into the triangle).
+    then a uniform point inside it (two uniforms folded into the triangle). Points come in a
+    random order, so any prefix of them is itself an area-weighted sample.
 
     Parameters
     ----------
@@ -103,22 +104,25 @@ def sample_surface(
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     corners = v[f]  # (F, 3, 3)
     normals, areas = face_normals_areas(corners)
-    cum = np.cumsum(areas)  # (F,)
-    if len(cum) == 0 or cum[-1] <= 0.0:
+    total = areas.sum()
+    if len(areas) == 0 or total <= 0.0:
         raise NoSurface(f"all {len(f)} faces have zero area")
-    # area-weighted face choice: inverse CDF; zero-area faces have an empty interval
-    r = rng.random(count) * cum[-1]
-    face_index = np.searchsorted(cum, r, side="right")
-    # r can round up to cum[-1]: give it to the last face with an area
-    np.minimum(face_index, np.flatnonzero(areas)[-1], out=face_index)
+    # area-weighted face choice: multinomial counts per face (zero-area faces get none), in a
+    # random order; as a draw of ``count`` iid faces, but without a binary search per point
+    per_face = rng.multinomial(count, areas / total)  # (F,)
+    face_index = rng.permutation(np.repeat(np.arange(len(f)), per_face))  # (N,)
     # uniform point in the triangle: fold (u, w) with u + w > 1 back into the lower triangle
-    uw = rng.random((count, 2))
-    fold = uw.sum(axis=1) > 1.0
-    uw[fold] = 1.0 - uw[fold]
-    c = corners[face_index]  # (N, 3, 3)
-    points = c[:, 0] + uw[:, :1] * (c[:, 1] - c[:, 0]) + uw[:, 1:] * (c[:, 2] - c[:, 0])
+    u = rng.random(count)
+    w = rng.random(count)
+    fold = u + w > 1.0
+    u[fold] = 1.0 - u[fold]
+    w[fold] = 1.0 - w[fold]
+    origin = np.take(corners[:, 0], face_index, axis=0)  # (N, 3)
+    e1 = np.take(corners[:, 1] - corners[:, 0], face_index, axis=0)
+    e2 = np.take(corners[:, 2] - corners[:, 0], face_index, axis=0)
+    points = origin + u[:, None] * e1 + w[:, None] * e2
     return (
         points.astype(np.float32),
-        normals[face_index].astype(np.float32),
+        np.take(normals, face_index, axis=0).astype(np.float32),
         face_index,
     )

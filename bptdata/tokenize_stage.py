@@ -12,10 +12,10 @@ worker count); each unit writes one shard through :func:`bptdata.dataset.write_u
 killed run re-run with the same arguments resumes and gives byte-identical shards.
 
 Points and normals are stored as float16 (as the authors' release does): 6 bytes a point instead
-of 12. Values in ``[-1, 1]`` keep 11 significant bits, so a coordinate is off by at most
-``2**-12`` (2.4e-4) below 0.5 in magnitude and ``2**-11`` (4.9e-4) above, well inside one 7-bit
-quantization cell (2 / 128 = 1.6e-2); a stored normal is within about 0.05 degrees of the
-exact unit normal (measured by ``bench/bench_tokenize.py`` and tested).
+of 12. float16 keeps 11 significant bits, so a value in ``[-1, 1]`` is rounded by at most
+``2**-12`` (2.4e-4, in ``[0.5, 1)``), far inside one 7-bit quantization cell (2 / 128 = 1.6e-2);
+a stored unit normal is within about 0.02 degrees of the exact one (measured by
+``bench/bench_tokenize.py`` and tested in ``tests/test_points.py``).
 """
 
 from __future__ import annotations
@@ -119,7 +119,7 @@ def tokenize_mesh(
     Returns
     -------
     (row, None) with ``row`` holding tokens (T,) int16, points (N, 3) and normals (N, 3)
-    float32; or (None, (reason, detail, metrics)) for a rejected mesh. Reasons: ``empty_mesh``,
+    float16; or (None, (reason, detail, metrics)) for a rejected mesh. Reasons: ``empty_mesh``,
     ``bad_mesh`` (indices or coordinates out of range), ``encode_error``, ``too_long``,
     ``no_surface`` (every face has zero area).
     """
@@ -148,7 +148,12 @@ def tokenize_mesh(
         )
     except NoSurface as exc:
         return None, ("no_surface", str(exc), metrics)
-    return {"tokens": tokens.astype(np.int16), "points": points, "normals": normals}, None
+    # stored as float16 (module docstring); converted now so a unit holds half the bytes
+    return {
+        "tokens": tokens.astype(np.int16),
+        "points": points.astype(np.float16),
+        "normals": normals.astype(np.float16),
+    }, None
 
 
 # ---------------------------------------------------------------------------- one unit
@@ -240,7 +245,11 @@ def tokenize_unit(
     table = _train_table(kept) if kept else None
     seconds["unit_s"] = time.perf_counter() - t0  # timings go to the marker, not the manifest
     result = UnitResult(table, rejects, seconds, discovered=stop - start)
-    return write_unit(out, unit.index, result, row_group_size=config.row_group_rows)
+    # no dictionary pages: every column but the small counts holds unique values, and without
+    # them a shard writes about 35% faster and 8% smaller (bench/bench_tokenize.py)
+    return write_unit(
+        out, unit.index, result, row_group_size=config.row_group_rows, use_dictionary=False
+    )
 
 
 # ---------------------------------------------------------------------------- the stage

@@ -115,8 +115,8 @@ def test_float16_storage_error():
     v, f = _sphere()
     pts, nrm, _ = sample_surface(v, f, 50_000, seed=5)
     p16 = pts.astype(np.float16).astype(np.float32)
-    assert np.abs(p16 - pts).max() <= 2.0**-11
+    assert np.abs(p16 - pts).max() <= 2.0**-12  # half the float16 spacing in [0.5, 1)
     n16 = nrm.astype(np.float16).astype(np.float64)
     cos = np.einsum("ij,ij->i", n16 / np.linalg.norm(n16, axis=1, keepdims=True), nrm)
-    assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 0.1
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 0.03
     np.testing.assert_allclose(np.linalg.norm(n16, axis=1), 1.0, atol=2e-3)
