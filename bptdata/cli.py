@@ -259,5 +259,58 @@ def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed):
     click.echo(to_json(result) if as_json else render_terminal(result), nl=not as_json)
 
 
+@main.command()
+@click.option(
+    "--out",
+    default="demo-out",
+    show_default=True,
+    type=click.Path(file_okay=False),
+    help="Output folder: new, empty, or an earlier demo's (replaced).",
+)
+@click.option("--seed", default=0, show_default=True, help="Seed of the generated corpus.")
+@click.option("--workers", type=click.IntRange(min=1), help="Ingest/tokenize workers [all CPUs].")
+@click.option("--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True)
+@click.option("--address", default=None, help="Ray cluster address (with --engine ray).")
+@click.option(
+    "--steps", default=60, show_default=True, type=click.IntRange(min=1), help="Training steps."
+)
+@click.option(
+    "--points",
+    "num_points",
+    default=50_000,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="Surface points stored per training mesh.",
+)
+def demo(out, seed, workers, engine, address, steps, num_points):
+    """Generate a small corpus and run the whole chain on it, in a few minutes on a CPU.
+
+    \b
+    Writes OUT/corpus (artist-like assets, scan-like meshes, broken files), then runs ingest,
+    stats with HTML reports, tokenize, a short training run of the tiny model, sampling and
+    eval, and prints where each output went.
+    Example:
+      bptdata demo --out demo-out        # what `make demo` runs
+    """
+    from .demo import run_demo
+
+    try:
+        results = run_demo(
+            out,
+            seed=seed,
+            workers=workers,
+            engine=engine,
+            address=address,
+            train_steps=steps,
+            num_points=num_points,
+            log=lambda s: click.echo(s, err=True),
+        )
+    except FileExistsError as exc:
+        raise click.ClickException(str(exc)) from exc
+    from .demo import render_results
+
+    click.echo(render_results(results))
+
+
 if __name__ == "__main__":
     main()

@@ -94,3 +94,22 @@ def test_same_seed_same_bytes_other_seed_other_shapes(tmp_path, corpus):
         if (other.root / rel).read_bytes() != (corpus.root / rel).read_bytes()
     ]
     assert len(changed) == len(corpus.artist) + len(corpus.scan)
+
+
+def test_ingest_default_preset_sorts_the_demo_corpus(corpus, tmp_path):
+    """Every artist-like asset kept, every scan-like and broken file rejected, the copy deduped."""
+    ingest = pytest.importorskip("bptdata.ingest")
+    import pyarrow.parquet as pq
+
+    from bptdata.dataset import iter_records
+
+    manifest = ingest.ingest([corpus.root], tmp_path / "meshes", workers=2)
+    kept = {r["source"] for r in iter_records(tmp_path / "meshes", columns=["source"])}
+    rejects = pq.read_table(tmp_path / "meshes" / "rejects.parquet").to_pylist()
+    reason = {r["source"]: r["reason"] for r in rejects}
+    assert kept == set(corpus.artist)
+    for rel in corpus.scan:
+        assert reason[rel] in {"dense_uniform", "mc_lattice", "noisy_surface", "overtessellated"}
+    assert reason[corpus.duplicate[0]] == "duplicate"
+    assert all(reason[rel] for rel in corpus.broken)
+    assert manifest["counts"]["discovered"] == len(corpus.labels()) + 1  # + labels.csv

@@ -208,3 +208,51 @@ def test_tokenize_ray_equals_local(tmp_path, ray_session):
     assert local["counts"] == remote["counts"] and local["counts"]["kept"] > 0
     assert local["counts"]["rejected"] > 0  # too_long rows take the reject path too
     assert _dataset_files(tmp_path / "local") == _dataset_files(tmp_path / "ray")
+
+
+def _corpus_subset(dst: Path) -> Path:
+    """A handful of ../shared/corpus files (small artist assets, a scan, hostile and edge files),
+    copied so the subset is its own input root."""
+    import csv
+    import shutil
+
+    from .conftest import CORPUS, need_shared
+
+    need_shared()
+    with open(CORPUS / "labels.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    artist = sorted(
+        (r["path"] for r in rows if r["kind"] == "artist"),
+        key=lambda p: (CORPUS / p).stat().st_size,
+    )[:8]
+    others = [
+        "scan/decimated-knight.off",
+        "edge/hostile/random-bytes.obj",
+        "edge/hostile/truncated.glb",
+        "edge/trimesh/tet.ply",
+    ]
+    for rel in artist + [p for p in others if (CORPUS / p).exists()]:
+        (dst / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(CORPUS / rel, dst / rel)
+    return dst
+
+
+@pytest.mark.slow
+def test_ingest_and_tokenize_ray_equal_local_on_a_corpus_subset(tmp_path, ray_session):
+    ingest = pytest.importorskip("bptdata.ingest")
+    from bptdata.tokenize_stage import tokenize_dataset
+
+    src = _corpus_subset(tmp_path / "src")
+    local = ingest.ingest([src], tmp_path / "m-local", workers=2)
+    remote = ingest.ingest([src], tmp_path / "m-ray", workers=2, engine="ray")
+    c = local["counts"]
+    assert c == remote["counts"] and c["kept"] >= 6 and c["rejected"] >= 3
+    assert _dataset_files(tmp_path / "m-local") == _dataset_files(tmp_path / "m-ray")
+
+    kw = dict(num_points=2048, shard_rows=3)
+    t_local = tokenize_dataset(tmp_path / "m-local", tmp_path / "t-local", workers=2, **kw)
+    t_ray = tokenize_dataset(
+        tmp_path / "m-local", tmp_path / "t-ray", workers=2, engine="ray", **kw
+    )
+    assert t_local["counts"] == t_ray["counts"] and t_local["counts"]["kept"] == c["kept"]
+    assert _dataset_files(tmp_path / "t-local") == _dataset_files(tmp_path / "t-ray")
