@@ -15,6 +15,14 @@ import numpy as np
 
 from .constants import BLOCK_SIZE, OFFSET_SIZE, Vocab
 
+try:  # the C fast path (bptdata/_bpt.c); without it everything below runs in Python
+    from . import _bpt
+except ImportError:  # pragma: no cover - depends on the build
+    _bpt = None
+
+#: whether the C fast path of :func:`encode` is built and importable
+HAVE_C = _bpt is not None
+
 
 class MalformedTokens(ValueError):
     """A token stream that does not decode; ``position`` is the token index at fault."""
@@ -130,6 +138,7 @@ def encode(
     faces: np.ndarray,
     block_size: int = BLOCK_SIZE,
     offset_size: int = OFFSET_SIZE,
+    impl: str = "auto",
 ) -> np.ndarray:
     """BPT tokens of a quantized mesh.
 
@@ -141,15 +150,55 @@ def encode(
         Faces in the reference order (as :func:`bptdata.quantize.preprocess` returns them).
     block_size, offset_size : int
         Blocks per axis and offsets per block per axis (8 and 16 in the reference).
+    impl : {"auto", "c", "python"}
+        ``"auto"`` uses the C fast path when it is built (:data:`HAVE_C`), else Python;
+        both give identical tokens.
 
     Returns
     -------
     (T,) int32 token ids in ``[0, Vocab(block_size, offset_size).size)``, no BOS/EOS.
+
+    Raises
+    ------
+    ValueError
+        On coordinates outside ``[0, block_size * offset_size)``, a face index outside
+        ``[0, V)`` or a face that repeats a vertex.
     """
+    if impl not in ("auto", "c", "python"):
+        raise ValueError(f"impl must be 'auto', 'c' or 'python', not {impl!r}")
+    if impl == "c" and _bpt is None:
+        raise RuntimeError("the C codec (bptdata._bpt) is not built; reinstall with a C compiler")
+    if impl != "python" and _bpt is not None:
+        v32 = _int32(vertices, "vertex coordinates").reshape(-1, 3)
+        f32 = _int32(faces, "face indices").reshape(-1, 3)
+        return np.frombuffer(_bpt.encode(v32, f32, block_size, offset_size), dtype=np.int32)
+    return _encode_python(vertices, faces, block_size, offset_size)
+
+
+def _int32(a, what: str) -> np.ndarray:
+    """``a`` as a C-contiguous int32 array, refusing values that int32 would wrap."""
+    a = np.asarray(a)
+    if (a.dtype.kind in "iub" and a.dtype.itemsize < 4) or a.dtype == np.int32:
+        return np.ascontiguousarray(a, dtype=np.int32)
+    a = np.asarray(a, dtype=np.int64)
+    if a.size and (a.min() < np.iinfo(np.int32).min or a.max() > np.iinfo(np.int32).max):
+        raise ValueError(f"{what} out of range")
+    return np.ascontiguousarray(a, dtype=np.int32)
+
+
+def _encode_python(vertices, faces, block_size: int, offset_size: int) -> np.ndarray:
+    """The readable reference of :func:`encode` (same checks, same tokens)."""
     vocab = Vocab(block_size, offset_size)
     v = np.asarray(vertices, dtype=np.int64).reshape(-1, 3)
     if len(v) and (v.min() < 0 or v.max() >= vocab.resolution):
         raise ValueError(f"vertex coordinates must lie in [0, {vocab.resolution})")
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    bad = np.flatnonzero(((f < 0) | (f >= len(v))).any(axis=1))
+    if len(bad):
+        raise ValueError(f"face {bad[0]} has a vertex index outside [0, {len(v)})")
+    bad = np.flatnonzero((f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2]))
+    if len(bad):
+        raise ValueError(f"face {bad[0]} repeats a vertex (degenerate)")
     hi = v // offset_size
     lo = v % offset_size
     blocks = ((hi[:, 0] * block_size + hi[:, 1]) * block_size + hi[:, 2]).tolist()
@@ -158,7 +207,7 @@ def encode(
     ).tolist()
     patch_start = vocab.patch_start
     out: list[int] = []
-    for i, patch in enumerate(patches(faces)):
+    for i, patch in enumerate(patches(f)):
         centre = patch[0]
         prev = blocks[centre]
         out.append(prev if i == 0 else patch_start + prev)
@@ -185,7 +234,49 @@ class Decoded:
     skipped: int
 
 
-def _decode(tokens, vocab: Vocab, lenient: bool) -> Decoded:
+def _decode_valid(t: np.ndarray, vocab: Vocab) -> np.ndarray | None:
+    """Vectorized decode of a well-formed stream; None if anything is malformed.
+
+    Gives exactly the triangles of the token-by-token reader below on every stream it accepts,
+    and leaves every malformed one to that reader (which raises or skips with a position).
+    """
+    t = t.astype(np.int64, copy=False)
+    bs, os_ = vocab.block_size, vocab.offset_size
+    nb, off0, ps0 = vocab.num_blocks, vocab.offset_start, vocab.patch_start
+    if t.min() < 0 or t.max() >= vocab.size:
+        return None
+    is_block = (t < nb) | (t >= ps0)
+    if not is_block[0] or is_block[-1] or (is_block[:-1] & is_block[1:]).any():
+        return None  # offset before any block, dangling block, block without offset
+    pos = np.arange(len(t))
+    last_block = np.maximum.accumulate(np.where(is_block, pos, 0))
+    off_pos = np.flatnonzero(~is_block)
+    b = t[last_block[off_pos]]
+    b = np.where(b >= ps0, b - ps0, b)
+    o = t[off_pos] - off0
+    pts = np.stack(
+        [
+            (b // (bs * bs)) * os_ + o // (os_ * os_),
+            ((b // bs) % bs) * os_ + (o // os_) % os_,
+            (b % bs) * os_ + o % os_,
+        ],
+        axis=1,
+    )
+    patch = np.cumsum(t >= ps0)[off_pos]  # patch number of each vertex, non-decreasing
+    first = np.flatnonzero(np.diff(patch, prepend=-1))  # first vertex of each patch
+    sizes = np.diff(first, append=len(patch))
+    if (sizes < 3).any():
+        return None
+    start = np.repeat(first, sizes)
+    j = np.flatnonzero(np.arange(len(patch)) - start >= 2)  # each vertex closes one face
+    tri = np.stack([pts[start[j]], pts[j - 1], pts[j]], axis=1)
+    a, b2, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    if ((a == b2).all(1) | (b2 == c).all(1) | (a == c).all(1)).any():
+        return None  # degenerate face
+    return tri.astype(np.int16)
+
+
+def _decode(tokens, vocab: Vocab, lenient: bool, vectorized: bool = True) -> Decoded:
     t = np.asarray(tokens).reshape(-1)
     if t.size == 0:
         if lenient:
@@ -193,6 +284,10 @@ def _decode(tokens, vocab: Vocab, lenient: bool) -> Decoded:
         raise MalformedTokens("empty token stream")
     if not np.issubdtype(t.dtype, np.integer):
         raise MalformedTokens(f"tokens must be integers, got dtype {t.dtype}")
+    fast = _decode_valid(t, vocab) if vectorized else None
+    if fast is not None:
+        return Decoded(fast, 0)
+    # a stream with anything wrong in it: the token-by-token reader says what and where
     bs, os_ = vocab.block_size, vocab.offset_size
     nb, off0, ps0, size = vocab.num_blocks, vocab.offset_start, vocab.patch_start, vocab.size
 

@@ -13,6 +13,9 @@ import numpy as np
 
 from .constants import EXTENT_EPS, NORMALIZE_SCALE, QUANT_BITS, SORT_CELL
 
+#: below this many vertices a face's sorted triple packs into one int64 sort key (nv**3 < 2**63)
+_ONE_KEY_MAX_VERTICES = 1 << 21
+
 
 @dataclass(frozen=True)
 class Quantized:
@@ -115,7 +118,8 @@ def preprocess(
     # 5. sort by (coarse block, c, b, a) in the reordered coordinates (a, b, c)
     cells = n // SORT_CELL
     block = (c // SORT_CELL) * cells * cells + (b // SORT_CELL) * cells + (a // SORT_CELL)
-    order = np.lexsort((a, b, c, block))
+    # one int64 key per (unique) vertex sorts like lexsort((a, b, c, block)), many times faster
+    order = np.argsort(((block * n + c) * n + b) * n + a)
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
     f = rank[inverse.reshape(-1)[f.reshape(-1)]].reshape(-1, 3)
@@ -126,10 +130,16 @@ def preprocess(
     f = f[keep]
     collapsed = n_in - len(f)
     first = np.argmin(f, axis=1)
-    rows = np.arange(len(f))[:, None]
-    f = f[rows, (first[:, None] + np.arange(3)[None, :]) % 3]
-    s = np.sort(f, axis=1)
-    order = np.lexsort((s[:, 2], s[:, 1], s[:, 0]))
+    f = np.where(
+        (first == 1)[:, None], f[:, [1, 2, 0]], np.where((first == 2)[:, None], f[:, [2, 0, 1]], f)
+    )
+    # sorted triple of a face whose smallest index comes first
+    s = np.stack([f[:, 0], np.minimum(f[:, 1], f[:, 2]), np.maximum(f[:, 1], f[:, 2])], axis=1)
+    nv = len(qv)
+    if nv < _ONE_KEY_MAX_VERTICES:  # the triple fits one int64 key: stable argsort == lexsort
+        order = np.argsort((s[:, 0] * nv + s[:, 1]) * nv + s[:, 2], kind="stable")
+    else:
+        order = np.lexsort((s[:, 2], s[:, 1], s[:, 0]))
     f = f[order]
     if drop_duplicate_faces and len(f):
         s = s[order]
