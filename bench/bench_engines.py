@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 import shutil
 import sys
 import tempfile
@@ -23,11 +24,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 CORPUS = ROOT.parent / "shared" / "corpus"
-CONFIGS = [("local", 1), ("local", 2), ("ray", 1), ("ray", 2)]
 
 
 def corpus_subset(tmp: Path, n: int) -> tuple[Path, str]:
-    """A folder of ``n`` artist files (symlinks into ../shared/corpus, or generated ones)."""
+    """A folder of ``n`` artist files (copied from ../shared/corpus, or generated ones).
+
+    Copies, not links: ingest's safe loading refuses a link that leads out of its input root.
+    """
     src = tmp / "src"
     labels = CORPUS / "labels.csv"
     if labels.exists():
@@ -36,7 +39,7 @@ def corpus_subset(tmp: Path, n: int) -> tuple[Path, str]:
         for rel in paths:
             dst = src / rel
             dst.parent.mkdir(parents=True, exist_ok=True)
-            dst.symlink_to(CORPUS / rel)
+            shutil.copyfile(CORPUS / rel, dst)
         return src, f"{len(paths)} artist files of ../shared/corpus"
     from bptdata.demo import generate_corpus
 
@@ -74,45 +77,55 @@ def main() -> None:
     from bptdata.ray_engine import start_local_ray
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-engines-"))
+    rows, first, first_out = [], {}, {}
+    load = [os.getloadavg()[0]]
     try:
         src, what = corpus_subset(tmp, args.files)
         print(f"input: {what}", flush=True)
-        t = time.perf_counter()
-        ray_tmp = start_local_ray(2)
-        ray_start = time.perf_counter() - t
-        rows = []
-        meshes = None
-        for stage in ("ingest", "tokenize"):
-            stage_src = src if stage == "ingest" else meshes
-            first = None
-            for engine, workers in CONFIGS:
-                best = float("inf")
-                for r in range(args.repeats):
-                    out = tmp / f"{stage}-{engine}-{workers}-{r}"
-                    t = time.perf_counter()
-                    m = run_stage(stage, stage_src, out, engine, workers, args.points)
-                    best = min(best, time.perf_counter() - t)
-                    files = shard_bytes(out)
-                    if first is None:
-                        first, first_out = files, out
-                    elif files != first:
-                        sys.exit(f"{stage} {engine} x{workers}: shards differ from {first_out}")
-                items = m["counts"]["discovered"]
-                rows.append((stage, engine, workers, items, best))
-                print(f"  {stage:<8} {engine:<5} x{workers}: {items} in {best:.2f} s", flush=True)
-            if stage == "ingest":
-                meshes = first_out
+        inputs = {"ingest": src, "tokenize": tmp / "ingest-local-1-0"}
+        # local runs first: a process that holds a Ray connection leaves Ray's signal handlers
+        # in the children it forks, which print a stack trace when they are terminated
+        for engine in ("local", "ray"):
+            if engine == "ray":
+                t = time.perf_counter()
+                ray_tmp = start_local_ray(2)
+                ray_start = time.perf_counter() - t
+            for stage in ("ingest", "tokenize"):
+                for workers in (1, 2):
+                    best = float("inf")
+                    for r in range(args.repeats):
+                        out = tmp / f"{stage}-{engine}-{workers}-{r}"
+                        t = time.perf_counter()
+                        m = run_stage(stage, inputs[stage], out, engine, workers, args.points)
+                        best = min(best, time.perf_counter() - t)
+                        files = shard_bytes(out)
+                        if stage not in first:
+                            first[stage], first_out[stage] = files, out
+                        elif files != first[stage]:
+                            sys.exit(f"{stage} {engine} x{workers}: shards differ from {first_out}")
+                    items, kept = m["counts"]["discovered"], m["counts"]["kept"]
+                    if not kept:
+                        sys.exit(f"{stage} {engine} x{workers}: nothing kept: {m['counts']}")
+                    rows.append((stage, engine, workers, items, best))
+                    print(
+                        f"  {stage:<8} {engine:<5} x{workers}: {items} in ({kept} kept) {best:.2f} s",
+                        flush=True,
+                    )
         ray.shutdown()
         shutil.rmtree(ray_tmp, ignore_errors=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    load.append(os.getloadavg()[0])
 
     print(f"\nRay local instance start-up (once, not in the times below): {ray_start:.1f} s")
-    print("shards byte-identical across all four configurations: yes\n")
+    print("shards byte-identical across all four configurations: yes")
+    print(
+        f"1-minute load average at start / end: {load[0]:.1f} / {load[1]:.1f} ({os.cpu_count()} CPUs)\n"
+    )
     print("| stage | engine | workers | items | seconds | items/s | vs local x1 |")
     print("|---|---|---:|---:|---:|---:|---:|")
     base = {}
-    for stage, engine, workers, items, sec in rows:
+    for stage, engine, workers, items, sec in sorted(rows, key=lambda r: r[0] != "ingest"):
         base.setdefault(stage, sec)
         print(
             f"| {stage} | {engine} | {workers} | {items} | {sec:.2f} | {items / sec:.1f} "
