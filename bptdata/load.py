@@ -244,6 +244,32 @@ def precheck_faces(path: str | os.PathLike) -> int | None:
     return None
 
 
+def _check_truncated(path: str) -> None:
+    """``truncated_file`` when a binary header declares more bytes than the file holds."""
+    import struct
+
+    name = path.lower()
+    if not name.endswith((".glb", ".stl")):
+        return
+    size = os.path.getsize(path)
+    with open(path, "rb") as fh:
+        head = fh.read(84)
+    if name.endswith(".glb") and len(head) >= 12 and head[:4] == b"glTF":
+        declared = struct.unpack("<I", head[8:12])[0]
+        if declared > size:
+            raise LoadError(
+                path, "truncated_file", f"header declares {declared} bytes, file has {size}"
+            )
+    if name.endswith(".stl") and len(head) == 84 and head[:5].lower() != b"solid":
+        n = struct.unpack("<I", head[80:84])[0]
+        if 84 + 50 * n > size:
+            raise LoadError(
+                path,
+                "truncated_file",
+                f"header declares {n} triangles ({84 + 50 * n} bytes), file has {size}",
+            )
+
+
 def load_mesh_safe(path: str | os.PathLike, max_faces: int | None = None) -> tuple[RawMesh, list]:
     """:func:`load_mesh` with a :class:`SafeResolver` and array checks.
 
@@ -257,6 +283,7 @@ def load_mesh_safe(path: str | os.PathLike, max_faces: int | None = None) -> tup
         ``index_out_of_range``; ``unsafe_reference`` when a refused reference made loading fail.
     """
     path = os.fspath(path)
+    _check_truncated(path)
     if max_faces is not None:
         declared = precheck_faces(path)
         if declared is not None and declared > max_faces:

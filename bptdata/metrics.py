@@ -277,7 +277,7 @@ def measure(
     duplicate_faces: int = 0,
     decimate_fraction: float = 0.1,
     decimate_min_faces: int = 2000,
-    with_topology: bool = True,
+    with_topology: bool = False,
 ) -> dict:
     """Every metric of :data:`METRIC_FIELDS` for one quantized mesh.
 

@@ -35,6 +35,9 @@ def _serve(conn, max_memory_mb: int) -> None:
         except (ImportError, ValueError, OSError):
             pass
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    import faulthandler
+
+    faulthandler.disable()  # a native crash is reported by the parent as `crashed`, once
     while True:
         try:
             fn, args = conn.recv()

@@ -1,0 +1,76 @@
+"""Benchmark of ``bptdata ingest``: files/s, seconds per stage, 1 vs 2 workers, peak memory.
+
+Runs the default preset on the artist corpus (../shared/corpus/artist, 223 GLBs) with 1 and 2
+workers, side by side in one process (this machine's cores are shared, so compare ratios), each
+``--repeat`` times, best wall time kept. Targets (issue 3): the per-file cost outside the load
+(trimesh's parse) at most the load itself; 2 workers at least 1.8x one.
+
+Usage: python bench/bench_ingest.py [SRC] [--repeat N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import resource
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+from bptdata.ingest import ingest
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_SRC = ROOT.parent / "shared" / "corpus" / "artist"
+STAGES = ["load", "quantize", "metrics", "filter", "ipc", "write"]
+
+
+def run(src: Path, workers: int) -> dict:
+    out = Path(tempfile.mkdtemp(prefix=f"bench-ingest-w{workers}-"))
+    try:
+        start = time.perf_counter()
+        m = ingest([src], out / "meshes", "default", workers=workers)
+        wall = time.perf_counter() - start
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    t = m["timings"]
+    return {**t, "wall": wall, "files": m["counts"]["discovered"], "kept": m["counts"]["kept"]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("src", nargs="?", default=str(DEFAULT_SRC))
+    ap.add_argument("--repeat", type=int, default=2)
+    args = ap.parse_args()
+    logging.disable(logging.WARNING)
+    src = Path(args.src)
+    if not src.exists():
+        raise SystemExit(f"{src}: not found (the artist corpus lives in ../shared/corpus)")
+    run(src, 1)  # warm the page cache and the imports
+    best = {}
+    for _ in range(args.repeat):
+        for w in (1, 2):
+            r = run(src, w)
+            if w not in best or r["wall"] < best[w]["wall"]:
+                best[w] = r
+    n = best[1]["files"]
+    print(f"bptdata ingest, default preset, {src} ({n} files, {best[1]['kept']} kept)")
+    print(f"{'workers':>8} {'wall s':>8} {'files/s':>8}  " + " ".join(f"{s:>9}" for s in STAGES))
+    for w, r in best.items():
+        per = " ".join(f"{1000 * r.get(s, 0) / n:>7.2f}ms" for s in STAGES)
+        print(f"{w:>8} {r['wall']:>8.2f} {n / r['wall']:>8.1f}  {per}")
+    r = best[1]
+    outside = sum(r.get(s, 0) for s in STAGES if s != "load") + r.get("wall_commit", 0)
+    print(
+        f"per file (1 worker): load {1000 * r['load'] / n:.2f} ms; everything else "
+        f"(quantize, metrics, filter, ipc, write, dedup/commit) {1000 * outside / n:.2f} ms "
+        f"= {outside / r['load']:.2f}x the load (target <= 1.0)"
+    )
+    print(f"speed-up 2 workers / 1: {best[1]['wall'] / best[2]['wall']:.2f}x (target >= 1.8)")
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    print(f"peak memory (max RSS): main process {own:.0f} MiB, largest child {kids:.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,151 @@
+"""Each filter rule fires on a mesh made to trigger it, and on no clean artist mesh."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import trimesh
+
+from bptdata import filters
+from bptdata.filters import RULES, apply_filters
+from bptdata.load import load_mesh
+from bptdata.metrics import measure
+from bptdata.pipeline import FilterConfig
+from bptdata.quantize import preprocess
+
+from .conftest import CORPUS, corpus_labels, need_shared
+
+CFG = FilterConfig()  # the default preset's thresholds
+
+
+def metrics_of(vertices, faces, raw_vertices=None) -> dict:
+    """Quantize like ingest does and measure; ``raw_vertices`` overrides the lattice input."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    q = preprocess(vertices, faces, drop_duplicate_faces=True)
+    dup = len(faces) - q.collapsed - len(q.faces)
+    m = measure(
+        q.vertices,
+        q.faces,
+        vertices if raw_vertices is None else raw_vertices,
+        len(faces),
+        q.collapsed,
+        dup,
+    )
+    m["num_faces"], m["num_vertices"] = len(q.faces), len(q.vertices)
+    return m
+
+
+def test_too_few_faces():
+    m = metrics_of([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]])
+    assert filters.too_few_faces(m, CFG) == "too_few_faces"
+
+
+def test_quantization_collapse():
+    big = trimesh.creation.box()
+    rng = np.random.default_rng(0)
+    # 100 specks a thousandth of the box wide: all degenerate at 7 bits
+    specks = rng.uniform(-0.5, 0.5, (100, 1, 3)) + rng.uniform(0, 1e-3, (100, 3, 3))
+    v = np.concatenate([big.vertices, specks.reshape(-1, 3)])
+    f = np.concatenate([big.faces, 8 + np.arange(300).reshape(-1, 3)])
+    m = metrics_of(v, f)
+    assert m["collapsed_share"] > CFG.max_collapsed_share
+    assert filters.quantization_collapse(m, CFG) == "quantization_collapse"
+
+
+def test_nonmanifold():
+    # every triangle of 6 points: each edge is shared by 4 faces
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1], [1, 0.3, 0.6]])
+    f = np.array(list(itertools.combinations(range(6), 3)))
+    m = metrics_of(pts, f)
+    assert m["nonmanifold_edge_share"] == 1.0
+    assert filters.nonmanifold(m, CFG) == "nonmanifold"
+
+
+def test_too_many_parts():
+    # 14^3 separate tetrahedra on a 9-unit grid (they stay apart at 7 bits)
+    corner = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float64)
+    tet = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
+    origins = np.array(list(itertools.product(range(14), repeat=3)), dtype=np.float64) * 9
+    v = (origins[:, None, :] + corner[None] * 2).reshape(-1, 3)
+    f = (tet[None] + 4 * np.arange(len(origins))[:, None, None]).reshape(-1, 3)
+    m = metrics_of(v, f)
+    assert m["components"] == 14**3
+    assert filters.too_many_parts(m, CFG) == "too_many_parts"
+
+
+def test_dense_uniform():
+    sphere = trimesh.creation.icosphere(subdivisions=4)  # 5120 near-equal triangles
+    m = metrics_of(sphere.vertices, sphere.faces)
+    assert filters.dense_uniform(m, CFG) == "dense_uniform"
+
+
+def test_mc_lattice():
+    # a height field sampled on a regular grid: x and y of every vertex on the lattice
+    n = 40
+    x, y = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    z = np.sin(x / 5.0) * np.cos(y / 7.0) * 4
+    v = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1).astype(np.float64)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = (
+        idx[:-1, :-1].ravel(),
+        idx[1:, :-1].ravel(),
+        idx[:-1, 1:].ravel(),
+        idx[1:, 1:].ravel(),
+    )
+    f = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    m = metrics_of(v, f)
+    assert m["lattice_share"] > 0.9
+    assert filters.mc_lattice(m, CFG) == "mc_lattice"
+    jitter = v + np.random.default_rng(1).uniform(-0.3, 0.3, v.shape)
+    assert filters.mc_lattice(metrics_of(jitter, f), CFG) is None
+
+
+def test_overtessellated():
+    # a smooth, finely and evenly tessellated surface loses nothing to decimation
+    torus = trimesh.creation.torus(
+        major_radius=1.0, minor_radius=0.4, major_sections=96, minor_sections=48
+    )
+    m = metrics_of(torus.vertices, torus.faces)
+    assert m["decimation_residual"] < CFG.min_decimation_residual
+    assert filters.overtessellated(m, CFG) == "overtessellated"
+
+
+def test_apply_filters_reports_the_first_rule_and_its_numbers():
+    sphere = trimesh.creation.icosphere(subdivisions=4)
+    reason, detail = apply_filters(metrics_of(sphere.vertices, sphere.faces), CFG)
+    assert reason == "dense_uniform"
+    assert "edge_length_cv=" in detail and "dense_max_edge_cv=0.4" in detail
+    assert apply_filters({"num_faces": 1}, FilterConfig(rules=())) is None
+
+
+def test_every_rule_is_tested():
+    tested = {name.removeprefix("test_") for name in globals() if name.startswith("test_")}
+    assert set(RULES) <= tested
+
+
+@pytest.fixture(scope="module")
+def artist_metrics():
+    need_shared()
+    paths = sorted(p for p, k in corpus_labels().items() if k == "artist")
+    out = {}
+    for p in paths[::3]:  # a third of the artist corpus, every pack
+        raw = load_mesh(CORPUS / p)
+        out[p] = metrics_of(raw.vertices, raw.faces)
+    return out
+
+
+#: the artist meshes the default thresholds reject (documented in the README)
+KNOWN_LOSSES = {
+    "artist/quaternius/ultimate_space_pack_Spaceship_BarbaraTheBee-transformed.glb",
+    "artist/quaternius/ultimate_space_pack_Tree_Blob_2-transformed.glb",
+}
+
+
+@pytest.mark.parametrize("rule", list(RULES))
+def test_rule_quiet_on_clean_artist_meshes(rule, artist_metrics):
+    fn, _ = RULES[rule]
+    fired = [p for p, m in artist_metrics.items() if p not in KNOWN_LOSSES and fn(m, CFG)]
+    assert fired == []
+    assert len(artist_metrics) > 70

@@ -1,0 +1,112 @@
+"""Ingest is deterministic: 1 and 2 workers, and a SIGKILLed run resumed, give the same bytes."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from bptdata.dataset import DatasetError
+from bptdata.ingest import ingest
+
+from .conftest import CORPUS, ROOT, need_shared
+
+PIPELINE = """
+name = "small-units"
+[discover]
+files_per_unit = 2
+"""
+
+
+@pytest.fixture(scope="module")
+def small_input(tmp_path_factory):
+    """A folder of real assets with duplicates (the coins) and a few files that get rejected."""
+    need_shared()
+    base = tmp_path_factory.mktemp("resume")
+    src = base / "assets"
+    shutil.copytree(CORPUS / "artist" / "kenney-platformer-kit", src / "kit")
+    (src / "edge").mkdir()
+    for name in ["empty.obj", "tet.ply", "polygonfaces.obj", "rabbit.obj", "rabbit.mtl"]:
+        shutil.copy(CORPUS / "edge" / "trimesh" / name, src / "edge" / name)
+    pipe = base / "small-units.toml"
+    pipe.write_text(PIPELINE)
+    reference = base / "reference"
+    ingest([src], reference, pipe, workers=1)
+    return src, pipe, reference
+
+
+def dataset_bytes(out: Path) -> dict[str, bytes]:
+    """Every final file of a dataset folder (shards, rejects, manifest) by name."""
+    files = sorted(out.glob("shard-*.parquet")) + [out / "rejects.parquet", out / "manifest.json"]
+    return {p.name: p.read_bytes() for p in files}
+
+
+def test_reference_run_is_complete(small_input):
+    src, _, reference = small_input
+    files = dataset_bytes(reference)
+    assert len([n for n in files if n.startswith("shard-")]) > 10
+    m = json.loads(files["manifest.json"])
+    assert m["counts"]["reasons"]["duplicate"] >= 2
+    assert m["counts"]["discovered"] == sum(len(f) for _, _, f in os.walk(src))
+
+
+def test_two_workers_same_bytes(small_input, tmp_path):
+    src, pipe, reference = small_input
+    ingest([src], tmp_path / "w2", pipe, workers=2)
+    assert dataset_bytes(tmp_path / "w2") == dataset_bytes(reference)
+
+
+def test_rerun_skips_and_keeps_bytes(small_input, tmp_path):
+    src, pipe, reference = small_input
+    out = tmp_path / "again"
+    shutil.copytree(reference, out)
+    before = {p: p.stat().st_mtime_ns for p in out.glob("shard-*.parquet")}
+    m = ingest([src], out, pipe, workers=1)
+    assert m["timings"].get("wall_process", 0) < 5
+    assert {p: p.stat().st_mtime_ns for p in out.glob("shard-*.parquet")} == before
+    assert dataset_bytes(out) == dataset_bytes(reference)
+
+
+def test_other_config_refused(small_input, tmp_path):
+    src, pipe, reference = small_input
+    out = tmp_path / "other"
+    shutil.copytree(reference, out)
+    with pytest.raises(DatasetError, match="another configuration"):
+        ingest([src], out, "default", workers=1)
+
+
+@pytest.mark.slow
+def test_sigkill_midway_then_resume(small_input, tmp_path):
+    src, pipe, reference = small_input
+    out = tmp_path / "killed"
+    code = (
+        "import sys; from bptdata.ingest import ingest; "
+        "ingest([sys.argv[1]], sys.argv[2], sys.argv[3], workers=1)"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, str(src), str(out), str(pipe)],
+        cwd=ROOT,
+        start_new_session=True,
+        stderr=subprocess.DEVNULL,
+    )
+    markers = out / "_stage" / "_units"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if markers.is_dir() and len(list(markers.glob("[0-9]*.json"))) >= 3:
+            break
+        time.sleep(0.005)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "manifest.json").exists(), "the run finished before it was killed"
+    done = len(list(markers.glob("[0-9]*.json")))
+    assert 3 <= done < 30
+    # resume with another worker count: same bytes as the uninterrupted run
+    ingest([src], out, pipe, workers=2)
+    assert dataset_bytes(out) == dataset_bytes(reference)

@@ -1,0 +1,223 @@
+"""Safe loading: nothing outside the input is opened, and crashes and hangs cost one file."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import trimesh
+
+from bptdata.dataset import iter_records, read_rejects
+from bptdata.ingest import ingest
+from bptdata.sandbox import Sandbox
+
+from .conftest import CORPUS, ROOT, need_shared
+
+GLTF_OUT = {
+    "asset": {"version": "2.0"},
+    "buffers": [{"uri": "../secret/buffer.bin", "byteLength": 36}],
+    "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": 36}],
+    "accessors": [
+        {
+            "bufferView": 0,
+            "componentType": 5126,
+            "count": 3,
+            "type": "VEC3",
+            "max": [1, 1, 1],
+            "min": [0, 0, 0],
+        }
+    ],
+    "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
+    "nodes": [{"mesh": 0}],
+    "scenes": [{"nodes": [0]}],
+    "scene": 0,
+}
+
+
+def hostile_tree(base):
+    """An input folder full of traps, next to a ``secret`` folder that must never be read."""
+    secret = base / "secret"
+    secret.mkdir()
+    tri = np.array([0, 0, 0, 1, 0, 0, 0, 1, 0], dtype="<f4").tobytes()
+    (secret / "buffer.bin").write_bytes(tri)
+    (secret / "materials.mtl").write_text("newmtl m\nKd 1 0 0\n")
+    trimesh.creation.box().export(secret / "outside.obj")
+    root = base / "input"
+    root.mkdir()
+    (root / "climb.gltf").write_text(json.dumps(GLTF_OUT))
+    (root / "mtl-climb.obj").write_text(
+        "mtllib ../secret/materials.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\n"
+        "f 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n"
+    )
+    os.symlink("loop-b.obj", root / "loop-a.obj")
+    os.symlink("loop-a.obj", root / "loop-b.obj")
+    os.symlink(secret / "outside.obj", root / "link-out.obj")
+    os.symlink("/etc/passwd", root / "passwd.obj")
+    os.symlink(secret, root / "linked-folder")
+    os.symlink("missing.obj", root / "dangling.obj")
+    os.mkfifo(root / "fifo.obj")  # opening it would block forever
+    (root / "folder.glb").mkdir()
+    trimesh.creation.box().export(root / "inside.obj")
+    return root, secret
+
+
+AUDIT = textwrap.dedent(
+    """
+    import os, sys
+    log = os.open(sys.argv[3], os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+
+    def hook(event, args):
+        if event == "open" and args and isinstance(args[0], (str, bytes, os.PathLike)):
+            path = os.fsdecode(args[0])
+            os.write(log, (str(os.getpid()) + "\\t" + os.path.abspath(path) + "\\n").encode())
+
+    sys.addaudithook(hook)  # inherited by the forked workers and their sandbox children
+    from bptdata.ingest import ingest
+    roots = sys.argv[1].split(os.pathsep)
+    ingest(roots, sys.argv[2], "default", workers=2)
+    """
+)
+
+
+def test_no_file_outside_the_input_is_opened(tmp_path):
+    need_shared()
+    root, secret = hostile_tree(tmp_path)
+    hostile = CORPUS / "edge" / "hostile"
+    out = tmp_path / "out"
+    log = tmp_path / "open.log"
+    script = tmp_path / "audit.py"
+    script.write_text(AUDIT)
+    roots = os.pathsep.join([str(root), str(hostile)])
+    subprocess.run(
+        [sys.executable, str(script), roots, str(out), str(log)], cwd=ROOT, check=True, timeout=120
+    )
+    opened = [line.split("\t", 1) for line in log.read_text().splitlines()]
+    assert len({pid for pid, _ in opened}) >= 3  # main, workers and their children all audited
+    allowed = [
+        str(root),
+        os.path.realpath(hostile),
+        str(hostile),
+        str(out),
+        sys.prefix,
+        sys.base_prefix,
+        os.path.realpath(sys.base_prefix),
+        str(ROOT),
+        "/dev/",
+        "/proc/",
+        "/sys/",
+        "/usr/lib",
+        "/usr/share",
+        "/etc/ld.so",
+        "/tmp/",
+    ]
+    paths = {p for _, p in opened}
+    outside = [p for p in paths if not any(p.startswith(a) for a in allowed)]
+    assert outside == []
+    assert not any(p.startswith(str(secret)) for p in paths)
+    assert "/etc/passwd" not in paths and os.path.realpath("/etc/passwd") not in paths
+    # the input files themselves were opened (the hook sees the children's opens)
+    assert str(root / "inside.obj") in paths
+    rejects = {r["source"]: r["reason"] for r in read_rejects(out).to_pylist()}
+    assert rejects["climb.gltf"] == "unsafe_reference"
+    assert rejects["mtl-climb.obj"] == "unsafe_reference"
+    assert rejects["loop-a.obj"] == rejects["loop-b.obj"] == "symlink_loop"
+    assert rejects["link-out.obj"] == rejects["passwd.obj"] == "unsafe_reference"
+    assert rejects["linked-folder"] == "unsafe_reference"
+    assert rejects["dangling.obj"] == "broken_symlink"
+    assert rejects["fifo.obj"] == "not_a_file"
+    assert rejects["folder.glb"] == "not_a_file"
+    kept = {r["source"] for r in iter_records(out, ["source"])}
+    assert "inside.obj" in kept
+
+
+def test_unsafe_reference_drop_keeps_geometry(tmp_path):
+    root, _ = hostile_tree(tmp_path)
+    pipe = tmp_path / "drop.toml"
+    pipe.write_text('[load]\nunsafe_reference = "drop"\n[dedup]\nenabled = false\n')
+    out = tmp_path / "out"
+    ingest([root], out, pipe)
+    rows = {r["source"]: r for r in iter_records(out, ["source", "refused_references"])}
+    assert rows["mtl-climb.obj"]["refused_references"] == 1
+    assert rows["inside.obj"]["refused_references"] == 0
+    rejects = {r["source"]: r["reason"] for r in read_rejects(out).to_pylist()}
+    assert rejects["climb.gltf"] == "unsafe_reference"  # no geometry without its buffer
+
+
+def test_timeout_costs_one_file_each(tmp_path):
+    root = tmp_path / "in"
+    root.mkdir()
+    big = trimesh.creation.icosphere(subdivisions=6)  # 81920 faces: well over 20 ms of work
+    for i in range(2):
+        big.export(root / f"sphere{i}.ply")
+    (root / "notes.txt").write_text("not a mesh")
+    pipe = tmp_path / "fast.toml"
+    pipe.write_text("[load]\ntimeout_s = 0.02\n")
+    start = time.monotonic()
+    m = ingest([root], tmp_path / "out", pipe)
+    assert time.monotonic() - start < 30
+    assert m["counts"]["reasons"] == {"timeout": 2, "unsupported_format": 1}
+    details = read_rejects(tmp_path / "out").column("detail").to_pylist()
+    assert sum("child killed" in d for d in details) == 2
+
+
+def test_too_many_faces_from_the_header(tmp_path):
+    root = tmp_path / "in"
+    root.mkdir()
+    trimesh.creation.icosphere(subdivisions=3).export(root / "big.stl")  # binary, 1280 faces
+    trimesh.creation.icosphere(subdivisions=3).export(root / "big.ply")
+    pipe = tmp_path / "small.toml"
+    pipe.write_text("[load]\nmax_faces = 1000\n")
+    ingest([root], tmp_path / "out", pipe)
+    rej = read_rejects(tmp_path / "out").to_pylist()
+    assert {r["reason"] for r in rej} == {"too_many_faces"}
+    assert all("header declares 1280" in r["detail"] for r in rej)
+
+
+def _abort():
+    os.abort()
+
+
+def _sleep(seconds):
+    time.sleep(seconds)
+    return "woke"
+
+
+def _fail():
+    raise ValueError("bad input")
+
+
+def _add(a, b):
+    return a + b
+
+
+def test_sandbox_survives_crash_hang_and_error():
+    box = Sandbox()
+    try:
+        assert box.call(_add, (2, 3), 10).value == 5
+        crash = box.call(_abort, (), 10)
+        assert crash.status == "crashed" and "SIGABRT" in crash.detail
+        assert box.call(_add, (1, 1), 10).value == 2  # a fresh child took over
+        start = time.monotonic()
+        hang = box.call(_sleep, (60,), 0.5)
+        assert hang.status == "timeout" and time.monotonic() - start < 10
+        assert box.call(_sleep, (0,), 10).value == "woke"
+        err = box.call(_fail, (), 10)
+        assert err.status == "error" and "ValueError: bad input" in err.detail
+        assert box.restarts == 2
+    finally:
+        box.close()
+
+
+def test_sandbox_memory_limit():
+    box = Sandbox(max_memory_mb=1024)
+    try:
+        out = box.call(np.ones, ((4096, 1024, 1024),), 30)  # 32 GiB
+        assert out.status in ("error", "crashed")
+        assert box.call(_add, (1, 2), 10).value == 3
+    finally:
+        box.close()
