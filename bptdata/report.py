@@ -48,13 +48,13 @@ def read_row(shard: str | os.PathLike, row: int, columns: list[str]) -> dict:
 
 
 def _input_roots(manifest: dict) -> list[Path]:
-    """Folders named in a manifest's ``inputs`` (any nesting of strings, lists and dicts)."""
+    """Existing paths named in a manifest's ``inputs`` (any nesting of strings, lists, dicts)."""
     found: list[Path] = []
 
     def walk(x):
         if isinstance(x, str):
             p = Path(x)
-            if p.is_dir() and p not in found:
+            if p.exists() and p not in found:
                 found.append(p)
         elif isinstance(x, dict):
             for v in x.values():
@@ -82,21 +82,33 @@ def _find_in_dataset(dataset: Path, source: str):
     return None
 
 
-def find_reject_geometry(dataset_dir: str | os.PathLike, source: str, _depth: int = 0):
+#: rejects of these stages are never re-loaded: the file did not load (safely) at ingest
+NOT_RELOADED = ("discover", "load")
+#: re-loading a rejected file refuses more faces than this (when the manifest sets no limit)
+RELOAD_MAX_FACES = 2_000_000
+
+
+def find_reject_geometry(
+    dataset_dir: str | os.PathLike, source: str, stage: str = "filter", _depth: int = 0
+):
     """Geometry of a rejected input, for its thumbnail.
 
-    Looks through the folders the dataset's manifest names as inputs: a bptdata dataset among
-    them (a training dataset's meshes dataset) is searched for a row with this ``source``; an
-    asset folder holding ``source`` has it re-loaded with :func:`bptdata.load.load_mesh` and
-    :func:`bptdata.quantize.preprocess`.
+    Looks through what the dataset's manifest names as ``inputs``: a bptdata dataset among them
+    (the meshes dataset a training dataset was made from) is searched for a row with this
+    ``source``; an asset folder holding ``source`` (or a single input file of that name) has it
+    re-loaded with :func:`bptdata.load.load_mesh_safe` and :func:`bptdata.quantize.preprocess`
+    with the manifest's quantization settings. Rejects of the ``discover`` and ``load`` stages
+    are not re-loaded (they did not load, or not safely).
 
     Returns
     -------
     ((V, 3) vertices, (F, 3) faces) or ``(None, why)`` with a short reason for the page.
     """
-    from .load import load_mesh
+    from .load import load_mesh_safe
     from .quantize import preprocess
 
+    if stage in NOT_RELOADED:
+        return None, f"rejected at {stage}: not re-loaded"
     try:
         manifest = load_manifest(dataset_dir)
     except Exception as exc:  # noqa: BLE001 - shown on the page
@@ -104,20 +116,30 @@ def find_reject_geometry(dataset_dir: str | os.PathLike, source: str, _depth: in
     roots = _input_roots(manifest)
     if not roots:
         return None, "the manifest names no input folder that exists here"
+    config = manifest.get("config") if isinstance(manifest.get("config"), dict) else {}
+    quant = config.get("quantize", {}) if isinstance(config.get("quantize"), dict) else {}
+    load_cfg = config.get("load", {}) if isinstance(config.get("load"), dict) else {}
     for root in roots:
-        if (root / MANIFEST).exists() and _depth < 2:
+        if root.is_dir() and (root / MANIFEST).exists():
+            if _depth >= 2:
+                continue
             got = _find_in_dataset(root, source)
             if got is not None:
                 return got
-            got = find_reject_geometry(root, source, _depth + 1)
+            got = find_reject_geometry(root, source, stage, _depth + 1)
             if got[0] is not None:
                 return got
             continue
-        path = root / source
-        if path.is_file():
+        path = root / source if root.is_dir() else root
+        if path.is_file() and (root.is_dir() or root.name == source):
             try:
-                raw = load_mesh(path)
-                q = preprocess(raw.vertices, raw.faces)
+                raw, _ = load_mesh_safe(path, load_cfg.get("max_faces") or RELOAD_MAX_FACES)
+                q = preprocess(
+                    raw.vertices,
+                    raw.faces,
+                    int(quant.get("bits", 7)),
+                    bool(quant.get("drop_duplicate_faces", False)),
+                )
             except Exception as exc:  # noqa: BLE001 - a reject may well not load
                 return None, f"could not re-load {source}: {exc}"
             if len(q.faces) == 0:
@@ -302,7 +324,7 @@ def write_report(
         )
         for k, s in enumerate(items[:max_reject_thumbs]):
             cap = f"{esc(s['source'])}<br>{esc(s['stage'])}: {esc(s['detail'])}"
-            v, f = find_reject_geometry(dataset, s["source"])
+            v, f = find_reject_geometry(dataset, s["source"], s["stage"])
             if v is not None:
                 name = f"reject-{_slug(reason)}-{k:02d}.png"
                 try:

@@ -457,17 +457,17 @@ def render_terminal(stats: dict) -> str:
     lines.append(f"dataset  {stats['dataset']}  ({stats['kind']})")
     lines.append("")
     lines.append("outcomes")
-    lines.append(f"  {'discovered':<28}{_fmt(c['discovered']):>10}")
-    lines.append(f"  {'kept':<28}{_fmt(c['kept']):>10}")
-    lines.append(f"  {'rejected':<28}{_fmt(c['rejected']):>10}")
+    lines.append(f"  {'discovered':<38}{_fmt(c['discovered']):>10}")
+    lines.append(f"  {'kept':<38}{_fmt(c['kept']):>10}")
+    lines.append(f"  {'rejected':<38}{_fmt(c['rejected']):>10}")
     if c["by_stage"]:
         lines.append("  rejects by stage / reason")
         for stage, reasons in c["by_stage"].items():
             for reason, n in reasons.items():
-                lines.append(f"    {stage + ' / ' + reason:<26}{_fmt(n):>10}")
+                lines.append(f"    {stage + ' / ' + reason:<36}{_fmt(n):>10}")
     elif c["reasons"]:
         for reason, n in c["reasons"].items():
-            lines.append(f"    {reason:<26}{_fmt(n):>10}")
+            lines.append(f"    {reason:<36}{_fmt(n):>10}")
     lines.append("")
     lines.append(f"distributions over {_fmt(c['rows_read'])} kept meshes")
     d = stats["distributions"]

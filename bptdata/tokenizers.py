@@ -313,7 +313,7 @@ def tokenize(
 # ---------------------------------------------------------------------------- locality
 
 
-def avd_sums(points: np.ndarray, max_t: int = AVD_MAX_T, chunk: int = 4096):
+def avd_sums(points: np.ndarray, max_t: int = AVD_MAX_T, gather_below: int = 512):
     """Per-lag sums of distances in a vertex sequence, the additive parts of AVD@t.
 
     Parameters
@@ -322,8 +322,9 @@ def avd_sums(points: np.ndarray, max_t: int = AVD_MAX_T, chunk: int = 4096):
         The vertex sequence (quantized coordinates), e.g. ``vertices[tokenization.order]``.
     max_t : int
         Largest lag.
-    chunk : int
-        Rows per vectorized step (memory is ``chunk x max_t x 3`` floats).
+    gather_below : int
+        Sequences shorter than this are done in one (N, max_t) gather; longer ones one
+        vectorized pass per lag (faster once N is large).
 
     Returns
     -------
@@ -337,12 +338,17 @@ def avd_sums(points: np.ndarray, max_t: int = AVD_MAX_T, chunk: int = 4096):
     sums = np.zeros(max_t, dtype=np.float64)
     lags = np.arange(1, max_t + 1)
     counts = np.maximum(n - lags, 0).astype(np.int64)
-    for a in range(1, n, chunk):
-        i = np.arange(a, min(a + chunk, n))
-        j = i[:, None] - lags[None, :]  # (c, max_t)
-        valid = j >= 0
+    if n < 2:
+        return sums, counts
+    if n < gather_below:
+        i = np.arange(1, n)
+        j = i[:, None] - lags[None, :]  # (N - 1, max_t)
         d = np.linalg.norm(p[i][:, None, :] - p[np.maximum(j, 0)], axis=2)
-        sums += np.where(valid, d, 0.0).sum(axis=0)
+        sums += np.where(j >= 0, d, 0.0).sum(axis=0)
+        return sums, counts
+    for k in range(1, min(max_t, n - 1) + 1):
+        d = p[k:] - p[:-k]
+        sums[k - 1] = np.sqrt(np.einsum("ij,ij->i", d, d)).sum()
     return sums, counts
 
 

@@ -66,8 +66,11 @@ def report_case(tmp_path_factory):
     rejects = [
         {"source": "dense.obj", "stage": "filter", "reason": "overtessellated", "detail": "1280"},
         {"source": "tiny.obj", "stage": "filter", "reason": "too_few_faces", "detail": "12"},
-        {"source": "broken.obj", "stage": "load", "reason": "load_error", "detail": "no faces"},
-        {"source": "gone.obj", "stage": "load", "reason": "load_error", "detail": "missing"},
+        # changed since ingest: no longer loads
+        {"source": "broken.obj", "stage": "filter", "reason": "noisy_surface", "detail": "0.9"},
+        {"source": "gone.obj", "stage": "filter", "reason": "too_few_faces", "detail": "3"},
+        # load-stage rejects are never re-loaded, even when the file is there
+        {"source": "tiny.obj", "stage": "load", "reason": "unsafe_reference", "detail": "x"},
     ]
     ds = write_dataset(root / "ds", kept, "meshes", rejects, inputs={"roots": [str(assets)]})
     stats = compute_stats(ds)
@@ -91,13 +94,14 @@ def test_report_files(report_case):
     kept = [s for s in srcs if "kept-" in s]
     rej = [s for s in srcs if "reject-" in s]
     assert len(kept) == 4
-    # dense and tiny re-loaded from the asset folder; broken and gone have no picture
+    # dense and tiny re-loaded from the asset folder; broken, gone and the load reject: none
     assert sorted(Path(s).name for s in rej) == [
         "reject-overtessellated-00.png",
         "reject-too_few_faces-00.png",
     ]
     assert "no thumbnail: source file not found" in page
     assert "no thumbnail: could not re-load broken.obj" in page
+    assert "no thumbnail: rejected at load: not re-loaded" in page
     assert "Rejected rows hold no geometry" in page
     for s in srcs:
         im = np.asarray(Image.open(index.parent / s).convert("RGB"))
@@ -146,7 +150,7 @@ def test_cli_report(tmp_path, report_case):
     r = CliRunner().invoke(main, ["stats", str(ds), "--report", str(tmp_path / "r"), "--json"])
     assert r.exit_code == 0, r.output
     assert (tmp_path / "r" / "index.html").exists()
-    assert json.loads(r.stdout)["counts"]["rejected"] == 4
+    assert json.loads(r.stdout)["counts"]["rejected"] == 5
 
 
 def _chromium(args: list[str], tmp: Path, timeout: int = 60) -> subprocess.CompletedProcess:

@@ -166,18 +166,21 @@ def test_avd_hand_computed():
     assert np.isnan(avd(p[:1], 2)).all()
 
 
-def test_avd_matches_brute_force_and_chunks():
-    rng = np.random.default_rng(1)
-    p = rng.integers(0, 128, size=(300, 3))
+@pytest.mark.parametrize("n", [40, 700])  # the gather path and the per-lag path
+def test_avd_matches_brute_force(n):
+    rng = np.random.default_rng(n)
+    p = rng.integers(0, 128, size=(n, 3))
     t = 64
     brute = np.zeros(t)
-    n = np.zeros(t)
+    pairs = np.zeros(t)
     for i in range(len(p)):
         for k in range(1, t + 1):
             if i - k >= 0:
                 brute[k - 1] += np.linalg.norm(p[i] - p[i - k])
-                n[k - 1] += 1
-    s, c = avd_sums(p, t, chunk=7)
+                pairs[k - 1] += 1
+    s, c = avd_sums(p, t)
     np.testing.assert_allclose(s, brute)
-    assert c.tolist() == n.tolist()
-    np.testing.assert_allclose(avd_curve(s, c), np.cumsum(brute) / np.cumsum(n))
+    assert c.tolist() == pairs.tolist()
+    np.testing.assert_allclose(avd_curve(s, c), np.cumsum(brute) / np.cumsum(pairs))
+    s2, _ = avd_sums(p, t, gather_below=10**9 if n > 500 else 0)  # the other path
+    np.testing.assert_allclose(s2, s)
