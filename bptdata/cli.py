@@ -251,12 +251,14 @@ def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed):
         )
     except DatasetError as exc:
         raise click.ClickException(str(exc)) from exc
+    index = None
     if report_dir:
         from .report import write_report
 
         index = write_report(result, report_dir)
-        click.echo(f"report: {index}", err=True)
     click.echo(to_json(result) if as_json else render_terminal(result), nl=not as_json)
+    if index is not None:
+        click.echo(f"report: {index}", err=True)
 
 
 @main.command()
