@@ -46,6 +46,12 @@ def patches(faces: np.ndarray) -> list[list[int]]:
     Returns
     -------
     list of vertex lists; patch ``[c, r1, ..., rn]`` stands for faces ``(c, r_i, r_i+1)``.
+
+    Notes
+    -----
+    This is the readable reference. It re-sorts a centre's remaining fan at each of its patches,
+    so a vertex that opens k patches costs O(k * its faces); the C fast path used by
+    :func:`encode` (``bptdata/_bpt.c``) keeps each fan between patches and stays linear.
     """
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     nf = len(faces)
@@ -58,6 +64,7 @@ def patches(faces: np.ndarray) -> list[list[int]]:
     order = np.argsort(flat, kind="stable")
     starts = np.concatenate([[0], np.cumsum(np.bincount(flat, minlength=nv))]).tolist()
     incident = (order // 3).tolist()
+    live_end = starts[1:]  # end of each vertex's live (not yet pruned) faces
     fl = faces.tolist()
     visited = [False] * nf
     result = []
@@ -76,9 +83,13 @@ def patches(faces: np.ndarray) -> list[list[int]]:
             centre = face[2]
         # 3. the centre's unvisited faces as sorted (u, v, face) with u < v
         pairs = []
-        for fi in incident[starts[centre] : starts[centre + 1]]:
+        live = starts[centre]  # visited faces are pruned from the centre's list as we go
+        for i in range(starts[centre], live_end[centre]):
+            fi = incident[i]
             if visited[fi]:
                 continue
+            incident[live] = fi
+            live += 1
             a, b, c = fl[fi]
             if a == centre:
                 u, v = b, c
@@ -87,6 +98,7 @@ def patches(faces: np.ndarray) -> list[list[int]]:
             else:
                 u, v = a, b
             pairs.append((u, v, fi) if u < v else (v, u, fi))
+        live_end[centre] = live
         pairs.sort()
         # pairs containing each rim vertex, in sorted order
         by_vertex: dict[int, list[int]] = {}
@@ -101,12 +113,15 @@ def patches(faces: np.ndarray) -> list[list[int]]:
         rim = [start]
         walked = []
         cur = start
+        head = dict.fromkeys(by_vertex, 0)  # used pairs of a list come first: skip them once
         while True:
-            for k in by_vertex[cur]:
-                if not used[k]:
-                    break
-            else:
+            ks, h = by_vertex[cur], head[cur]
+            while h < len(ks) and used[ks[h]]:
+                h += 1
+            head[cur] = h
+            if h == len(ks):
                 break
+            k = ks[h]
             used[k] = True
             u, v, fi = pairs[k]
             cur = v if u == cur else u
