@@ -22,7 +22,7 @@ from bptdata.ingest import ingest
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SRC = ROOT.parent / "shared" / "corpus" / "artist"
-STAGES = ["load", "quantize", "metrics", "filter", "ipc", "write"]
+STAGES = ["load", "quantize", "metrics", "filter", "ipc", "write", "commit"]
 
 
 def run(src: Path, workers: int) -> dict:
@@ -60,7 +60,7 @@ def main() -> None:
         per = " ".join(f"{1000 * r.get(s, 0) / n:>7.2f}ms" for s in STAGES)
         print(f"{w:>8} {r['wall']:>8.2f} {n / r['wall']:>8.1f}  {per}")
     r = best[1]
-    outside = sum(r.get(s, 0) for s in STAGES if s != "load") + r.get("wall_commit", 0)
+    outside = sum(r.get(s, 0) for s in STAGES if s != "load") + r.get("commit", 0)
     print(
         f"per file (1 worker): load {1000 * r['load'] / n:.2f} ms; everything else "
         f"(quantize, metrics, filter, ipc, write, dedup/commit) {1000 * outside / n:.2f} ms "

@@ -55,7 +55,7 @@ from .metrics import METRIC_FIELDS, METRIC_NAMES, measure
 from .pipeline import DiscoverConfig, Pipeline, load_pipeline
 from .quantize import preprocess
 from .record import MeshRecord, Reject
-from .sandbox import get_sandbox
+from .sandbox import close_sandboxes, get_sandbox
 from .schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
 
 #: the columns of a meshes-dataset shard: schema.MESH_FIELDS then the metrics
@@ -162,13 +162,14 @@ def discover(roots: list[str], cfg: DiscoverConfig, max_file_bytes: int) -> tupl
 # ---------------------------------------------------------------------------- per file
 
 
-def _reject(stage: str, reason: str, detail: str, metrics: dict | None = None) -> dict:
+def _reject(stage: str, reason: str, detail: str, metrics: dict | None = None, t=None) -> dict:
     return {
         "status": "reject",
         "stage": stage,
         "reason": reason,
         "detail": detail,
         "metrics": metrics or {},
+        "t": t or {},
     }
 
 
@@ -176,9 +177,12 @@ def process_file(path: str, cfg: Pipeline) -> dict:
     """Load, quantize, measure and filter one file (runs in the sandbox child).
 
     Returns ``{"status": "keep", uid, vertices, faces, metrics, t}`` or
-    ``{"status": "reject", stage, reason, detail, metrics}``; ``t`` has seconds per stage.
+    ``{"status": "reject", stage, reason, detail, metrics, t}``; ``t`` has CPU seconds per
+    stage (CPU, not wall time, so that the figures mean something on a shared machine).
     """
-    t0 = time.perf_counter()
+    clock = time.process_time
+    t: dict = {}
+    start = clock()
     try:
         raw, refused = load_mesh_safe(path, cfg.load.max_faces)
     except LoadError as exc:
@@ -187,16 +191,19 @@ def process_file(path: str, cfg: Pipeline) -> dict:
         return _reject("load", "out_of_memory", "over the memory limit while loading")
     if refused and cfg.load.unsafe_reference == "reject":
         return _reject("load", "unsafe_reference", "refused: " + "; ".join(refused))
-    t1 = time.perf_counter()
+    t["load"] = clock() - start
+    start = clock()
     q = preprocess(raw.vertices, raw.faces, cfg.quantize.bits, cfg.quantize.drop_duplicate_faces)
+    t["quantize"] = clock() - start
     if len(q.faces) == 0:
         return _reject(
             "quantize",
             "quantization_collapse",
             f"all {len(raw.faces)} faces degenerate at {cfg.quantize.bits} bits",
+            t=t,
         )
     duplicates = len(raw.faces) - q.collapsed - len(q.faces)
-    t2 = time.perf_counter()
+    start = clock()
     try:
         m = measure(
             q.vertices,
@@ -208,24 +215,27 @@ def process_file(path: str, cfg: Pipeline) -> dict:
             cfg.metrics.decimate_fraction,
             cfg.metrics.decimate_min_faces,
             cfg.metrics.topology,
+            cfg.metrics.decimate_max_edge_cv,
         )
     except Exception as exc:  # a native metric library failing on odd input
-        return _reject("metrics", "metrics_error", f"{type(exc).__name__}: {exc}")
+        return _reject("metrics", "metrics_error", f"{type(exc).__name__}: {exc}", t=t)
     m["refused_references"] = len(refused)
     m["num_vertices"] = len(q.vertices)
     m["num_faces"] = len(q.faces)
-    t3 = time.perf_counter()
+    t["metrics"] = clock() - start
+    start = clock()
     verdict = apply_filters(m, cfg.filters)
-    t4 = time.perf_counter()
+    uid = mesh_uid(q.vertices, q.faces)
+    t["filter"] = clock() - start
     if verdict:
-        return _reject("filter", verdict[0], verdict[1], m)
+        return _reject("filter", verdict[0], verdict[1], m, t)
     return {
         "status": "keep",
-        "uid": mesh_uid(q.vertices, q.faces),
+        "uid": uid,
         "vertices": q.vertices,
         "faces": q.faces,
         "metrics": m,
-        "t": {"load": t1 - t0, "quantize": t2 - t1, "metrics": t3 - t2, "filter": t4 - t3},
+        "t": t,
     }
 
 
@@ -252,38 +262,43 @@ def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline) -> dict
     records: list[MeshRecord] = []
     rejects: list[dict] = []
     t: Counter = Counter()
-    for root_i, rel, reason, detail in unit.items:
+    todo = []
+    for _, rel, reason, detail in unit.items:
         if reason:
             rejects.append(Reject(rel, "discover", reason, detail).as_row())
-            continue
-        start = time.perf_counter()
-        out = box.call(process_file, (os.path.join(roots[root_i], rel), cfg), cfg.load.timeout_s)
-        wall = time.perf_counter() - start
+        else:
+            todo.append(rel)
+    batch = [
+        (os.path.join(roots[root_i], rel), cfg)
+        for root_i, rel, reason, _ in unit.items
+        if not reason
+    ]
+    cpu = time.process_time()
+    for rel, out in zip(todo, box.map(process_file, batch, cfg.load.timeout_s)):
         t["files"] += 1
         if out.status == "ok":
             res = out.value
+            t.update(res["t"])
             if res["status"] == "keep":
-                t.update(res["t"])
-                t["ipc"] += max(0.0, wall - sum(res["t"].values()))
                 records.append(
                     MeshRecord(res["uid"], rel, res["vertices"], res["faces"], res["metrics"])
                 )
             else:
-                t["rejected_seconds"] += wall
                 rejects.append(
                     Reject(rel, res["stage"], res["reason"], res["detail"], res["metrics"]).as_row()
                 )
         elif out.status in ("timeout", "crashed"):
-            t["rejected_seconds"] += wall
             rejects.append(Reject(rel, "load", out.status, out.detail).as_row())
         else:
             rejects.append(Reject(rel, "load", "internal_error", out.detail).as_row())
-    start = time.perf_counter()
+    # this process's CPU time while the child worked: sending, receiving, unpickling results
+    t["ipc"] += time.process_time() - cpu
+    start = time.process_time()
     table = records_table(records)
     counters = {k: float(v) for k, v in sorted(t.items())}
     marker = write_unit(stage, unit.index, UnitResult(table, rejects, counters, len(unit.items)))
     # the write's own time joins the counters of the marker just written (rewritten atomically)
-    marker["counters"]["write"] = time.perf_counter() - start
+    marker["counters"]["write"] = time.process_time() - start
     write_json_atomic(marker, Path(stage) / UNITS_DIR / f"{unit.index:05d}.json")
     return marker
 
@@ -320,7 +335,8 @@ def commit_units(out: Path, stage: Path, units: list[Unit], dedup: bool) -> int:
                     seen.setdefault(uid, src)
             continue
         marker = staged[i]
-        table = pq.read_table(stage / shard_name(i)) if marker["shard"] else None
+        shard = stage / shard_name(i)
+        table = pq.read_table(shard, columns=["uid", "source"]) if marker["shard"] else None
         dup_rows = []
         if dedup and table is not None:
             keep = []
@@ -341,11 +357,12 @@ def commit_units(out: Path, stage: Path, units: list[Unit], dedup: bool) -> int:
             _link(stage / UNITS_DIR / f"{i:05d}.json", out / UNITS_DIR / f"{i:05d}.json")
             continue
         found += len(dup_rows)
+        table = pq.read_table(shard)
         rejects = pq.read_table(stage / UNITS_DIR / f"rejects-{i:05d}.parquet").to_pylist()
-        rows = table.to_pylist()
-        for j, detail in dup_rows:
-            r = rows[j]
-            metrics = {k: r[k] for k in ["uid", "num_vertices", "num_faces", *METRIC_NAMES]}
+        names = ["uid", "num_vertices", "num_faces", *METRIC_NAMES]
+        picked = table.select(["source", *names]).take(pa.array([j for j, _ in dup_rows]))
+        for r, (_, detail) in zip(picked.to_pylist(), dup_rows):
+            metrics = {k: r[k] for k in names}
             rejects.append(Reject(r["source"], "dedup", "duplicate", detail, metrics).as_row())
         kept = table.filter(pa.array(keep))
         result = UnitResult(
@@ -410,18 +427,22 @@ def ingest(
     final, staged = done_units(out), done_units(stage)
     todo = [u for u in units if u.index not in final and u.index not in staged]
     start = time.perf_counter()
-    run_units(
-        ingest_unit,
-        todo,
-        (str(stage), roots, cfg),
-        workers=workers,
-        engine=engine,
-        address=address,
-        desc="ingest",
-        unit="file",
-    )
+    try:
+        run_units(
+            ingest_unit,
+            todo,
+            (str(stage), roots, cfg),
+            workers=workers,
+            engine=engine,
+            address=address,
+            desc="ingest",
+            unit="file",
+            total_items=sum(len(u.items) for u in todo),
+        )
+    finally:
+        close_sandboxes()  # the one this process started for workers=1
     process_wall = time.perf_counter() - start
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     commit_units(out, stage, units, cfg.dedup.enabled)
     manifest = {
         "kind": "meshes",
@@ -436,6 +457,7 @@ def ingest(
     timings = merged_counters(out)
     timings["wall_process"] = process_wall
     timings["wall_commit"] = time.perf_counter() - start
+    timings["commit"] = time.process_time() - cpu  # dedup, links, manifest (main process)
     manifest["timings"] = timings
     return manifest
 

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 import pyarrow as pa
-from scipy.sparse import coo_matrix
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
@@ -73,8 +73,14 @@ def count_components(edges: np.ndarray, num_vertices: int) -> int:
     """Connected parts of the vertex graph given by ``edges`` (E, 2)."""
     if num_vertices == 0:
         return 0
-    ones = np.ones(len(edges), dtype=np.int8)
-    graph = coo_matrix((ones, (edges[:, 0], edges[:, 1])), shape=(num_vertices, num_vertices))
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    if len(e) > 1 and not (np.diff(e[:, 0]) >= 0).all():
+        e = e[np.argsort(e[:, 0], kind="stable")]
+    # rows sorted (as unique_edges returns them): the CSR arrays directly, no sparse sort
+    indptr = np.zeros(num_vertices + 1, dtype=np.int64)
+    np.cumsum(np.bincount(e[:, 0], minlength=num_vertices), out=indptr[1:])
+    ones = np.ones(len(e), dtype=np.int8)
+    graph = csr_matrix((ones, e[:, 1], indptr), shape=(num_vertices, num_vertices))
     n, _ = connected_components(graph, directed=False)
     return int(n)
 
@@ -102,7 +108,13 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Unit normals (F, 3) float64; zero rows for zero-area faces."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    a = v[f[:, 0]]
+    u = v[f[:, 1]] - a
+    w = v[f[:, 2]] - a
+    n = np.empty_like(u)  # u x w, without np.cross's axis shuffling
+    n[:, 0] = u[:, 1] * w[:, 2] - u[:, 2] * w[:, 1]
+    n[:, 1] = u[:, 2] * w[:, 0] - u[:, 0] * w[:, 2]
+    n[:, 2] = u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]
     norm = np.sqrt((n * n).sum(axis=1))
     ok = norm > 0
     n[ok] /= norm[ok, None]
@@ -159,8 +171,10 @@ def lattice_share(raw_vertices: np.ndarray, min_levels: int = 8) -> float:
     on = np.zeros(len(v), dtype=np.int8)
     for axis in range(3):
         x = np.round(u[:, axis], 9)
-        vals, cnt = np.unique(x, return_counts=True)
-        levels = vals[cnt >= 3]
+        xs = np.sort(x)
+        starts = np.flatnonzero(np.concatenate(([True], xs[1:] != xs[:-1])))
+        cnt = np.diff(np.append(starts, len(xs)))
+        levels = xs[starts[cnt >= 3]]
         if len(levels) < min_levels:
             continue
         h = float(np.median(np.diff(levels)))
@@ -218,8 +232,8 @@ def decimation_residual(
     vertices: np.ndarray,
     faces: np.ndarray,
     fraction: float = 0.1,
-    k: int = 6,
-    max_points: int = 4096,
+    k: int = 4,
+    max_points: int = 1024,
 ) -> float:
     """Mean distance of the vertices to a quadric decimation to ``fraction`` of the faces.
 
@@ -278,6 +292,7 @@ def measure(
     decimate_fraction: float = 0.1,
     decimate_min_faces: int = 2000,
     with_topology: bool = False,
+    decimate_max_edge_cv: float = 0.0,
 ) -> dict:
     """Every metric of :data:`METRIC_FIELDS` for one quantized mesh.
 
@@ -296,6 +311,9 @@ def measure(
     decimate_fraction, decimate_min_faces : float, int
         The decimation residual is measured at this fraction of the faces, on meshes with at
         least this many faces (NaN below).
+    decimate_max_edge_cv : float
+        When > 0, measure the decimation residual only on meshes whose edge-length CV is below
+        it (NaN above): the only ones the ``overtessellated`` rule can reject.
     with_topology : bool
         Also run pymeshlab's topological measures (else -1).
     """
@@ -321,16 +339,15 @@ def measure(
         "valence6_share": v6,
         "flat_vertex_share": flat_vertex_share(vertices, faces, edges, counts),
         "lattice_share": lattice_share(raw_vertices),
-        "decimation_residual": (
-            decimation_residual(vertices, faces, decimate_fraction)
-            if nf >= decimate_min_faces
-            else math.nan
-        ),
+        "decimation_residual": math.nan,
         "nonmanifold_vertices": -1,
         "genus": -1,
         "holes": -1,
         "refused_references": 0,
     }
+    cv = out["edge_length_cv"]
+    if nf >= decimate_min_faces and (decimate_max_edge_cv <= 0 or cv < decimate_max_edge_cv):
+        out["decimation_residual"] = decimation_residual(vertices, faces, decimate_fraction)
     if with_topology and nf:
         out.update(topology(vertices, faces))
     return out

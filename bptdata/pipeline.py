@@ -77,6 +77,7 @@ class QuantizeConfig:
 class MetricsConfig:
     decimate_fraction: float = 0.1
     decimate_min_faces: int = 2000
+    decimate_max_edge_cv: float = 0.65
     topology: bool = False
 
 

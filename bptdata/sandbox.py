@@ -12,6 +12,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,22 +41,23 @@ def _serve(conn, max_memory_mb: int) -> None:
     faulthandler.disable()  # a native crash is reported by the parent as `crashed`, once
     while True:
         try:
-            fn, args = conn.recv()
+            fn, batch = conn.recv()
         except (EOFError, OSError):
             return  # parent gone
-        try:
-            msg = ("ok", fn(*args))
-        except MemoryError:
-            msg = ("error", "MemoryError: over the memory limit")
-        except BaseException as exc:  # report everything, keep serving
-            msg = ("error", f"{type(exc).__name__}: {exc}")
-        try:
-            conn.send(msg)
-        except (OSError, ValueError, TypeError) as exc:
+        for args in batch:  # one result per call, sent as soon as it is ready
             try:
-                conn.send(("error", f"result not sendable: {type(exc).__name__}: {exc}"))
-            except OSError:
-                return
+                msg = ("ok", fn(*args))
+            except MemoryError:
+                msg = ("error", "MemoryError: over the memory limit")
+            except BaseException as exc:  # report everything, keep serving
+                msg = ("error", f"{type(exc).__name__}: {exc}")
+            try:
+                conn.send(msg)
+            except (OSError, ValueError, TypeError) as exc:
+                try:
+                    conn.send(("error", f"result not sendable: {type(exc).__name__}: {exc}"))
+                except OSError:
+                    return
 
 
 def _signal_name(code: int | None) -> str:
@@ -116,31 +118,57 @@ class Sandbox:
 
         ``fn`` must be a module-level function (it is pickled by name).
         """
-        if self._proc is None or not self._proc.is_alive() or self._proc.pid is None:
-            if self._proc is not None:
+        return next(self.map(fn, [args], timeout))
+
+    def map(self, fn, batch: list[tuple], timeout: float) -> Iterator[Outcome]:
+        """Run ``fn(*args)`` for each ``args`` of ``batch`` in order, yielding an Outcome each.
+
+        The whole batch goes to the child in one message and results stream back, so the child
+        never waits for the parent between calls. Each call has its own ``timeout`` (seconds
+        from the previous result); after a timeout or a crash the rest of the batch goes to a
+        fresh child.
+        """
+        pending = list(batch)
+        try:
+            yield from self._stream(fn, pending, timeout)
+        finally:
+            if pending:  # the caller stopped early: the child is still busy with the rest
                 self._kill()
-            self._start()
-        try:
-            self._conn.send((fn, args))
-        except (OSError, BrokenPipeError) as exc:
-            code = self._proc.exitcode
-            self._kill()
-            return Outcome(
-                "crashed", detail=f"child gone before the call ({exc}; {_signal_name(code)})"
-            )
-        if not self._conn.poll(timeout):
-            self._kill()
-            return Outcome("timeout", detail=f"no result within {timeout:g} s; child killed")
-        try:
-            status, value = self._conn.recv()
-        except (EOFError, OSError):
-            self._proc.join(5)
-            code = self._proc.exitcode
-            self._kill()
-            return Outcome("crashed", detail=f"worker child {_signal_name(code)}")
-        if status == "ok":
-            return Outcome("ok", value)
-        return Outcome("error", detail=value)
+
+    def _stream(self, fn, pending: list, timeout: float) -> Iterator[Outcome]:
+        while pending:
+            if self._proc is None or not self._proc.is_alive():
+                if self._proc is not None:
+                    self._kill()
+                self._start()
+            try:
+                self._conn.send((fn, pending))
+            except (OSError, BrokenPipeError) as exc:
+                code = self._proc.exitcode
+                self._kill()
+                yield Outcome("crashed", detail=f"child gone ({exc}; {_signal_name(code)})")
+                pending.pop(0)
+                continue
+            while pending:
+                if not self._conn.poll(timeout):
+                    self._kill()
+                    yield Outcome("timeout", detail=f"no result within {timeout:g} s; child killed")
+                    pending.pop(0)
+                    break
+                try:
+                    status, value = self._conn.recv()
+                except (EOFError, OSError):
+                    self._proc.join(5)
+                    code = self._proc.exitcode
+                    self._kill()
+                    yield Outcome("crashed", detail=f"worker child {_signal_name(code)}")
+                    pending.pop(0)
+                    break
+                pending.pop(0)
+                if status == "ok":
+                    yield Outcome("ok", value)
+                else:
+                    yield Outcome("error", detail=value)
 
 
 _SANDBOXES: dict[tuple[int, int], Sandbox] = {}
@@ -153,3 +181,9 @@ def get_sandbox(max_memory_mb: int = 0) -> Sandbox:
     if box is None:
         box = _SANDBOXES[key] = Sandbox(max_memory_mb)
     return box
+
+
+def close_sandboxes() -> None:
+    """Stop this process's sandbox children (the next call starts fresh ones)."""
+    for key in [k for k in _SANDBOXES if k[0] == os.getpid()]:
+        _SANDBOXES.pop(key).close()

@@ -113,7 +113,6 @@ def test_no_file_outside_the_input_is_opened(tmp_path):
         "/usr/lib",
         "/usr/share",
         "/etc/ld.so",
-        "/tmp/",
     ]
     paths = {p for _, p in opened}
     outside = [p for p in paths if not any(p.startswith(a) for a in allowed)]
