@@ -26,7 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tests.datasets import synthetic_meshes, write_meshes_dataset  # noqa: E402
+from tests.mesh_fixtures import synthetic_meshes, write_meshes_dataset  # noqa: E402
 
 CORPUS = ROOT.parent / "shared" / "corpus"
 

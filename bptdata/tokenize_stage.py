@@ -33,6 +33,7 @@ from . import __version__
 from .codec import encode
 from .constants import MAX_TOKENS, NUM_POINTS, QUANT_BITS
 from .dataset import (
+    DatasetError,
     Unit,
     UnitResult,
     done_units,
@@ -216,7 +217,12 @@ def tokenize_unit(
     seconds = {"read_s": 0.0, "encode_sample_s": 0.0}
     for path, lo, hi in _unit_slices(shards, start, stop):
         t = time.perf_counter()
-        table = read_rows(path, lo, hi, _INPUT_COLUMNS)
+        try:
+            table = read_rows(path, lo, hi, _INPUT_COLUMNS)
+        except (OSError, pa.ArrowException) as exc:  # the input itself is damaged: stop, say where
+            raise DatasetError(
+                f"{path}: cannot read rows {lo}..{hi - 1} ({exc}); re-run bptdata ingest"
+            ) from exc
         uids = table.column("uid").to_pylist()
         sources = table.column("source").to_pylist()
         verts = column_to_arrays(table.column("vertices"), np.int16)

@@ -3,7 +3,8 @@
 ``write_meshes_dataset`` makes the folder ``bptdata ingest`` would write (shards with the
 :data:`bptdata.schema.MESH_FIELDS` columns plus a metric column, rejects, manifest) from trimesh
 primitives run through the reference preprocessing, so later stages can be tested without
-depending on ingest.
+depending on ingest. (Not named ``datasets.py``: a test that puts ``tests/`` on ``sys.path``
+would then shadow Hugging Face ``datasets``.)
 """
 
 from __future__ import annotations

@@ -199,7 +199,7 @@ def _dataset_files(d: Path) -> dict[str, bytes]:
 def test_tokenize_ray_equals_local(tmp_path, ray_session):
     from bptdata.tokenize_stage import tokenize_dataset
 
-    from .datasets import synthetic_dataset
+    from .mesh_fixtures import synthetic_dataset
 
     meshes = synthetic_dataset(tmp_path / "meshes", 12, shard_rows=4)
     kw = dict(max_len=300, num_points=256, shard_rows=3)

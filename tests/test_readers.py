@@ -9,7 +9,7 @@ import pytest
 from bptdata.dataset import iter_records, shard_paths
 from bptdata.tokenize_stage import tokenize_dataset
 
-from .datasets import synthetic_dataset
+from .mesh_fixtures import synthetic_dataset
 
 COLUMNS = ["uid", "source", "tokens", "num_tokens", "num_faces", "num_vertices", "ratio"]
 ARRAYS = {"vertices": np.int16, "faces": np.int32, "points": np.float32, "normals": np.float32}

@@ -30,7 +30,7 @@ from bptdata.quantize import Quantized
 from bptdata.schema import TRAIN_FIELDS
 from bptdata.tokenize_stage import TokenizeError, tokenize_dataset
 
-from .datasets import synthetic_dataset, synthetic_meshes, write_meshes_dataset
+from .mesh_fixtures import synthetic_dataset, synthetic_meshes, write_meshes_dataset
 
 ROOT = Path(__file__).resolve().parent.parent
 POINTS = 2048
@@ -50,7 +50,15 @@ def _bad_items():
         np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.int16), np.array([[0, 1, 7]], np.int32), 0
     )
     empty = Quantized(np.zeros((0, 3), np.int16), np.zeros((0, 3), np.int32), 3)
-    return [("bad/flat.obj", flat), ("bad/index.obj", out_of_range), ("bad/empty.obj", empty)]
+    repeated = Quantized(  # a face that repeats a vertex: the codec refuses it
+        out_of_range.vertices, np.array([[0, 1, 2], [0, 0, 1]], np.int32), 0
+    )
+    return [
+        ("bad/flat.obj", flat),
+        ("bad/index.obj", out_of_range),
+        ("bad/empty.obj", empty),
+        ("bad/repeated.obj", repeated),
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -73,12 +81,14 @@ def test_every_row_kept_or_rejected_with_a_reason(meshes, train):
     kept = {r["uid"]: r["source"] for r in iter_records(out, columns=["uid", "source"])}
     rej = read_rejects(out).to_pylist()
     rej_uids = {json.loads(r["metrics"])["uid"]: r for r in rej}
-    assert len(kept) + len(rej) == len(src) == 33
+    assert len(kept) + len(rej) == len(src) == 34
     assert set(kept) | set(rej_uids) == set(src) and not set(kept) & set(rej_uids)
     reasons = {r["source"]: r["reason"] for r in rej}
     assert reasons["bad/flat.obj"] == "no_surface"
     assert reasons["bad/index.obj"] == "bad_mesh"
     assert reasons["bad/empty.obj"] == "empty_mesh"
+    assert reasons["bad/repeated.obj"] == "encode_error"
+    assert "repeats a vertex" in next(r["detail"] for r in rej if r["reason"] == "encode_error")
     assert all(r["stage"] == "tokenize" for r in rej)
     too_long = [r for r in rej if r["reason"] == "too_long"]
     assert too_long, "the fixture has meshes over 1500 tokens"
@@ -87,7 +97,7 @@ def test_every_row_kept_or_rejected_with_a_reason(meshes, train):
         assert n > 1500 and f"{n} tokens > max_len 1500" in r["detail"]
         assert r["source"] in r["detail"]
     c = manifest["counts"]
-    assert (c["discovered"], c["kept"], c["rejected"]) == (33, len(kept), len(rej))
+    assert (c["discovered"], c["kept"], c["rejected"]) == (34, len(kept), len(rej))
     assert sum(c["reasons"].values()) == len(rej)
 
 
@@ -117,7 +127,7 @@ def test_shards_schema_row_groups_and_manifest(meshes, train):
         "timings": manifest["timings"]
     }
     assert manifest["inputs"]["meshes_manifest_sha256"] == manifest_sha256(meshes)
-    assert manifest["inputs"]["rows"] == 33
+    assert manifest["inputs"]["rows"] == 34
     assert manifest["config"] == {
         "max_len": 1500,
         "num_points": POINTS,
@@ -126,7 +136,7 @@ def test_shards_schema_row_groups_and_manifest(meshes, train):
         "seed": 0,
         "bits": 7,
     }
-    assert len(manifest["shards"]) == 7  # ceil(33 / 5) units, each kept something
+    assert len(manifest["shards"]) == 7  # ceil(34 / 5) units, each kept something
     for s in manifest["shards"]:
         pf = pq.ParquetFile(out / s["path"])
         assert pf.schema_arrow.names == [f.name for f in TRAIN_FIELDS]
@@ -156,7 +166,7 @@ def test_load_record_random_access(train):
 def test_max_len_zero_keeps_every_length(meshes, tmp_path):
     m = tokenize_dataset(meshes, tmp_path / "t", max_len=0, num_points=16, shard_rows=64)
     assert "too_long" not in m["counts"]["reasons"]
-    assert m["counts"]["kept"] == 30  # all but the three bad rows
+    assert m["counts"]["kept"] == 30  # all but the four bad rows
     assert max(r["num_tokens"] for r in iter_records(tmp_path / "t", ["num_tokens"])) > 1500
 
 
@@ -265,3 +275,11 @@ def test_sigkill_midway_and_rerun_gives_identical_bytes(tmp_path):
     assert not (out / "manifest.json").exists()
     subprocess.run(_cli(meshes, out) + _KILL_ARGS, check=True, capture_output=True, cwd=ROOT)
     assert _files(out) == _files(ref)
+
+
+def test_damaged_input_shard_names_the_file(tmp_path):
+    meshes = synthetic_dataset(tmp_path / "m", 4, shard_rows=4)
+    shard = meshes / "shard-00000.parquet"
+    shard.write_bytes(shard.read_bytes()[:200])  # truncated after the manifest was written
+    with pytest.raises(DatasetError, match="shard-00000.parquet: cannot read rows 0..3"):
+        tokenize_dataset(meshes, tmp_path / "t", num_points=16)

@@ -13,7 +13,7 @@ from bptdata.quantize import preprocess
 from bptdata.tokenize_stage import tokenize_dataset
 
 from .conftest import CORPUS, GOLDEN, golden_paths, need_shared
-from .datasets import write_meshes_dataset
+from .mesh_fixtures import write_meshes_dataset
 
 
 def _assert_golden_tokens(train, prefix: str = ""):
