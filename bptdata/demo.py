@@ -542,6 +542,7 @@ def run_demo(
     train_steps: int = 60,
     num_points: int = 50_000,
     samples: int = 2,
+    max_tokens: int | None = None,
     log: Callable[[str], None] | None = None,
 ) -> list[StageResult]:
     """Generate a corpus and run the whole chain on it; return one :class:`StageResult` per stage.
@@ -569,6 +570,8 @@ def run_demo(
         Surface points stored per training mesh (paper: 50000).
     samples : int
         Corpus assets whose point clouds are sampled back into meshes.
+    max_tokens : int, optional
+        Longest sampled stream; the model's context by default.
     log : callable, optional
         Where progress lines go; ``print`` by default.
 
@@ -682,7 +685,14 @@ def run_demo(
     def sample_stage():
         sampling = _need("sample", "sampling needs the train extra: pip install 'bptdata[train]'")
         inputs = [corpus_dir / p for p in state["corpus"].artist[:samples]]
-        rows = sampling.sample(run_dir, inputs, samples_dir, seed=seed, log=lambda s: say(f"  {s}"))
+        rows = sampling.sample(
+            run_dir,
+            inputs,
+            samples_dir,
+            seed=seed,
+            max_tokens=max_tokens,
+            log=lambda s: say(f"  {s}"),
+        )
         ok = [r for r in rows if r.get("output")]
         faces = ", ".join(str(r.get("faces")) for r in ok)
         return samples_dir, f"{len(ok)} of {len(rows)} sampled meshes decoded (faces: {faces})"

@@ -113,3 +113,70 @@ def test_ingest_default_preset_sorts_the_demo_corpus(corpus, tmp_path):
     assert reason[corpus.duplicate[0]] == "duplicate"
     assert all(reason[rel] for rel in corpus.broken)
     assert manifest["counts"]["discovered"] == len(corpus.labels()) + 1  # + labels.csv
+
+
+@pytest.mark.slow
+def test_run_demo_runs_every_stage(tmp_path):
+    """The demo end to end (2 training steps, few points, short samples): every stage writes."""
+    import json
+
+    from bptdata.demo import render_results, run_demo
+
+    out = tmp_path / "demo"
+    lines: list[str] = []
+    results = run_demo(out, train_steps=2, num_points=2048, max_tokens=200, log=lines.append)
+    table = render_results(results)
+    stages = [r.stage for r in results]
+    assert stages[:5] == ["corpus", "ingest", "stats (meshes)", "tokenize", "stats (train)"]
+    assert all(r.ran for r in results[:5]), table
+    assert (out / "meshes" / "manifest.json").exists()
+    assert (out / "train" / "manifest.json").exists()
+    assert (out / "report-meshes" / "index.html").exists()
+    assert (out / "report-train" / "index.html").exists()
+    assert sum(line.startswith("[demo]") for line in lines) == len(results)
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        assert "skipped" in table
+        return
+    assert stages[5:] == ["train", "sample", "eval"] and all(r.ran for r in results), table
+    assert sorted(p.name for p in (out / "samples").glob("*.obj")) == [
+        "chair-00.obj",
+        "table-01.obj",
+    ]
+    ev = json.loads((out / "eval.json").read_text())
+    assert ev["evaluated"] == 2 and ev["failed"] == 0
+    assert json.loads((out / "DEMO.json").read_text())["outputs"] == [
+        "corpus",
+        "eval.json",
+        "meshes",
+        "report-meshes",
+        "report-train",
+        "run",
+        "samples",
+        "train",
+    ]
+
+
+def test_demo_refuses_a_folder_it_did_not_write(tmp_path):
+    from click.testing import CliRunner
+
+    from bptdata.cli import main
+
+    (tmp_path / "precious.txt").write_text("keep me")
+    res = CliRunner().invoke(main, ["demo", "--out", str(tmp_path)])
+    assert res.exit_code != 0 and "not written by bptdata demo" in res.output
+    assert (tmp_path / "precious.txt").read_text() == "keep me"
+
+
+def test_demo_replaces_its_own_earlier_outputs(tmp_path):
+    import json
+
+    from bptdata.demo import DEMO_MARKER, _clear_previous
+
+    (tmp_path / "meshes").mkdir()
+    (tmp_path / "meshes" / "x").write_text("old")
+    (tmp_path / "mine.txt").write_text("not the demo's")
+    (tmp_path / DEMO_MARKER).write_text(json.dumps({"outputs": ["meshes"]}))
+    _clear_previous(tmp_path)
+    assert not (tmp_path / "meshes").exists() and (tmp_path / "mine.txt").exists()
