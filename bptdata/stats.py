@@ -10,6 +10,7 @@ turns it into an HTML page.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections import Counter
@@ -72,24 +73,51 @@ class _Hist:
         self.lo = min(self.lo, float(x.min()))
         self.hi = max(self.hi, float(x.max()))
 
+    def merge(self, other: _Hist) -> None:
+        self.counts += other.counts
+        self.n += other.n
+        self.total += other.total
+        self.lo = min(self.lo, other.lo)
+        self.hi = max(self.hi, other.hi)
 
-class _Reservoir:
-    """Algorithm R: a uniform sample of at most ``size`` items of a stream, seeded."""
 
-    def __init__(self, size: int, rng: np.random.Generator):
+def sample_key(seed: int, *parts) -> int:
+    """A 64-bit pseudo-random key for an item, from the seed and the item's identity."""
+    h = hashlib.blake2b(repr((seed, *parts)).encode(), digest_size=8)
+    return int.from_bytes(h.digest(), "little")
+
+
+class _BottomK:
+    """The ``size`` items with the smallest keys: a uniform sample that merges exactly.
+
+    Keys come from :func:`sample_key` of each item's identity, so the sample is the same
+    however the stream is split between workers and in whatever order the parts are merged.
+    """
+
+    def __init__(self, size: int):
         self.size = size
-        self.rng = rng
-        self.items: list = []
+        self.items: list[tuple[int, object]] = []
         self.seen = 0
 
-    def add(self, item) -> None:
+    def add(self, key: int, item) -> None:
         self.seen += 1
-        if len(self.items) < self.size:
-            self.items.append(item)
-            return
-        j = int(self.rng.integers(0, self.seen))
-        if j < self.size:
-            self.items[j] = item
+        self.items.append((key, item))
+        if len(self.items) >= 2 * self.size + 64:
+            self._prune()
+
+    def _prune(self) -> None:
+        self.items.sort(key=lambda kv: kv[0])
+        del self.items[self.size :]
+
+    def merge(self, other: _BottomK) -> None:
+        self.seen += other.seen
+        self.items.extend(other.items)
+        self._prune()
+
+    def values(self) -> list:
+        """The sample, in key order."""
+        self._prune()
+        return [item for _, item in self.items]
 
 
 def _summary(hist: _Hist, sample: np.ndarray, exact: bool) -> dict:
@@ -164,6 +192,159 @@ def _input_kind(manifest: dict, schema: pa.Schema | None) -> str:
     return "meshes"
 
 
+class _State:
+    """What one shard (or several, merged) contributes: additive sums and bounded samples."""
+
+    def __init__(self, max_t: int, reservoir: int, samples: int):
+        self.hists = {
+            "faces": _Hist(_SIZE_EDGES),
+            "vertices": _Hist(_SIZE_EDGES),
+            "tokens": _Hist(_SIZE_EDGES),
+            "ratio": _Hist(_RATIO_EDGES),
+        }
+        self.per_mesh = _BottomK(reservoir)  # (faces, vertices, tokens)
+        self.kept = _BottomK(samples)
+        self.within = Counter()
+        self.totals = Counter()  # faces, vertices, tokens, rows
+        self.cmp = Counter()  # compared, faces, errors, tokens:<name>
+        self.cmp_ratio = {n: 0.0 for n in COMPARISON}
+        self.avd_s = {n: np.zeros(max_t) for n in AVD_TOKENIZERS}
+        self.avd_c = {n: np.zeros(max_t, dtype=np.int64) for n in AVD_TOKENIZERS}
+        self.avd_m = {n: np.zeros(max_t) for n in AVD_TOKENIZERS}
+        self.avd_mn = {n: np.zeros(max_t, dtype=np.int64) for n in AVD_TOKENIZERS}
+        self.warnings: list[str] = []
+
+    def merge(self, o: _State) -> None:
+        for k, h in self.hists.items():
+            h.merge(o.hists[k])
+        self.per_mesh.merge(o.per_mesh)
+        self.kept.merge(o.kept)
+        self.within.update(o.within)
+        self.totals.update(o.totals)
+        self.cmp.update(o.cmp)
+        for n in COMPARISON:
+            self.cmp_ratio[n] += o.cmp_ratio[n]
+        for n in AVD_TOKENIZERS:
+            self.avd_s[n] += o.avd_s[n]
+            self.avd_c[n] += o.avd_c[n]
+            self.avd_m[n] += o.avd_m[n]
+            self.avd_mn[n] += o.avd_mn[n]
+        room = max(0, 5 - len(self.warnings))
+        self.warnings.extend(o.warnings[:room])
+
+
+def shard_state(
+    shard: str,
+    kind: str,
+    *,
+    compare: bool = True,
+    max_t: int = tk.AVD_MAX_T,
+    reservoir: int = RESERVOIR,
+    samples: int = 24,
+    batch_rows: int = 64,
+    seed: int = 0,
+    max_rows: int | None = None,
+) -> _State:
+    """The statistics of one shard's first ``max_rows`` rows (all when None), streamed."""
+    shard = Path(shard)
+    st = _State(max_t, reservoir, samples)
+    cols = ["uid", "source", "vertices", "faces"] + (["tokens"] if kind == "train" else [])
+    pf = pq.ParquetFile(shard)
+    missing = [c for c in cols if c not in pf.schema_arrow.names]
+    if missing:
+        raise DatasetError(f"{shard}: no column(s) {missing} for a {kind} dataset")
+    row0 = 0
+    for batch in pf.iter_batches(batch_size=batch_rows, columns=cols):
+        if max_rows is not None and row0 >= max_rows:
+            break
+        n = batch.num_rows if max_rows is None else min(batch.num_rows, max_rows - row0)
+        verts = column_to_arrays(batch.column("vertices"), np.int16)
+        faces = column_to_arrays(batch.column("faces"), np.int32)
+        toks = _list_column(batch.column("tokens")) if kind == "train" else None
+        uids = batch.column("uid").to_pylist()
+        sources = batch.column("source").to_pylist()
+        nf = np.zeros(n, np.int64)
+        nv = np.zeros(n, np.int64)
+        nt = np.zeros(n, np.int64)
+        for i in range(n):
+            v, f = verts[i], faces[i]
+            t = toks[i] if toks is not None else encode(v, f)
+            nf[i], nv[i], nt[i] = len(f), len(v), len(t)
+            row = row0 + i
+            key = sample_key(seed, shard.name, row)
+            st.per_mesh.add(key, (int(nf[i]), int(nv[i]), int(nt[i])))
+            st.kept.add(
+                sample_key(seed, "kept", shard.name, row),
+                {
+                    "uid": uids[i],
+                    "source": sources[i],
+                    "shard": shard.name,
+                    "row": row,
+                    "num_faces": int(nf[i]),
+                    "num_tokens": int(nt[i]),
+                },
+            )
+            if compare and len(f):
+                try:
+                    res = compare_mesh(v, f, tokens=t, max_t=max_t)
+                except ValueError as exc:  # stored tokens that do not match the mesh
+                    st.cmp["errors"] += 1
+                    if len(st.warnings) < 5:
+                        st.warnings.append(f"{shard.name} row {row} {uids[i]}: not compared: {exc}")
+                    continue
+                st.cmp["compared"] += 1
+                st.cmp["faces"] += len(f)
+                for name, (n_tok, s, c) in res.items():
+                    st.cmp["tokens:" + name] += n_tok
+                    st.cmp_ratio[name] += n_tok / (9 * len(f))
+                    if s is not None:
+                        st.avd_s[name] += s
+                        st.avd_c[name] += c
+                        curve = tk.avd_curve(s, c)
+                        ok = ~np.isnan(curve)
+                        st.avd_m[name][ok] += curve[ok]
+                        st.avd_mn[name] += ok
+        st.hists["faces"].add(nf)
+        st.hists["vertices"].add(nv)
+        st.hists["tokens"].add(nt)
+        has = nf > 0
+        st.hists["ratio"].add(nt[has] / (9 * nf[has]))
+        for label, lim in TOKEN_LIMITS.items():
+            st.within[label] += int((nt <= lim).sum())
+        st.totals.update(
+            {"faces": int(nf.sum()), "vertices": int(nv.sum()), "tokens": int(nt.sum()), "rows": n}
+        )
+        row0 += batch.num_rows
+    return st
+
+
+def _shard_job(args: tuple) -> _State:
+    shard, kind, kw = args
+    return shard_state(shard, kind, **kw)
+
+
+def _states(jobs: list[tuple], workers: int):
+    """Per-shard states in shard order; with workers > 1, from a process pool (bounded window)."""
+    if workers <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            yield _shard_job(job)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    window = 2 * workers
+    # fork, as bptdata.engine does: start-up stays cheap
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as pool:
+        pending = [pool.submit(_shard_job, j) for j in jobs[:window]]
+        nxt = len(pending)
+        while pending:
+            st = pending.pop(0).result()  # in shard order: merging is then deterministic
+            if nxt < len(jobs):
+                pending.append(pool.submit(_shard_job, jobs[nxt]))
+                nxt += 1
+            yield st
+
+
 def compute_stats(
     dataset_dir: str | os.PathLike,
     *,
@@ -175,6 +356,7 @@ def compute_stats(
     batch_rows: int = 64,
     seed: int = 0,
     limit: int | None = None,
+    workers: int = 1,
 ) -> dict:
     """Statistics of a meshes or training dataset, streaming its shards.
 
@@ -184,19 +366,22 @@ def compute_stats(
         A finished dataset folder (``manifest.json``, shards, ``rejects.parquet``).
     compare : bool
         Also run the comparison tokenizers (:data:`COMPARISON`) and AVD@t on every kept mesh
-        (the slow part: AMT and, for a meshes dataset, BPT are per-face Python loops).
+        (the slow part: AMT is a per-face Python loop, AVD@t is 64 distances per vertex).
     max_t : int
         AVD@t is computed for t = 1..max_t.
     reservoir : int
         Per-mesh values kept for quantiles and scatter plots (exact up to this many meshes).
     samples, reject_samples : int
-        Kept rows, and rejects per reason, sampled (seeded, uniform) for thumbnails.
+        Kept rows, and rejects per reason, sampled uniformly for thumbnails.
     batch_rows : int
-        Rows per Arrow batch read; memory is bounded by this many meshes plus the reservoirs.
+        Rows per Arrow batch read; memory is bounded by this many meshes plus the samples
+        (per worker).
     seed : int
-        Seed of the reservoirs.
+        Seed of the samples (each row's sample key hashes the seed and the row's place).
     limit : int, optional
         Read only the first ``limit`` kept rows (a quick look at a huge dataset).
+    workers : int
+        Processes reading shards in parallel; the result is the same for any number.
 
     Returns
     -------
@@ -215,111 +400,40 @@ def compute_stats(
     root = Path(dataset_dir)
     manifest = load_manifest(root)
     shards = shard_paths(root)
-    rng = np.random.default_rng(seed)
     warnings: list[str] = []
-
     schema = pq.read_schema(shards[0]) if shards else None
     kind = _input_kind(manifest, schema)
-    cols = ["uid", "source", "vertices", "faces"]
-    if kind == "train":
-        cols += ["tokens"]
-    if schema is not None:
-        missing = [c for c in cols if c not in schema.names]
-        if missing:
-            raise DatasetError(f"{shards[0]}: no column(s) {missing} for a {kind} dataset")
 
-    hists = {
-        "faces": _Hist(_SIZE_EDGES),
-        "vertices": _Hist(_SIZE_EDGES),
-        "tokens": _Hist(_SIZE_EDGES),
-        "ratio": _Hist(_RATIO_EDGES),
-    }
-    per_mesh = _Reservoir(reservoir, rng)  # (faces, vertices, tokens) per mesh
-    kept_sample = _Reservoir(samples, rng)
-    within = Counter()
-    tot_faces = tot_vertices = tot_tokens = 0
-    cmp_tokens = Counter()
-    cmp_ratio_sum = Counter()
-    avd_s = {n: np.zeros(max_t) for n in AVD_TOKENIZERS}
-    avd_c = {n: np.zeros(max_t, dtype=np.int64) for n in AVD_TOKENIZERS}
-    avd_macro = {n: np.zeros(max_t) for n in AVD_TOKENIZERS}
-    avd_macro_n = {n: np.zeros(max_t, dtype=np.int64) for n in AVD_TOKENIZERS}
-    rows = 0
-    compared = 0
-    cmp_errors = 0
-    cmp_faces = 0
-
-    done = False
+    kw = dict(
+        compare=compare,
+        max_t=max_t,
+        reservoir=reservoir,
+        samples=samples,
+        batch_rows=batch_rows,
+        seed=seed,
+    )
+    jobs = []
+    left = limit
+    rows_of = {s["path"]: s.get("rows") for s in manifest.get("shards", [])}
     for shard in shards:
-        if done:
+        if left is not None and left <= 0:
             break
-        pf = pq.ParquetFile(shard)
-        row_in_shard = 0
-        for batch in pf.iter_batches(batch_size=batch_rows, columns=cols):
-            verts = column_to_arrays(batch.column("vertices"), np.int16)
-            faces = column_to_arrays(batch.column("faces"), np.int32)
-            toks = _list_column(batch.column("tokens")) if kind == "train" else None
-            uids = batch.column("uid").to_pylist()
-            sources = batch.column("source").to_pylist()
-            for i in range(batch.num_rows):
-                if limit is not None and rows >= limit:
-                    done = True
-                    break
-                v, f = verts[i], faces[i]
-                t = toks[i] if toks is not None else encode(v, f)
-                nf, nv, nt = len(f), len(v), len(t)
-                tot_faces += nf
-                tot_vertices += nv
-                tot_tokens += nt
-                ratio = nt / (9 * nf) if nf else 0.0
-                hists["faces"].add([nf])
-                hists["vertices"].add([nv])
-                hists["tokens"].add([nt])
-                if nf:
-                    hists["ratio"].add([ratio])
-                for label, lim in TOKEN_LIMITS.items():
-                    within[label] += nt <= lim
-                per_mesh.add((nf, nv, nt))
-                kept_sample.add(
-                    {
-                        "uid": uids[i],
-                        "source": sources[i],
-                        "shard": shard.name,
-                        "row": row_in_shard + i,
-                        "num_faces": nf,
-                        "num_tokens": nt,
-                    }
-                )
-                if compare and nf:
-                    try:
-                        res = compare_mesh(v, f, tokens=t, max_t=max_t)
-                    except ValueError as exc:  # tokens that do not match the mesh
-                        cmp_errors += 1
-                        if cmp_errors <= 5:
-                            warnings.append(f"{shard.name} {uids[i]}: not compared: {exc}")
-                        res = None
-                if compare and nf and res is not None:
-                    compared += 1
-                    cmp_faces += nf
-                    for name, (n_tok, s, c) in res.items():
-                        cmp_tokens[name] += n_tok
-                        cmp_ratio_sum[name] += n_tok / (9 * nf)
-                        if s is not None:
-                            avd_s[name] += s
-                            avd_c[name] += c
-                            curve = tk.avd_curve(s, c)
-                            ok = ~np.isnan(curve)
-                            avd_macro[name][ok] += curve[ok]
-                            avd_macro_n[name] += ok
-                rows += 1
-            row_in_shard += batch.num_rows
-            if done:
-                break
+        jobs.append((str(shard), kind, dict(kw, max_rows=left)))
+        if left is not None:
+            n = rows_of.get(shard.name)
+            left -= n if n is not None else pq.ParquetFile(shard).metadata.num_rows
+    st = _State(max_t, reservoir, samples)
+    for part in _states(jobs, workers):
+        st.merge(part)
+    warnings.extend(st.warnings)
+    if st.cmp["errors"] > len(st.warnings):
+        warnings.append(f"{st.cmp['errors']} meshes not compared in all")
+    rows = st.totals["rows"]
 
     # rejects, streamed
     rej_reasons: Counter = Counter()
     rej_stages: dict[str, Counter] = {}
-    rej_samples: dict[str, _Reservoir] = {}
+    rej_samples: dict[str, _BottomK] = {}
     rej_rows = 0
     rej_path = root / REJECTS
     if rej_path.exists():
@@ -335,8 +449,11 @@ def compute_stats(
                 rej_reasons[reason] += 1
                 rej_stages.setdefault(stage, Counter())[reason] += 1
                 if reason not in rej_samples:
-                    rej_samples[reason] = _Reservoir(reject_samples, rng)
-                rej_samples[reason].add({"source": src, "stage": stage, "detail": detail})
+                    rej_samples[reason] = _BottomK(reject_samples)
+                rej_samples[reason].add(
+                    sample_key(seed, "reject", rej_rows),
+                    {"source": src, "stage": stage, "detail": detail},
+                )
     else:
         warnings.append(f"{rej_path}: missing; reject counts come from the manifest only")
 
@@ -346,44 +463,47 @@ def compute_stats(
     if rej_path.exists() and "rejected" in mc and mc["rejected"] != rej_rows:
         warnings.append(f"manifest says {mc['rejected']} rejected, {REJECTS} holds {rej_rows}")
 
-    pm = np.asarray(per_mesh.items, dtype=np.float64).reshape(-1, 3)
-    exact = per_mesh.seen <= per_mesh.size
+    pm = np.asarray(st.per_mesh.values(), dtype=np.float64).reshape(-1, 3)
+    exact = st.per_mesh.seen <= st.per_mesh.size
     pm_ratio = np.where(pm[:, 0] > 0, pm[:, 2] / (9 * np.maximum(pm[:, 0], 1)), 0.0)
+    h = st.hists
     distributions = {
-        "faces": _summary(hists["faces"], pm[:, 0], exact),
-        "vertices": _summary(hists["vertices"], pm[:, 1], exact),
-        "tokens": _summary(hists["tokens"], pm[:, 2], exact),
-        "ratio": _summary(hists["ratio"], pm_ratio[pm[:, 0] > 0], exact),
+        "faces": _summary(h["faces"], pm[:, 0], exact),
+        "vertices": _summary(h["vertices"], pm[:, 1], exact),
+        "tokens": _summary(h["tokens"], pm[:, 2], exact),
+        "ratio": _summary(h["ratio"], pm_ratio[pm[:, 0] > 0], exact),
     }
 
+    compared, cmp_faces = st.cmp["compared"], st.cmp["faces"]
     table = []
+    avd = {"t": list(range(1, max_t + 1)), "pairs": {}, "meshes": {}}
     if compare and compared:
         for name in COMPARISON:
+            n_tok = st.cmp["tokens:" + name]
             table.append(
                 {
                     "name": name,
                     "label": LABELS[name],
-                    "tokens": int(cmp_tokens[name]),
-                    "ratio": cmp_tokens[name] / (9 * cmp_faces),
-                    "mean_ratio": cmp_ratio_sum[name] / compared,
+                    "tokens": int(n_tok),
+                    "ratio": n_tok / (9 * cmp_faces),
+                    "mean_ratio": st.cmp_ratio[name] / compared,
                     "paper": PAPER_RATIOS.get(name.removesuffix("_zyx")),
                 }
             )
-    avd = {"t": list(range(1, max_t + 1)), "pairs": {}, "meshes": {}}
-    if compare and compared:
         for name in AVD_TOKENIZERS:
-            avd["pairs"][name] = _nan_to_none(tk.avd_curve(avd_s[name], avd_c[name]))
-            with np.errstate(invalid="ignore", divide="ignore"):
-                macro = avd_macro[name] / np.where(avd_macro_n[name] > 0, avd_macro_n[name], 1)
-            macro[avd_macro_n[name] == 0] = np.nan
+            avd["pairs"][name] = _nan_to_none(tk.avd_curve(st.avd_s[name], st.avd_c[name]))
+            n = st.avd_mn[name]
+            macro = st.avd_m[name] / np.where(n > 0, n, 1)
+            macro[n == 0] = np.nan
             avd["meshes"][name] = _nan_to_none(macro)
 
+    tot_faces = st.totals["faces"]
     return {
         "dataset": str(root),
         "kind": kind,
         "manifest": {
             "stage": manifest.get("stage"),
-            "version": manifest.get("version"),
+            "version": manifest.get("version", manifest.get("bptdata_version")),
             "inputs": manifest.get("inputs"),
         },
         "counts": {
@@ -395,9 +515,13 @@ def compute_stats(
             "rejects_read": rej_rows,
             "by_stage": {s: dict(sorted(c.items())) for s, c in sorted(rej_stages.items())},
         },
-        "totals": {"faces": tot_faces, "vertices": tot_vertices, "tokens": tot_tokens},
+        "totals": {
+            "faces": tot_faces,
+            "vertices": st.totals["vertices"],
+            "tokens": st.totals["tokens"],
+        },
         "ratio": {
-            "total": tot_tokens / (9 * tot_faces) if tot_faces else None,
+            "total": st.totals["tokens"] / (9 * tot_faces) if tot_faces else None,
             "per_mesh": distributions["ratio"],
         },
         "distributions": distributions,
@@ -405,12 +529,17 @@ def compute_stats(
             {
                 "label": label,
                 "limit": lim,
-                "meshes": int(within[label]),
-                "share": within[label] / rows if rows else None,
+                "meshes": int(st.within[label]),
+                "share": st.within[label] / rows if rows else None,
             }
             for label, lim in TOKEN_LIMITS.items()
         ],
-        "tokenizers": {"meshes": compared, "faces": cmp_faces, "errors": cmp_errors, "rows": table},
+        "tokenizers": {
+            "meshes": compared,
+            "faces": cmp_faces,
+            "errors": st.cmp["errors"],
+            "rows": table,
+        },
         "avd": avd,
         "scatter": {
             "faces": pm[:, 0].astype(np.int64).tolist(),
@@ -418,13 +547,14 @@ def compute_stats(
             "ratio": pm_ratio.tolist(),
         },
         "samples": {
-            "kept": kept_sample.items,
-            "rejected": {r: s.items for r, s in sorted(rej_samples.items())},
+            "kept": st.kept.values(),
+            "rejected": {r: s.values() for r, s in sorted(rej_samples.items())},
         },
         "config": {
             "compare": compare,
             "max_t": max_t,
             "reservoir": reservoir,
+            "samples": samples,
             "seed": seed,
             "limit": limit,
         },

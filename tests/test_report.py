@@ -95,10 +95,11 @@ def test_report_files(report_case):
     rej = [s for s in srcs if "reject-" in s]
     assert len(kept) == 4
     # dense and tiny re-loaded from the asset folder; broken, gone and the load reject: none
-    assert sorted(Path(s).name for s in rej) == [
-        "reject-overtessellated-00.png",
-        "reject-too_few_faces-00.png",
+    assert sorted(Path(s).name.rsplit("-", 1)[0] for s in rej) == [
+        "reject-overtessellated",
+        "reject-too_few_faces",
     ]
+    assert re.search(r"reject-too_few_faces-\d\d.png' alt='tiny.obj'", page)
     assert "no thumbnail: source file not found" in page
     assert "no thumbnail: could not re-load broken.obj" in page
     assert "no thumbnail: rejected at load: not re-loaded" in page

@@ -185,6 +185,21 @@ def test_reservoir_bounds_and_limit(tmp_path):
     assert part["counts"]["rows_read"] == 10
 
 
+@pytest.mark.slow
+def test_workers_give_the_same_result(tmp_path):
+    meshes = [(f"g{i}.obj", *grid_mesh(1 + i % 5, 1 + i % 3, scale=1 + i % 3)) for i in range(120)]
+    rejects = [
+        {"source": f"r{i}.obj", "stage": "filter", "reason": f"reason_{i % 3}", "detail": ""}
+        for i in range(20)
+    ]
+    d = write_dataset(tmp_path / "ds", meshes, "meshes", rejects, unit_rows=30)
+    one = compute_stats(d, reservoir=100, samples=5, workers=1)
+    two = compute_stats(d, reservoir=100, samples=5, workers=2)
+    assert json.dumps(one) == json.dumps(two)
+    assert len(one["scatter"]["faces"]) == 100 and one["counts"]["rows_read"] == 120
+    assert compute_stats(d, compare=False, limit=45, workers=2)["counts"]["rows_read"] == 45
+
+
 def test_not_a_dataset(tmp_path):
     from bptdata.dataset import DatasetError
 
