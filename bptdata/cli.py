@@ -230,7 +230,14 @@ def ingest(sources, out, pipeline, workers, engine, address):
 @click.option("--limit", type=int, help="Read only the first LIMIT kept meshes.")
 @click.option("--samples", default=24, show_default=True, help="Kept meshes shown as thumbnails.")
 @click.option("--seed", default=0, show_default=True, help="Seed of the sampled meshes.")
-def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed):
+@click.option(
+    "--workers",
+    default=1,
+    show_default=True,
+    type=click.IntRange(1),
+    help="Processes reading shards in parallel (same result for any number).",
+)
+def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed, workers):
     """Statistics of a meshes or training DATASET: outcomes, sizes, compression, AVD@t.
 
     \b
@@ -247,7 +254,12 @@ def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed):
 
     try:
         result = compute_stats(
-            dataset, compare=not no_compare, limit=limit, samples=samples, seed=seed
+            dataset,
+            compare=not no_compare,
+            limit=limit,
+            samples=samples,
+            seed=seed,
+            workers=workers,
         )
     except DatasetError as exc:
         raise click.ClickException(str(exc)) from exc
