@@ -58,8 +58,10 @@ from .record import MeshRecord, Reject
 from .sandbox import close_sandboxes, get_sandbox
 from .schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
 
-#: the columns of a meshes-dataset shard: schema.MESH_FIELDS then the metrics
-MESHES_SCHEMA = pa.schema(MESH_FIELDS + METRIC_FIELDS)
+#: provenance columns after the metrics
+SOURCE_FIELDS = [pa.field("file_sha256", pa.string())]  # sha256 of the input file's bytes
+#: the columns of a meshes-dataset shard: schema.MESH_FIELDS, the metrics, provenance
+MESHES_SCHEMA = pa.schema(MESH_FIELDS + METRIC_FIELDS + SOURCE_FIELDS)
 STAGE_DIR = "_stage"
 #: per-file timing counters (seconds), summed over a unit
 STAGES = ("load", "quantize", "metrics", "filter", "ipc", "write")
@@ -193,7 +195,12 @@ def process_file(path: str, cfg: Pipeline) -> dict:
         return _reject("load", "unsafe_reference", "refused: " + "; ".join(refused))
     t["load"] = clock() - start
     start = clock()
-    q = preprocess(raw.vertices, raw.faces, cfg.quantize.bits, cfg.quantize.drop_duplicate_faces)
+    try:
+        q = preprocess(
+            raw.vertices, raw.faces, cfg.quantize.bits, cfg.quantize.drop_duplicate_faces
+        )
+    except MemoryError:
+        return _reject("quantize", "out_of_memory", "over the memory limit while quantizing", t=t)
     t["quantize"] = clock() - start
     if len(q.faces) == 0:
         return _reject(
@@ -217,6 +224,8 @@ def process_file(path: str, cfg: Pipeline) -> dict:
             cfg.metrics.topology,
             cfg.metrics.decimate_max_edge_cv,
         )
+    except MemoryError:
+        return _reject("metrics", "out_of_memory", "over the memory limit while measuring", t=t)
     except Exception as exc:  # a native metric library failing on odd input
         return _reject("metrics", "metrics_error", f"{type(exc).__name__}: {exc}", t=t)
     m["refused_references"] = len(refused)
@@ -226,6 +235,8 @@ def process_file(path: str, cfg: Pipeline) -> dict:
     start = clock()
     verdict = apply_filters(m, cfg.filters)
     uid = mesh_uid(q.vertices, q.faces)
+    with open(path, "rb") as fh:
+        m["file_sha256"] = hashlib.file_digest(fh, "sha256").hexdigest()
     t["filter"] = clock() - start
     if verdict:
         return _reject("filter", verdict[0], verdict[1], m, t)
@@ -251,14 +262,15 @@ def records_table(records: list[MeshRecord]) -> pa.Table | None:
         "num_vertices": pa.array([len(r.vertices) for r in records], pa.int32()),
         "num_faces": pa.array([len(r.faces) for r in records], pa.int32()),
     }
-    for f in METRIC_FIELDS:
+    for f in METRIC_FIELDS + SOURCE_FIELDS:
         cols[f.name] = pa.array([r.metrics[f.name] for r in records], f.type, from_pandas=True)
     return pa.table(cols, schema=MESHES_SCHEMA)
 
 
 def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline) -> dict:
     """Process one unit's files and write them to the staging dataset ``stage`` (engine fn)."""
-    box = get_sandbox(cfg.load.max_memory_mb)
+    preload = ("fast_simplification",) + (("pymeshlab",) if cfg.metrics.topology else ())
+    box = get_sandbox(cfg.load.max_memory_mb, preload)
     records: list[MeshRecord] = []
     rejects: list[dict] = []
     t: Counter = Counter()
@@ -359,7 +371,7 @@ def commit_units(out: Path, stage: Path, units: list[Unit], dedup: bool) -> int:
         found += len(dup_rows)
         table = pq.read_table(shard)
         rejects = pq.read_table(stage / UNITS_DIR / f"rejects-{i:05d}.parquet").to_pylist()
-        names = ["uid", "num_vertices", "num_faces", *METRIC_NAMES]
+        names = ["uid", "num_vertices", "num_faces", *METRIC_NAMES, "file_sha256"]
         picked = table.select(["source", *names]).take(pa.array([j for j, _ in dup_rows]))
         for r, (_, detail) in zip(picked.to_pylist(), dup_rows):
             metrics = {k: r[k] for k in names}

@@ -26,7 +26,14 @@ class Outcome:
     detail: str = ""
 
 
-def _serve(conn, max_memory_mb: int) -> None:
+def _serve(conn, max_memory_mb: int, preload: tuple[str, ...] = ()) -> None:
+    import importlib
+
+    for name in preload:  # native modules map their code before the memory limit applies
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            pass
     if max_memory_mb > 0:
         try:
             import resource
@@ -78,10 +85,13 @@ class Sandbox:
     ----------
     max_memory_mb : int
         Address-space limit of the child (``RLIMIT_AS``); 0 for none.
+    preload : tuple of str
+        Modules the child imports before the limit applies (native extensions need room to map).
     """
 
-    def __init__(self, max_memory_mb: int = 0):
+    def __init__(self, max_memory_mb: int = 0, preload: tuple[str, ...] = ()):
         self.max_memory_mb = max_memory_mb
+        self.preload = tuple(preload)
         self._proc = None
         self._conn = None
         self.restarts = 0
@@ -89,7 +99,9 @@ class Sandbox:
     def _start(self) -> None:
         ctx = mp.get_context("fork")
         parent, child = ctx.Pipe(duplex=True)
-        proc = ctx.Process(target=_serve, args=(child, self.max_memory_mb), daemon=True)
+        proc = ctx.Process(
+            target=_serve, args=(child, self.max_memory_mb, self.preload), daemon=True
+        )
         proc.start()
         child.close()
         self._proc, self._conn = proc, parent
@@ -171,15 +183,15 @@ class Sandbox:
                     yield Outcome("error", detail=value)
 
 
-_SANDBOXES: dict[tuple[int, int], Sandbox] = {}
+_SANDBOXES: dict[tuple, Sandbox] = {}
 
 
-def get_sandbox(max_memory_mb: int = 0) -> Sandbox:
-    """This process's sandbox (one per process and memory limit; a forked process gets its own)."""
-    key = (os.getpid(), max_memory_mb)
+def get_sandbox(max_memory_mb: int = 0, preload: tuple[str, ...] = ()) -> Sandbox:
+    """This process's sandbox (one per process and settings; a forked process gets its own)."""
+    key = (os.getpid(), max_memory_mb, tuple(preload))
     box = _SANDBOXES.get(key)
     if box is None:
-        box = _SANDBOXES[key] = Sandbox(max_memory_mb)
+        box = _SANDBOXES[key] = Sandbox(max_memory_mb, preload)
     return box
 
 

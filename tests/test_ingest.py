@@ -153,6 +153,7 @@ def test_rows_are_valid_quantized_meshes(corpus_run):
         assert r["num_vertices"] == len(v) and r["num_faces"] == len(f)
         assert "/" in r["source"] or "." in r["source"]
         assert "\\" not in r["source"] and not os.path.isabs(r["source"])
+        assert r["file_sha256"] == sha256_file(CORPUS / r["source"])
 
 
 def test_reference_preset_equals_golden(reference_run):

@@ -220,3 +220,18 @@ def test_sandbox_memory_limit():
         assert box.call(_add, (1, 2), 10).value == 3
     finally:
         box.close()
+
+
+def test_memory_exhaustion_costs_one_file(tmp_path):
+    root = tmp_path / "in"
+    root.mkdir()
+    trimesh.creation.box().export(root / "box.obj")
+    trimesh.creation.icosphere(subdivisions=7).export(root / "huge.ply")  # 327,680 faces
+    pipe = tmp_path / "tight.toml"
+    # below what the forked child already maps: every sizeable new allocation fails
+    pipe.write_text("[load]\nmax_memory_mb = 1\n")
+    m = ingest([root], tmp_path / "out", pipe)
+    rejects = {r["source"]: r["reason"] for r in read_rejects(tmp_path / "out").to_pylist()}
+    assert rejects["huge.ply"] in ("out_of_memory", "crashed")
+    assert {r["source"] for r in iter_records(tmp_path / "out", ["source"])} == {"box.obj"}
+    assert m["counts"]["kept"] == 1
