@@ -208,9 +208,17 @@ def _plots(stats: dict, img: Path) -> list[tuple[str, str]]:
     if avd:
         fig, ax = plt.subplots(figsize=(5.5, 3.5))
         t = stats["avd"]["t"]
+        colors = {"vanilla": "#4c72b0", "amt": "#dd8452", "bpt": "#55a868"}
         for name, curve in avd.items():
             y = [np.nan if c is None else c for c in curve]
-            ax.plot(t, y, label=LABELS[name], ls="--" if name.endswith("_zyx") else "-")
+            base = name.removesuffix("_zyx")
+            ax.plot(
+                t,
+                y,
+                label=LABELS[name] + ("" if name != base or base == "bpt" else ", reference order"),
+                ls="--" if name != base else "-",
+                color=colors.get(base),
+            )
         ax.set_xlabel("t (previous vertices)")
         ax.set_ylabel("AVD@t (quantized units)")
         ax.legend(fontsize=7)
