@@ -22,6 +22,7 @@ Example
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -92,13 +93,16 @@ def _has_extension(name: str, extensions: tuple[str, ...]) -> bool:
     return any(low.endswith("." + e) for e in extensions)
 
 
-def discover(roots: list[str], cfg: DiscoverConfig, max_file_bytes: int) -> tuple[list, str]:
+def discover(
+    roots: list[str], cfg: DiscoverConfig, max_file_bytes: int, exclude: tuple[str, ...] = ()
+) -> tuple[list, str]:
     """Every entry under ``roots``, sorted, as unit items, and a fingerprint of what was seen.
 
     An item is ``[root_index, relative_posix_path, reason, detail]``: ``reason`` is ``""`` for
     a file to load, else why it is rejected without being opened (``unsupported_format``,
     ``not_a_file``, ``symlink_loop``, ``broken_symlink``, ``unsafe_reference``, ``empty_file``,
-    ``too_large_file``). Symlinked folders are not followed. Nothing under a root is skipped.
+    ``too_large_file``, ``bad_filename``). Symlinked folders are not followed. Nothing under a
+    root is skipped except the folders in ``exclude`` (real paths: the output folder).
     """
     items: list = []
     seen = hashlib.sha256()
@@ -112,7 +116,7 @@ def discover(roots: list[str], cfg: DiscoverConfig, max_file_bytes: int) -> tupl
             try:
                 real = os.path.realpath(path, strict=True)
             except OSError as exc:
-                if exc.errno == 40:  # ELOOP
+                if exc.errno == errno.ELOOP:
                     return add(ri, rel, "symlink_loop", "symlink resolves to itself")
                 return add(ri, rel, "broken_symlink", f"symlink target missing ({exc.strerror})")
             except RuntimeError:
@@ -143,9 +147,17 @@ def discover(roots: list[str], cfg: DiscoverConfig, max_file_bytes: int) -> tupl
             return add(ri, prefix.rstrip("/") or ".", "load_error", f"cannot list: {exc.strerror}")
         for e in entries:
             rel = prefix + e.name
+            try:
+                rel.encode("utf-8")
+            except UnicodeEncodeError:  # Parquet strings are UTF-8: say so, never crash
+                safe = rel.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+                add(ri, safe, "bad_filename", "the name is not valid UTF-8 (not read)")
+                continue
             if e.is_symlink():
                 visit_file(ri, root_real, e.path, rel, True)
             elif e.is_dir(follow_symlinks=False):
+                if os.path.realpath(e.path) in exclude:
+                    continue  # the dataset being written, inside an input folder
                 if _has_extension(e.name, cfg.extensions):
                     add(ri, rel, "not_a_file", "a folder named like a mesh file")
                 walk(ri, root_real, e.path, rel + "/")
@@ -429,7 +441,8 @@ def ingest(
         if not os.path.lexists(s):
             raise FileNotFoundError(f"{s}: no such file or folder")
         roots.append(os.path.abspath(s))
-    items, seen = discover(roots, cfg.discover, cfg.load.max_file_bytes)
+    exclude = (os.path.realpath(out),)
+    items, seen = discover(roots, cfg.discover, cfg.load.max_file_bytes, exclude)
     n = cfg.discover.files_per_unit
     units = [Unit(k // n, items[k : k + n]) for k in range(0, len(items), n)]
     config = cfg.to_dict()

@@ -235,3 +235,19 @@ def test_memory_exhaustion_costs_one_file(tmp_path):
     assert rejects["huge.ply"] in ("out_of_memory", "crashed")
     assert {r["source"] for r in iter_records(tmp_path / "out", ["source"])} == {"box.obj"}
     assert m["counts"]["kept"] == 1
+
+
+def test_output_inside_input_and_undecodable_names(tmp_path):
+    root = tmp_path / "in"
+    root.mkdir()
+    trimesh.creation.box().export(root / "box.obj")
+    bad = os.fsencode(root) + b"/caf\xe9.obj"  # latin-1 bytes: not UTF-8
+    with open(bad, "w") as fh:
+        fh.write("v 0 0 0\n")
+    first = ingest([root], root / "meshes")
+    again = ingest([root], root / "meshes")  # the output folder is not input: same run, resumed
+    assert first["counts"] == again["counts"]
+    assert first["counts"]["discovered"] == 2
+    rejects = read_rejects(root / "meshes").to_pylist()
+    assert [r["reason"] for r in rejects] == ["bad_filename"]
+    assert rejects[0]["source"] == "caf\\xe9.obj"
