@@ -279,8 +279,12 @@ def records_table(records: list[MeshRecord]) -> pa.Table | None:
     return pa.table(cols, schema=MESHES_SCHEMA)
 
 
-def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline) -> dict:
-    """Process one unit's files and write them to the staging dataset ``stage`` (engine fn)."""
+def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work=process_file) -> dict:
+    """Process one unit's files and write them to the staging dataset ``stage`` (engine fn).
+
+    ``work(path, cfg)`` runs in the sandbox child for each file (:func:`process_file`); a
+    crash or hang in it costs that file (``crashed``, ``timeout``), the unit goes on.
+    """
     preload = ("fast_simplification",) + (("pymeshlab",) if cfg.metrics.topology else ())
     box = get_sandbox(cfg.load.max_memory_mb, preload)
     records: list[MeshRecord] = []
@@ -298,7 +302,7 @@ def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline) -> dict
         if not reason
     ]
     cpu = time.process_time()
-    for rel, out in zip(todo, box.map(process_file, batch, cfg.load.timeout_s)):
+    for rel, out in zip(todo, box.map(work, batch, cfg.load.timeout_s)):
         t["files"] += 1
         if out.status == "ok":
             res = out.value

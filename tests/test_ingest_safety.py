@@ -10,6 +10,7 @@ import textwrap
 import time
 
 import numpy as np
+import pyarrow.parquet as pq
 import trimesh
 
 from bptdata.dataset import iter_records, read_rejects
@@ -251,3 +252,28 @@ def test_output_inside_input_and_undecodable_names(tmp_path):
     rejects = read_rejects(root / "meshes").to_pylist()
     assert [r["reason"] for r in rejects] == ["bad_filename"]
     assert rejects[0]["source"] == "caf\\xe9.obj"
+
+
+def _abort_on_bad(path, cfg):
+    """A per-file step whose native code dies on one input (a real SIGABRT in the child)."""
+    from bptdata.ingest import process_file
+
+    if "bad" in os.path.basename(path):
+        os.abort()
+    return process_file(path, cfg)
+
+
+def test_native_crash_costs_one_file(tmp_path):
+    from bptdata.dataset import Unit
+    from bptdata.ingest import ingest_unit
+    from bptdata.pipeline import load_pipeline
+
+    root = tmp_path / "in"
+    root.mkdir()
+    for name in ["a.obj", "bad.obj", "c.obj"]:
+        trimesh.creation.box(extents=[1, 1 + len(name), 2]).export(root / name)
+    unit = Unit(0, [[0, name, "", ""] for name in ["a.obj", "bad.obj", "c.obj"]])
+    marker = ingest_unit(unit, str(tmp_path / "stage"), [str(root)], load_pipeline(), _abort_on_bad)
+    assert marker["kept"] == 2 and marker["reasons"] == {"crashed": 1}
+    rej = pq.read_table(tmp_path / "stage" / "_units" / "rejects-00000.parquet").to_pylist()
+    assert rej[0]["source"] == "bad.obj" and "SIGABRT" in rej[0]["detail"]
