@@ -1,0 +1,126 @@
+"""Chamfer and Hausdorff distances between generated meshes and their references.
+
+As in the paper's metrics (section 5): points sampled uniformly on both surfaces (1024 by
+default), both meshes first normalized as training data is (bounding box centred, largest extent
+scaled to 2 x 0.95). Files are matched by name: ``<out>/<stem>.obj`` as :func:`bptdata.sample.sample`
+writes it, against the reference whose stem is the same (any mesh format, or an ``.npy`` cloud).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from .load import load_mesh
+from .quantize import normalize
+
+#: file types a reference may have (the first match by stem wins, in this order)
+MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off", ".npy")
+
+
+def chamfer_hausdorff(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Chamfer and Hausdorff distance of two point sets.
+
+    Parameters
+    ----------
+    a : (N, 3) float, b : (M, 3) float
+
+    Returns
+    -------
+    chamfer : float
+        ``mean_a min_b |a - b| + mean_b min_a |a - b|`` (the sum of both directions).
+    hausdorff : float
+        ``max(max_a min_b |a - b|, max_b min_a |a - b|)``.
+    """
+    da, _ = cKDTree(b).query(a)
+    db, _ = cKDTree(a).query(b)
+    return float(da.mean() + db.mean()), float(max(da.max(), db.max()))
+
+
+def surface_points(path: str | os.PathLike, count: int = 1024, seed: int = 0) -> np.ndarray:
+    """(count, 3) points uniform on a mesh file's surface (or drawn from an ``.npy`` cloud),
+    in the normalized frame."""
+    path = Path(path)
+    rng = np.random.default_rng(seed)
+    if path.suffix.lower() == ".npy":
+        xyz = np.load(path, allow_pickle=False)[:, :3]
+        xyz = normalize(xyz)
+        return xyz[rng.choice(len(xyz), count, replace=len(xyz) < count)]
+    raw = load_mesh(path)
+    mesh = trimesh.Trimesh(normalize(raw.vertices), raw.faces, process=False)
+    if mesh.area <= 0:
+        raise ValueError(f"{path}: the mesh has no surface area")
+    pts, _ = trimesh.sample.sample_surface(mesh, count, seed=rng)
+    return np.asarray(pts)
+
+
+def find_reference(reference_dir: str | os.PathLike, stem: str) -> Path | None:
+    for suffix in MESH_SUFFIXES:
+        for cand in (
+            Path(reference_dir) / (stem + suffix),
+            Path(reference_dir) / (stem + suffix.upper()),
+        ):
+            if cand.exists():
+                return cand
+    return None
+
+
+def evaluate(
+    generated_dir: str | os.PathLike,
+    reference_dir: str | os.PathLike,
+    num_points: int = 1024,
+    seed: int = 0,
+) -> dict:
+    """Chamfer and Hausdorff distance of every generated ``*.obj`` to its reference.
+
+    Parameters
+    ----------
+    generated_dir : path
+        Output of ``bptdata sample`` (``<stem>.obj`` per input).
+    reference_dir : path
+        Meshes (or ``.npy`` clouds) named ``<stem>.<ext>``.
+    num_points : int
+        Points sampled on each surface (1024, as in the paper).
+    seed : int
+        Seed of the point sampling.
+
+    Returns
+    -------
+    dict with ``rows`` (one per generated file: ``name``, ``reference``, ``chamfer``,
+    ``hausdorff``, ``error``), ``mean_chamfer``, ``mean_hausdorff`` (over the rows without an
+    error; None when there are none) and ``evaluated`` / ``failed`` counts.
+    """
+    rows = []
+    for gen in sorted(Path(generated_dir).glob("*.obj")):
+        row = {
+            "name": gen.stem,
+            "reference": None,
+            "chamfer": None,
+            "hausdorff": None,
+            "error": None,
+        }
+        rows.append(row)
+        ref = find_reference(reference_dir, gen.stem)
+        if ref is None:
+            row["error"] = f"no reference named {gen.stem}.* in {reference_dir}"
+            continue
+        row["reference"] = str(ref)
+        try:
+            a = surface_points(gen, num_points, seed)
+            b = surface_points(ref, num_points, seed + 1)
+            row["chamfer"], row["hausdorff"] = chamfer_hausdorff(a, b)
+        except Exception as exc:  # one bad file never stops the others
+            row["error"] = f"{type(exc).__name__}: {exc}"
+    ok = [r for r in rows if r["error"] is None]
+    return {
+        "rows": rows,
+        "evaluated": len(ok),
+        "failed": len(rows) - len(ok),
+        "mean_chamfer": float(np.mean([r["chamfer"] for r in ok])) if ok else None,
+        "mean_hausdorff": float(np.mean([r["hausdorff"] for r in ok])) if ok else None,
+        "num_points": num_points,
+    }
