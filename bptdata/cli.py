@@ -326,5 +326,124 @@ def demo(out, seed, workers, engine, address, steps, num_points):
     click.echo(render_results(results))
 
 
+@main.command()
+@click.argument("data", type=click.Path(exists=True, file_okay=False))
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Run folder.")
+@click.option(
+    "--config",
+    "config",
+    default="tiny",
+    show_default=True,
+    help="TOML config file, or a bundled name (tiny, paper).",
+)
+@click.option("--max-steps", type=int, help="Optimizer steps (overrides the config).")
+@click.option("--resume", is_flag=True, help="Continue from the run folder's latest checkpoint.")
+@click.option("--device", help="Torch device (default: the local GPU, else cpu).")
+def train(data, out, config, max_steps, resume, device):
+    """Train the point-cloud-conditioned BPT model on a training dataset DATA.
+
+    \b
+    Writes model_<step>.pt + meta_<step>.json checkpoints and log.jsonl to --out.
+    Examples:
+      bptdata train data/train --out runs/tiny --config tiny --max-steps 500
+      bptdata train data/train --out runs/tiny --resume
+      torchrun --nproc-per-node 8 -m bptdata.cli train data/train --out runs/paper --config paper
+    """
+    import os
+
+    from .train import train as run_train
+
+    try:
+        r = run_train(data, out, config=config, max_steps=max_steps, resume=resume, device=device)
+    except (FileNotFoundError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    if os.environ.get("RANK", "0") != "0":
+        return  # under torchrun, rank 0 reports
+    val = f", val loss {r['val_loss']:.4f}" if r["val_loss"] is not None else ""
+    last = f", loss {r['losses'][-1]:.4f}" if r["losses"] else ""
+    click.echo(f"step {r['step']}{last}{val}; checkpoint {r['checkpoint']}")
+
+
+@main.command()
+@click.argument("run", type=click.Path(exists=True, file_okay=False))
+@click.option(
+    "--input",
+    "inputs",
+    multiple=True,
+    required=True,
+    type=click.Path(exists=True, dir_okay=False),
+    help="Mesh file or .npy point cloud ((N, 3) or (N, 6)); repeat for several.",
+)
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
+@click.option("--temperature", default=0.7, show_default=True, help="0 decodes greedily.")
+@click.option("--top-k", default=50, show_default=True, help="0 turns it off.")
+@click.option("--top-p", default=0.95, show_default=True, help="1 turns it off.")
+@click.option("--max-tokens", type=int, help="Longest stream (default: the model's context).")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--step", type=int, help="Checkpoint step (default: the latest).")
+@click.option("--device", help="Torch device (default: cuda if present, else cpu).")
+def sample(run, inputs, out, temperature, top_k, top_p, max_tokens, seed, step, device):
+    """Generate a mesh per --input with the model of RUN; write OUT/<input name>.obj.
+
+    \b
+    Every sample decodes: the sampler masks tokens that would break the stream.
+    Example:
+      bptdata sample runs/tiny --input chair.glb --input scan.npy --out samples/
+    """
+    from .sample import sample as run_sample
+
+    try:
+        rows = run_sample(
+            run,
+            list(inputs),
+            out,
+            temperature=temperature,
+            top_k=top_k or None,
+            top_p=top_p if 0 < top_p < 1 else None,
+            max_tokens=max_tokens,
+            seed=seed,
+            step=step,
+            device=device,
+        )
+    except (FileNotFoundError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    failed = sum(r["error"] is not None for r in rows)
+    click.echo(f"{len(rows) - failed} of {len(rows)} inputs sampled into {out}")
+    sys.exit(1 if failed else 0)
+
+
+@main.command("eval")
+@click.argument("generated_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("reference_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--num-points", default=1024, show_default=True, help="Points per surface.")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--json", "as_json", type=click.Path(dir_okay=False), help="Also write results.")
+def eval_cmd(generated_dir, reference_dir, num_points, seed, as_json):
+    """Chamfer and Hausdorff distance of GENERATED_DIR/*.obj to same-named references.
+
+    \b
+    Both meshes are normalized as training data is; distances in that [-1, 1] frame.
+    Example:
+      bptdata eval samples/ references/ --json eval.json
+    """
+    import json
+
+    from .evaluate import evaluate
+
+    res = evaluate(generated_dir, reference_dir, num_points=num_points, seed=seed)
+    click.echo(f"{'name':<40} {'chamfer':>9} {'hausdorff':>9}")
+    for r in res["rows"]:
+        if r["error"]:
+            click.echo(f"{r['name']:<40} error: {r['error']}")
+        else:
+            click.echo(f"{r['name']:<40} {r['chamfer']:>9.4f} {r['hausdorff']:>9.4f}")
+    if res["evaluated"]:
+        click.echo(f"{'mean':<40} {res['mean_chamfer']:>9.4f} {res['mean_hausdorff']:>9.4f}")
+    if as_json:
+        with open(as_json, "w") as fh:
+            json.dump(res, fh, indent=2)
+    sys.exit(1 if res["failed"] or not res["evaluated"] else 0)
+
+
 if __name__ == "__main__":
     main()
