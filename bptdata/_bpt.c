@@ -438,6 +438,10 @@ static PyObject *py_patches(PyObject *self, PyObject *args) {
     PyObject *fobj;
     int nv;
     if (!PyArg_ParseTuple(args, "Oi", &fobj, &nv)) return NULL;
+    if (nv < 0) {
+        PyErr_SetString(PyExc_ValueError, "nv must be >= 0");
+        return NULL;
+    }
     Py_buffer fb;
     if (get_i32(fobj, &fb, "faces") < 0) return NULL;
     i32 nf = (i32)(fb.len / 12);

@@ -146,7 +146,7 @@ def test_round_trip(mesh, drop_duplicates):
     v, f = mesh
     q = preprocess(v, f, drop_duplicate_faces=drop_duplicates)
     tokens = encode(q.vertices, q.faces)
-    assert tokens.dtype == np.int32
+    assert tokens.dtype == np.int32 and tokens.flags.writeable
     if len(q.faces) == 0:
         assert len(tokens) == 0
         return
@@ -221,6 +221,18 @@ def test_c_hub_vertex_is_not_quadratic():
     assert _multiset(decode(tokens)) == _multiset(mesh_triangles(v, f))
     small = f[:300]
     np.testing.assert_array_equal(encode(v, small, impl="c"), encode(v, small, impl="python"))
+
+
+def test_encode_falls_back_to_python_without_c(monkeypatch):
+    v = np.array([[0, 0, 0], [17, 0, 0], [0, 1, 0], [0, 0, 40]])
+    f = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 1]])
+    expected = encode(v, f, impl="python")
+    monkeypatch.setattr(codec, "_bpt", None)
+    np.testing.assert_array_equal(encode(v, f), expected)
+    with pytest.raises(RuntimeError, match="not built"):
+        encode(v, f, impl="c")
+    with pytest.raises(ValueError, match="impl must be"):
+        encode(v, f, impl="fortran")
 
 
 @pytest.mark.parametrize("impl", ["python", pytest.param("c", marks=needs_c)])
