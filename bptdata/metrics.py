@@ -177,7 +177,8 @@ def lattice_share(raw_vertices: np.ndarray, min_levels: int = 8) -> float:
         levels = xs[starts[cnt >= 3]]
         if len(levels) < min_levels:
             continue
-        h = float(np.median(np.diff(levels)))
+        gaps = np.diff(levels)
+        h = float(np.partition(gaps, len(gaps) // 2)[len(gaps) // 2])  # a median, cheaply
         if not h > 0:
             continue
         r = (x - levels[0]) / h

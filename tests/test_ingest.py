@@ -165,3 +165,26 @@ def test_reference_preset_equals_golden(reference_run):
         r = rows[rel.removeprefix("artist/")]
         np.testing.assert_array_equal(r["vertices"], g["vertices"], err_msg=rel)
         np.testing.assert_array_equal(r["faces"], g["faces"], err_msg=rel)
+
+
+def test_shards_load_with_common_readers(corpus_run, tmp_path):
+    out, manifest, kept, _ = corpus_run
+    paths = [str(out / s["path"]) for s in manifest["shards"]]
+    n = manifest["counts"]["kept"]
+    first = kept[pq.read_table(paths[0], columns=["source"]).column(0)[0].as_py()]
+
+    import duckdb
+    import pandas as pd
+    import polars as pl
+
+    df = pd.concat([pd.read_parquet(p) for p in paths])
+    assert len(df) == n and list(df.columns) == MESHES_SCHEMA.names
+    np.testing.assert_array_equal(np.stack(df.iloc[0]["vertices"]), first["vertices"])
+    pdf = pl.read_parquet(paths)
+    assert pdf.height == n and pdf["faces"][0].to_list() == first["faces"].tolist()
+    got = duckdb.sql(f"select count(*), sum(num_faces) from read_parquet({paths!r})").fetchall()[0]
+    assert got == (n, sum(r["num_faces"] for r in kept.values()))
+    from datasets import load_dataset
+
+    ds = load_dataset("parquet", data_files=paths, split="train", cache_dir=str(tmp_path))
+    assert len(ds) == n and ds[0]["vertices"] == first["vertices"].tolist()
