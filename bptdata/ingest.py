@@ -460,7 +460,7 @@ def ingest(
         run_units(
             ingest_unit,
             todo,
-            (str(stage), roots, cfg),
+            (str(stage), [r if os.path.isdir(r) else os.path.dirname(r) for r in roots], cfg),
             workers=workers,
             engine=engine,
             address=address,

@@ -86,3 +86,16 @@ def test_cli_ingest(tmp_path):
     )
     assert bad.exit_code != 0 and "unknown pipeline" in bad.output
     assert "Example" in CliRunner().invoke(main, ["ingest", "--help"]).output
+
+
+def test_single_files_as_sources(tmp_path):
+    import trimesh
+
+    from bptdata.dataset import iter_records
+    from bptdata.ingest import ingest
+
+    trimesh.creation.box().export(tmp_path / "a.obj")
+    trimesh.creation.icosphere(subdivisions=1).export(tmp_path / "b.ply")
+    m = ingest([tmp_path / "a.obj", tmp_path / "b.ply"], tmp_path / "out", "reference")
+    assert m["counts"]["kept"] == 2
+    assert [r["source"] for r in iter_records(tmp_path / "out", ["source"])] == ["a.obj", "b.ply"]
