@@ -22,7 +22,7 @@ from bptdata.ingest import ingest
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SRC = ROOT.parent / "shared" / "corpus" / "artist"
-STAGES = ["load", "quantize", "metrics", "filter", "ipc", "write", "commit"]
+STAGES = ["load", "quantize", "metrics", "filter", "hash", "ipc", "write", "commit"]
 
 
 def run(src: Path, workers: int) -> dict:
@@ -60,10 +60,10 @@ def main() -> None:
         per = " ".join(f"{1000 * r.get(s, 0) / n:>7.2f}ms" for s in STAGES)
         print(f"{w:>8} {r['wall']:>8.2f} {n / r['wall']:>8.1f}  {per}")
     r = best[1]
-    outside = sum(r.get(s, 0) for s in STAGES if s != "load") + r.get("commit", 0)
+    outside = sum(r.get(s, 0) for s in STAGES if s != "load")
     print(
         f"per file (1 worker): load {1000 * r['load'] / n:.2f} ms; everything else "
-        f"(quantize, metrics, filter, ipc, write, dedup/commit) {1000 * outside / n:.2f} ms "
+        f"(quantize, metrics, filter, hash, ipc, write, dedup/commit) {1000 * outside / n:.2f} ms "
         f"= {outside / r['load']:.2f}x the load (target <= 1.0)"
     )
     print(f"speed-up 2 workers / 1: {best[1]['wall'] / best[2]['wall']:.2f}x (target >= 1.8)")

@@ -65,7 +65,7 @@ SOURCE_FIELDS = [pa.field("file_sha256", pa.string())]  # sha256 of the input fi
 MESHES_SCHEMA = pa.schema(MESH_FIELDS + METRIC_FIELDS + SOURCE_FIELDS)
 STAGE_DIR = "_stage"
 #: per-file timing counters (seconds), summed over a unit
-STAGES = ("load", "quantize", "metrics", "filter", "ipc", "write")
+STAGES = ("load", "quantize", "metrics", "filter", "hash", "ipc", "write")
 
 
 def mesh_uid(vertices: np.ndarray, faces: np.ndarray) -> str:
@@ -246,10 +246,12 @@ def process_file(path: str, cfg: Pipeline) -> dict:
     t["metrics"] = clock() - start
     start = clock()
     verdict = apply_filters(m, cfg.filters)
+    t["filter"] = clock() - start
+    start = clock()
     uid = mesh_uid(q.vertices, q.faces)
     with open(path, "rb") as fh:
         m["file_sha256"] = hashlib.file_digest(fh, "sha256").hexdigest()
-    t["filter"] = clock() - start
+    t["hash"] = clock() - start
     if verdict:
         return _reject("filter", verdict[0], verdict[1], m, t)
     return {
