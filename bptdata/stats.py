@@ -2,8 +2,9 @@
 
 :func:`compute_stats` streams a meshes dataset (``bptdata ingest``) or a training dataset
 (``bptdata tokenize``) batch by batch. Everything it keeps is either additive (counters, fixed-bin
-histograms, per-lag distance sums) or bounded (seeded reservoirs of per-mesh values and of sample
-rows for thumbnails), so its memory does not grow with the dataset. The result is a plain
+histograms, per-lag distance sums) or bounded (bottom-k samples by a seeded hash of each row's
+place: per-mesh values, and rows for thumbnails), so its memory does not grow with the dataset,
+and shards can be read by parallel workers with the same result. The result is a plain
 JSON-serializable dict; :func:`render_terminal` prints it as tables and :mod:`bptdata.report`
 turns it into an HTML page.
 """
@@ -28,7 +29,7 @@ from .schema import column_to_arrays
 #: token budgets whose share of meshes is reported: the paper's 4k/8k windows, its 9600 context,
 #: and 16k
 TOKEN_LIMITS = {"4k": 4096, "8k": 8192, "9600": 9600, "16k": 16384}
-#: per-mesh values kept for quantiles and the ratio-vs-faces plot (exact below this many meshes)
+#: per-mesh values kept for quantiles and the ratio-vs-faces plot (exact up to this many meshes)
 RESERVOIR = 20_000
 #: the tokenizer rows of the comparison table: the four of :data:`bptdata.tokenizers.TOKENIZERS`
 #: on the reference order, plus vanilla and AMT on their own z-y-x order (see README)
