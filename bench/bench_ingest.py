@@ -2,7 +2,7 @@
 
 Runs the default preset on the artist corpus (../shared/corpus/artist, 223 GLBs) with 1 and 2
 workers, side by side in one process (this machine's cores are shared, so compare ratios), each
-``--repeat`` times, best wall time kept. Targets (issue 3): the per-file cost outside the load
+``--repeat`` times (alternated), best and median wall time reported. Targets (issue 3): the per-file cost outside the load
 (trimesh's parse) at most the load itself; 2 workers at least 1.8x one.
 
 Usage: python bench/bench_ingest.py [SRC] [--repeat N]
@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import resource
 import shutil
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -47,10 +49,11 @@ def main() -> None:
     if not src.exists():
         raise SystemExit(f"{src}: not found (the artist corpus lives in ../shared/corpus)")
     run(src, 1)  # warm the page cache and the imports
-    best = {}
+    best, walls = {}, {1: [], 2: []}
     for _ in range(args.repeat):
-        for w in (1, 2):
+        for w in (1, 2):  # alternated, so both see the same load from other jobs
             r = run(src, w)
+            walls[w].append(r["wall"])
             if w not in best or r["wall"] < best[w]["wall"]:
                 best[w] = r
     n = best[1]["files"]
@@ -66,7 +69,12 @@ def main() -> None:
         f"(quantize, metrics, filter, hash, ipc, write, dedup/commit) {1000 * outside / n:.2f} ms "
         f"= {outside / r['load']:.2f}x the load (target <= 1.0)"
     )
-    print(f"speed-up 2 workers / 1: {best[1]['wall'] / best[2]['wall']:.2f}x (target >= 1.8)")
+    med = {w: statistics.median(v) for w, v in walls.items()}
+    print(
+        f"speed-up 2 workers / 1: best {best[1]['wall'] / best[2]['wall']:.2f}x, median "
+        f"{med[1] / med[2]:.2f}x over {args.repeat} alternated runs (target >= 1.8); "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
+    )
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     print(f"peak memory (max RSS): main process {own:.0f} MiB, largest child {kids:.0f} MiB")
