@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass, fields
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+import torch.utils.checkpoint
 
 from .constants import VOCAB_SIZE
 
@@ -48,6 +49,7 @@ class ModelConfig:
     enc_heads: int = 4
     enc_layers: int = 1  # self-attention layers over the latents
     fourier_freqs: int = 8  # sin/cos frequencies per coordinate
+    grad_checkpoint: bool = False  # recompute each block's activations in backward (memory)
 
     @property
     def vocab_out(self) -> int:
@@ -316,7 +318,10 @@ class MeshTransformer(nn.Module):
         pos = torch.arange(start, start + T, device=idx.device)
         x = self.drop(self.wte(idx) + self.wpe(pos))  # (B, T, C)
         for i, block in enumerate(self.blocks):
-            x = block(x, cond, cache, i)
+            if self.config.grad_checkpoint and self.training and cache is None:
+                x = torch.utils.checkpoint.checkpoint(block, x, cond, use_reentrant=False)
+            else:
+                x = block(x, cond, cache, i)
         if cache is not None:
             cache.pos += T
         x = self.ln_f(x)
