@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 import pyarrow as pa
-from scipy.sparse import csr_matrix
+from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
@@ -70,19 +70,31 @@ def unique_edges(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.n
 
 
 def count_components(edges: np.ndarray, num_vertices: int) -> int:
-    """Connected parts of the vertex graph given by ``edges`` (E, 2)."""
+    """Connected parts of the vertex graph given by ``edges`` (E, 2).
+
+    Min-label hooking with pointer jumping, vectorized: each round every root joins the smallest
+    root it shares an edge with, so the number of roots at least halves per round; far cheaper
+    than building a sparse matrix for the small meshes that dominate asset sets.
+    """
     if num_vertices == 0:
         return 0
     e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
-    if len(e) > 1 and not (np.diff(e[:, 0]) >= 0).all():
-        e = e[np.argsort(e[:, 0], kind="stable")]
-    # rows sorted (as unique_edges returns them): the CSR arrays directly, no sparse sort
-    indptr = np.zeros(num_vertices + 1, dtype=np.int64)
-    np.cumsum(np.bincount(e[:, 0], minlength=num_vertices), out=indptr[1:])
-    ones = np.ones(len(e), dtype=np.int8)
-    graph = csr_matrix((ones, e[:, 1], indptr), shape=(num_vertices, num_vertices))
-    n, _ = connected_components(graph, directed=False)
-    return int(n)
+    a, b = e[:, 0], e[:, 1]
+    p = np.arange(num_vertices)
+    for _ in range(128):
+        pa, pb = p[a], p[b]
+        diff = pa != pb
+        if not diff.any():
+            return int((p == np.arange(num_vertices)).sum())
+        pa, pb = pa[diff], pb[diff]
+        np.minimum.at(p, np.maximum(pa, pb), np.minimum(pa, pb))
+        while True:  # compress every path to its root
+            pp = p[p]
+            if (pp == p).all():
+                break
+            p = pp
+    graph = coo_matrix((np.ones(len(e), np.int8), (a, b)), shape=(num_vertices, num_vertices))
+    return int(connected_components(graph, directed=False)[0])  # not reached in practice
 
 
 def edge_length_cv(vertices: np.ndarray, edges: np.ndarray) -> float:
@@ -169,9 +181,11 @@ def lattice_share(raw_vertices: np.ndarray, min_levels: int = 8) -> float:
         return 0.0
     u = (v - lo) / extent
     on = np.zeros(len(v), dtype=np.int8)
+    rounded = np.round(u, 9)
+    ordered = np.sort(rounded, axis=0)
     for axis in range(3):
-        x = np.round(u[:, axis], 9)
-        xs = np.sort(x)
+        x = rounded[:, axis]
+        xs = ordered[:, axis]
         starts = np.flatnonzero(np.concatenate(([True], xs[1:] != xs[:-1])))
         cnt = np.diff(np.append(starts, len(xs)))
         levels = xs[starts[cnt >= 3]]
