@@ -217,9 +217,13 @@ def precheck_faces(path: str | os.PathLike) -> int | None:
     size = os.path.getsize(path)
     try:
         with open(path, "rb") as fh:
-            if name.endswith(".obj"):
-                data = fh.read()
-                return data.count(b"\nf ") + data.startswith(b"f ")
+            if name.endswith(".obj"):  # count "f " lines in bounded chunks
+                n, tail = 0, b"\n"
+                while chunk := fh.read(1 << 24):
+                    data = tail + chunk
+                    n += data.count(b"\nf ")
+                    tail = data[-2:]  # a match across the boundary starts in these 2 bytes
+                return n
             head = fh.read(65536)
             if name.endswith(".stl"):
                 if len(head) >= 84 and not head[:5].lower() == b"solid":
