@@ -74,7 +74,7 @@ def main() -> None:
 
     import ray
 
-    from bptdata.ray_engine import start_local_ray
+    from bptdata.ray_engine import remove_temp_dir, start_local_ray
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-engines-"))
     rows, first, first_out = [], {}, {}
@@ -112,7 +112,7 @@ def main() -> None:
                         flush=True,
                     )
         ray.shutdown()
-        shutil.rmtree(ray_tmp, ignore_errors=True)
+        remove_temp_dir(ray_tmp)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     load.append(os.getloadavg()[0])

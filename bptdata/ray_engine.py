@@ -40,13 +40,59 @@ def _call_unit(fn: Callable[..., dict], unit: Unit, args: tuple) -> dict:
     return fn(unit, *args)
 
 
+def remove_temp_dir(path: str, wait_s: float = 10.0) -> None:
+    """Remove a Ray temporary folder, retrying while Ray's exiting processes still write to it."""
+    import time
+
+    deadline = time.monotonic() + wait_s
+    while True:
+        shutil.rmtree(path, ignore_errors=True)
+        if not os.path.exists(path) or time.monotonic() > deadline:
+            return
+        time.sleep(0.25)
+
+
+def _token_auth_env() -> Callable[[], None]:
+    """Send this machine's Ray token, if it has one, when connecting to a running cluster.
+
+    ``ray start --head`` turns token authentication on when it finds a token (Ray >= 2.52), but
+    a driver that connects with ``RAY_AUTH_MODE`` unset sends none and is refused. Sending a
+    token to a cluster without authentication is harmless, so when a token exists
+    (``RAY_AUTH_TOKEN``, ``RAY_AUTH_TOKEN_PATH`` or ``~/.ray/auth_token``) and the mode is unset,
+    ``RAY_AUTH_MODE=token`` is set while connected. Returns a function that undoes it.
+    """
+    if "RAY_AUTH_MODE" in os.environ:
+        return lambda: None
+    have = os.environ.get("RAY_AUTH_TOKEN") or os.environ.get("RAY_AUTH_TOKEN_PATH")
+    if not have and not os.path.exists(os.path.expanduser("~/.ray/auth_token")):
+        return lambda: None
+    os.environ["RAY_AUTH_MODE"] = "token"
+    _refresh_ray_config()
+
+    def undo() -> None:
+        os.environ.pop("RAY_AUTH_MODE", None)
+        _refresh_ray_config()
+
+    return undo
+
+
+def _refresh_ray_config() -> None:
+    """Make Ray re-read its configuration from the environment (it caches it at import)."""
+    try:
+        from ray._raylet import Config
+
+        Config.initialize("")
+    except Exception:  # noqa: BLE001 - a Ray without it reads the environment at connect time
+        pass
+
+
 def start_local_ray(workers: int) -> str:
     """Start a Ray instance on this machine with ``workers`` CPUs; return its temporary folder.
 
     The dashboard is off, worker output is not forwarded to this process, the object store is
     small (:data:`LOCAL_OBJECT_STORE_BYTES`), and Ray's session files go to a fresh folder under
     the system temp dir (short, as Ray's socket paths must be) that the caller removes after
-    ``ray.shutdown()``.
+    ``ray.shutdown()`` (:func:`remove_temp_dir`).
     """
     ray = _import_ray()
     # Ray's unix socket paths must stay under 107 bytes: keep the folder name short
@@ -61,7 +107,7 @@ def start_local_ray(workers: int) -> str:
             _temp_dir=tmp,
         )
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        remove_temp_dir(tmp)
         raise
     return tmp
 
@@ -108,6 +154,7 @@ def run_units_ray(
     workers = max(1, int(workers))
     owned = False
     tmp = None
+    undo_auth = None
     if ray.is_initialized():
         if address is not None:
             raise RuntimeError(
@@ -117,7 +164,12 @@ def run_units_ray(
         tmp = start_local_ray(workers)
         owned = True
     else:
-        ray.init(address=address, log_to_driver=False, logging_level=logging.ERROR)
+        undo_auth = _token_auth_env()
+        try:
+            ray.init(address=address, log_to_driver=False, logging_level=logging.ERROR)
+        except BaseException:
+            undo_auth()
+            raise
         owned = True
 
     pending: dict = {}
@@ -150,5 +202,7 @@ def run_units_ray(
                 pass
         if owned:
             ray.shutdown()
+        if undo_auth is not None:
+            undo_auth()
         if tmp is not None:
-            shutil.rmtree(tmp, ignore_errors=True)
+            remove_temp_dir(tmp)

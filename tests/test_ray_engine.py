@@ -27,9 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 @pytest.fixture(scope="session")
 def ray_session():
     """One local Ray instance for the whole test session (start-up takes seconds)."""
-    import shutil
-
-    from bptdata.ray_engine import start_local_ray
+    from bptdata.ray_engine import remove_temp_dir, start_local_ray
 
     if ray.is_initialized():
         yield ray.get_runtime_context().gcs_address
@@ -39,7 +37,7 @@ def ray_session():
         yield ray.get_runtime_context().gcs_address
     finally:
         ray.shutdown()
-        shutil.rmtree(tmp, ignore_errors=True)
+        remove_temp_dir(tmp)
 
 
 def tiny_unit(unit: Unit, out: str) -> dict:
@@ -256,3 +254,53 @@ def test_ingest_and_tokenize_ray_equal_local_on_a_corpus_subset(tmp_path, ray_se
     )
     assert t_local["counts"] == t_ray["counts"] and t_local["counts"]["kept"] == c["kept"]
     assert _dataset_files(tmp_path / "t-local") == _dataset_files(tmp_path / "t-ray")
+
+
+@pytest.mark.slow
+def test_ray_joins_a_cluster_started_with_ray_start(tmp_path, ray_session):
+    """The README's cluster recipe on one machine: `ray start --head`, then a driver process
+    with --address (and no RAY_AUTH_MODE of its own) runs the units there."""
+    import os
+    import re
+    import signal
+    import tempfile
+    import time
+
+    from bptdata.ray_engine import remove_temp_dir
+
+    run_tiny(tmp_path / "local", "local", 1)
+    env = {k: v for k, v in os.environ.items() if k != "RAY_AUTH_MODE"}
+    ray_bin = Path(sys.executable).with_name("ray")
+    temp = tempfile.mkdtemp(prefix="bptray-")  # short: Ray's socket paths are length-limited
+    log = open(tmp_path / "head.log", "w+")
+    head = subprocess.Popen(
+        [str(ray_bin), "start", "--head", "--block", "--port", "0", "--num-cpus", "2",
+         "--include-dashboard", "false", "--disable-usage-stats", "--temp-dir", temp],
+        stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
+    )  # fmt: skip
+    try:
+        address = None
+        deadline = time.monotonic() + 60
+        while address is None and time.monotonic() < deadline and head.poll() is None:
+            time.sleep(0.5)
+            found = re.search(r"ray start --address='([^']+)'", (tmp_path / "head.log").read_text())
+            address = found and found.group(1)
+        assert address, (tmp_path / "head.log").read_text()[-2000:]
+        script = tmp_path / "drive.py"
+        script.write_text(_SCRIPT.format(root=str(ROOT)))
+        proc = subprocess.run(
+            [sys.executable, str(script), str(tmp_path / "joined"), address],
+            capture_output=True, text=True, timeout=120, cwd=ROOT, env=env,
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        assert folder_bytes(tmp_path / "joined") == folder_bytes(tmp_path / "local")
+    finally:
+        head.terminate()  # `ray start --block` stops the Ray processes it started
+        try:
+            head.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)
+            head.wait(timeout=10)
+        log.close()
+        remove_temp_dir(temp)
+    assert not os.path.exists(temp)
