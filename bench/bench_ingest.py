@@ -24,7 +24,7 @@ from bptdata.ingest import ingest
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SRC = ROOT.parent / "shared" / "corpus" / "artist"
-STAGES = ["load", "quantize", "metrics", "filter", "hash", "ipc", "write", "commit"]
+STAGES = ["precheck", "load", "quantize", "metrics", "filter", "hash", "ipc", "write", "commit"]
 
 
 def run(src: Path, workers: int) -> dict:
@@ -66,7 +66,7 @@ def main() -> None:
     outside = sum(r.get(s, 0) for s in STAGES if s != "load")
     print(
         f"per file (1 worker): load {1000 * r['load'] / n:.2f} ms; everything else "
-        f"(quantize, metrics, filter, hash, ipc, write, dedup/commit) {1000 * outside / n:.2f} ms "
+        f"(precheck, quantize, metrics, filter, hash, ipc, write, commit) {1000 * outside / n:.2f} ms "
         f"= {outside / r['load']:.2f}x the load (target <= 1.0)"
     )
     med = {w: statistics.median(v) for w, v in walls.items()}

@@ -51,7 +51,7 @@ from .dataset import (
 )
 from .engine import run_units
 from .filters import apply_filters
-from .load import LoadError, load_mesh_safe
+from .load import LoadError, load_mesh_safe, precheck
 from .metrics import METRIC_FIELDS, METRIC_NAMES, measure
 from .pipeline import DiscoverConfig, Pipeline, load_pipeline
 from .quantize import preprocess
@@ -65,7 +65,7 @@ SOURCE_FIELDS = [pa.field("file_sha256", pa.string())]  # sha256 of the input fi
 MESHES_SCHEMA = pa.schema(MESH_FIELDS + METRIC_FIELDS + SOURCE_FIELDS)
 STAGE_DIR = "_stage"
 #: per-file timing counters (seconds), summed over a unit
-STAGES = ("load", "quantize", "metrics", "filter", "hash", "ipc", "write")
+STAGES = ("precheck", "load", "quantize", "metrics", "filter", "hash", "ipc", "write")
 
 
 def mesh_uid(vertices: np.ndarray, faces: np.ndarray) -> str:
@@ -198,7 +198,13 @@ def process_file(path: str, cfg: Pipeline) -> dict:
     t: dict = {}
     start = clock()
     try:
-        raw, refused = load_mesh_safe(path, cfg.load.max_faces)
+        precheck(path, cfg.load.max_faces)
+    except LoadError as exc:
+        return _reject("load", exc.reason, exc.detail)
+    t["precheck"] = clock() - start
+    start = clock()
+    try:
+        raw, refused = load_mesh_safe(path, cfg.load.max_faces, check_header=False)
     except LoadError as exc:
         return _reject("load", exc.reason, exc.detail)
     except MemoryError:

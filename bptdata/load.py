@@ -274,24 +274,34 @@ def _check_truncated(path: str) -> None:
             )
 
 
-def load_mesh_safe(path: str | os.PathLike, max_faces: int | None = None) -> tuple[RawMesh, list]:
-    """:func:`load_mesh` with a :class:`SafeResolver` and array checks.
-
-    Returns the mesh and the references the resolver refused (the caller decides whether that
-    rejects the file).
-
-    Raises
-    ------
-    LoadError
-        ``too_many_faces``, ``load_error``, ``no_faces``, ``nonfinite_coords``,
-        ``index_out_of_range``; ``unsafe_reference`` when a refused reference made loading fail.
-    """
+def precheck(path: str | os.PathLike, max_faces: int | None = None) -> None:
+    """Header checks before any parsing: ``truncated_file``, ``too_many_faces`` (LoadError)."""
     path = os.fspath(path)
     _check_truncated(path)
     if max_faces is not None:
         declared = precheck_faces(path)
         if declared is not None and declared > max_faces:
             raise LoadError(path, "too_many_faces", f"header declares {declared} > {max_faces}")
+
+
+def load_mesh_safe(
+    path: str | os.PathLike, max_faces: int | None = None, check_header: bool = True
+) -> tuple[RawMesh, list]:
+    """:func:`load_mesh` with a :class:`SafeResolver`, header prechecks and array checks.
+
+    Returns the mesh and the references the resolver refused (the caller decides whether that
+    rejects the file). ``check_header=False`` skips :func:`precheck` (run it yourself first).
+
+    Raises
+    ------
+    LoadError
+        ``truncated_file``, ``too_many_faces``, ``load_error``, ``no_faces``,
+        ``nonfinite_coords``, ``index_out_of_range``; ``unsafe_reference`` when a refused
+        reference made loading fail.
+    """
+    path = os.fspath(path)
+    if check_header:
+        precheck(path, max_faces)
     resolver = SafeResolver(path)
     try:
         raw = load_mesh(path, resolver=resolver)
