@@ -88,6 +88,27 @@ def failing_unit(unit: Unit, out: str) -> dict:
     return tiny_unit(unit, out)
 
 
+def _abort() -> None:
+    import os
+
+    os.abort()
+
+
+def _hang() -> None:
+    import time
+
+    time.sleep(60)
+
+
+def sandboxed_unit(unit: Unit) -> dict:
+    """What ingest does per file inside a task: a supervised child that may crash or hang."""
+    from bptdata.sandbox import get_sandbox
+
+    box = get_sandbox()
+    fns = {"abort": _abort, "hang": _hang, "ok": int}
+    return {"status": [box.call(fns[item], (), 2.0).status for item in unit.items]}
+
+
 def run_tiny(out: Path, engine: str, workers: int, fn=tiny_unit) -> dict:
     units = [Unit(i, list(range(i * 4, i * 4 + 4))) for i in range(5)]
     prepare_output(out, {"stage": "tiny"})
@@ -304,3 +325,13 @@ def test_ray_joins_a_cluster_started_with_ray_start(tmp_path, ray_session):
         log.close()
         remove_temp_dir(temp)
     assert not os.path.exists(temp)
+
+
+def test_a_crashing_or_hanging_file_costs_one_file_under_ray(ray_session):
+    """Ingest's sandbox child works inside a Ray task: abort -> crashed, hang -> timeout."""
+    from bptdata.ray_engine import run_units_ray
+
+    units = [Unit(0, ["ok", "abort", "ok"]), Unit(1, ["hang", "ok"])]
+    got = {u.index: m for u, m in run_units_ray(sandboxed_unit, units, (), workers=2)}
+    # the call after a crash or a timeout gets a fresh child
+    assert got == {0: {"status": ["ok", "crashed", "ok"]}, 1: {"status": ["timeout", "ok"]}}
