@@ -29,6 +29,7 @@ bench: install ## print the benchmark figures quoted in the README
 	$(PYTHON) bench/bench_codec.py
 	$(PYTHON) bench/bench_tokenize.py
 	$(PYTHON) bench/bench_stats.py
+	$(PYTHON) bench/bench_train.py
 
 lint: install ## ruff check and format check
 	$(BIN)/ruff check bptdata tests bench

@@ -273,8 +273,8 @@ class TokenStream(IterableDataset):
                 )
             epoch += 1
 
-    def _prepare(self, epoch: int, row: dict) -> dict | None:
-        """Sequence and points of one row (augmented when asked); None when too long."""
+    def _prepare(self, epoch: int, row: dict) -> dict:
+        """Sequence and points of one row, augmented when asked (seeded by seed, epoch, uid)."""
         rng = np.random.default_rng([self.seed, epoch, uid_seed(row["uid"])])
         tokens, points, normals = row["tokens"], row["points"], row["normals"]
         if self.augment:
@@ -282,25 +282,25 @@ class TokenStream(IterableDataset):
             t, p, n = augment_scale(row["vertices"], row["faces"], points, normals, scale)
             if len(t) + 2 <= self.max_len:  # else keep the stored stream
                 tokens, points, normals = t, p, n
-        if len(tokens) + 2 > self.max_len:
-            return None
         n = len(points)
         pick = rng.choice(n, self.num_points, replace=n < self.num_points)
         pts = np.concatenate([points[pick], normals[pick]], axis=1).astype(np.float32)
         seq = np.concatenate([[BOS], np.asarray(tokens, dtype=np.int64), [EOS]])
         return {"uid": row["uid"], "seq": seq, "points": pts}
 
-    def _shuffled(self, samples: Iterator[tuple[int, dict]], reader: int) -> Iterator[dict]:
+    def _shuffled(
+        self, samples: Iterator[tuple[int, dict]], reader: int
+    ) -> Iterator[tuple[int, dict]]:
+        """(epoch, row) of the rows that fit the context, through a shuffle buffer."""
         rng = np.random.default_rng([self.seed, reader, 0xB0F])
-        buf: list[dict] = []
-        for epoch, row in samples:
-            s = self._prepare(epoch, row)
-            if s is None:
+        buf: list[tuple[int, dict]] = []
+        for item in samples:
+            if len(item[1]["tokens"]) + 2 > self.max_len:
                 continue
             if not self.shuffle or self.shuffle_buffer <= 1:
-                yield s
+                yield item
                 continue
-            buf.append(s)
+            buf.append(item)
             if len(buf) >= self.shuffle_buffer:
                 i = int(rng.integers(len(buf)))
                 buf[i], buf[-1] = buf[-1], buf[i]
@@ -308,18 +308,20 @@ class TokenStream(IterableDataset):
         rng.shuffle(buf)
         yield from buf
 
-    def _batches(self, samples: Iterator[dict]) -> Iterator[list[dict]]:
-        batch: list[dict] = []
+    def _batches(self, samples: Iterator[tuple[int, dict]]) -> Iterator[list[tuple[int, dict]]]:
+        """Group rows by the token budget of their stored streams (augmentation moves a
+        stream's length by a few percent; the budget is not re-checked after it)."""
+        batch: list[tuple[int, dict]] = []
         longest = 0
-        for s in samples:
-            n = len(s["seq"]) - 1
+        for item in samples:
+            n = len(item[1]["tokens"]) + 1
             if batch and (
                 (len(batch) + 1) * max(longest, n) > self.batch_tokens
                 or len(batch) >= self.max_batch
             ):
                 yield batch
                 batch, longest = [], 0
-            batch.append(s)
+            batch.append(item)
             longest = max(longest, n)
         if batch:
             yield batch
@@ -332,8 +334,8 @@ class TokenStream(IterableDataset):
         skip = (self.skip - worker + workers - 1) // workers if self.skip > worker else 0
         stream = self._batches(self._shuffled(self._samples(reader, readers), reader))
         for i, batch in enumerate(stream):
-            if i >= skip:
-                yield collate(batch)
+            if i >= skip:  # skipped batches are never augmented nor given points: cheap
+                yield collate([self._prepare(epoch, row) for epoch, row in batch])
 
 
 def collate(batch: list[dict]) -> dict:

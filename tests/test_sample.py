@@ -149,7 +149,7 @@ def learned(tmp_path_factory):
     meshes = {k: v for k, v in small_meshes().items() if k in names}
     make_train_dataset(root / "data", meshes, num_points=512)
     refs = write_meshes(root / "ref", meshes)
-    cfg = tiny_config(max_steps=150, lr=3e-3, warmup_steps=10, max_batch=12)
+    cfg = tiny_config(max_steps=200, lr=3e-3, warmup_steps=10, max_batch=12)
     r = train(root / "data", root / "run", cfg, log=lambda s: None)
     return root, refs, meshes, r
 
