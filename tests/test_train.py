@@ -258,3 +258,14 @@ def test_ddp_two_ranks_match_one(data, tmp_path):
     assert meta["world_size"] == 2
     assert two == pytest.approx(one, rel=1e-4)
     assert (tmp_path / "two" / "rng_000004_1.pt").exists()
+
+
+def test_validation_loss_on_held_out_uids(data, tmp_path):
+    lines = []
+    r = train(
+        data, tmp_path, tiny_config(max_steps=2, val_fraction=0.4, val_every=1), log=lines.append
+    )
+    assert r["val_loss"] is not None and np.isfinite(r["val_loss"]) and r["val_loss"] > 0
+    assert sum("val loss" in x for x in lines) == 2  # after each step, val_every = 1
+    meta = json.loads((tmp_path / "meta_000002.json").read_text())
+    assert meta["val_loss"] == pytest.approx(r["val_loss"])
