@@ -26,8 +26,10 @@ class Outcome:
     detail: str = ""
 
 
-def _serve(conn, max_memory_mb: int, preload: tuple[str, ...] = ()) -> None:
+def _serve(conn, parent_end, max_memory_mb: int, preload: tuple[str, ...] = ()) -> None:
     import importlib
+
+    parent_end.close()  # else the pipe never reports EOF when the parent closes or dies
 
     for name in preload:  # native modules map their code before the memory limit applies
         try:
@@ -100,7 +102,7 @@ class Sandbox:
         ctx = mp.get_context("fork")
         parent, child = ctx.Pipe(duplex=True)
         proc = ctx.Process(
-            target=_serve, args=(child, self.max_memory_mb, self.preload), daemon=True
+            target=_serve, args=(child, parent, self.max_memory_mb, self.preload), daemon=True
         )
         proc.start()
         child.close()

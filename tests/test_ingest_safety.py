@@ -277,3 +277,37 @@ def test_native_crash_costs_one_file(tmp_path):
     assert marker["kept"] == 2 and marker["reasons"] == {"crashed": 1}
     rej = pq.read_table(tmp_path / "stage" / "_units" / "rejects-00000.parquet").to_pylist()
     assert rej[0]["source"] == "bad.obj" and "SIGABRT" in rej[0]["detail"]
+
+
+def test_sandbox_child_exits_with_its_parent(tmp_path):
+    code = textwrap.dedent(
+        """
+        import os, sys, time
+        from bptdata.sandbox import Sandbox
+        box = Sandbox()
+        print(box.call(os.getpid, (), 30).value, flush=True)
+        time.sleep(60)
+        """
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE)
+    child = int(proc.stdout.readline())
+    box = Sandbox()
+    try:  # a closed sandbox's child sees EOF and is gone at once, not after close's 1 s wait
+        box.call(os.getpid, (), 30)
+        start = time.monotonic()
+        box.close()
+        assert time.monotonic() - start < 0.9
+    finally:
+        box.close()
+    proc.kill()  # SIGKILL: no atexit in the parent, the child must see the pipe close
+    proc.wait()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    else:
+        os.kill(child, 9)
+        raise AssertionError("sandbox child outlived its parent")
