@@ -150,7 +150,7 @@ def preset_names() -> list[str]:
 def find_pipeline(name_or_path: str | os.PathLike) -> Path:
     """The TOML file of a preset name (``default``) or an existing path."""
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
+    if p.suffix == ".toml" or "/" in str(name_or_path) or p.is_file():
         if not p.is_file():
             raise PipelineError(f"{p}: no such pipeline file")
         return p

@@ -3,8 +3,9 @@
 :class:`Sandbox` keeps one forked child per process and sends it ``fn(*args)`` calls over a pipe.
 A call that runs past its timeout gets the child killed (``timeout``); a child that dies (a
 segfault or abort in native code, the memory limit) gives ``crashed``. Either way the next call
-starts a fresh child, so one bad file costs one file. Forking once per worker, not per file, keeps
-the cost per call to a pipe round trip.
+starts a fresh child, so one bad file costs one file. Forking once per worker, not per file, and
+streaming a batch of calls whose results come back as each is ready, keeps the cost per call to
+pickling its result.
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ def _serve(conn, parent_end, max_memory_mb: int, preload: tuple[str, ...] = ()) 
                 msg = ("error", f"{type(exc).__name__}: {exc}")
             try:
                 conn.send(msg)
-            except (OSError, ValueError, TypeError) as exc:
+            except Exception as exc:  # an unpicklable result
                 try:
                     conn.send(("error", f"result not sendable: {type(exc).__name__}: {exc}"))
                 except OSError:
