@@ -130,7 +130,7 @@ def artist_metrics():
     need_shared()
     paths = sorted(p for p, k in corpus_labels().items() if k == "artist")
     out = {}
-    for p in paths[::3]:  # a third of the artist corpus, every pack
+    for p in paths:  # the whole artist corpus
         raw = load_mesh(CORPUS / p)
         out[p] = metrics_of(raw.vertices, raw.faces)
     return out
@@ -148,4 +148,4 @@ def test_rule_quiet_on_clean_artist_meshes(rule, artist_metrics):
     fn, _ = RULES[rule]
     fired = [p for p, m in artist_metrics.items() if p not in KNOWN_LOSSES and fn(m, CFG)]
     assert fired == []
-    assert len(artist_metrics) > 70
+    assert len(artist_metrics) == 223
