@@ -30,13 +30,23 @@ STAGES = ["precheck", "load", "quantize", "metrics", "filter", "hash", "ipc", "w
 def run(src: Path, workers: int) -> dict:
     out = Path(tempfile.mkdtemp(prefix=f"bench-ingest-w{workers}-"))
     try:
+        cpu0 = _cpu()
         start = time.perf_counter()
         m = ingest([src], out / "meshes", "default", workers=workers)
         wall = time.perf_counter() - start
+        cpu = _cpu() - cpu0
     finally:
         shutil.rmtree(out, ignore_errors=True)
     t = m["timings"]
-    return {**t, "wall": wall, "files": m["counts"]["discovered"], "kept": m["counts"]["kept"]}
+    files = m["counts"]["discovered"]
+    return {**t, "wall": wall, "cpu": cpu, "files": files, "kept": m["counts"]["kept"]}
+
+
+def _cpu() -> float:
+    """CPU seconds of this process and every finished descendant (workers, sandbox children)."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def main() -> None:
@@ -58,10 +68,12 @@ def main() -> None:
                 best[w] = r
     n = best[1]["files"]
     print(f"bptdata ingest, default preset, {src} ({n} files, {best[1]['kept']} kept)")
-    print(f"{'workers':>8} {'wall s':>8} {'files/s':>8}  " + " ".join(f"{s:>9}" for s in STAGES))
+    head = f"{'workers':>8} {'wall s':>8} {'files/s':>8} {'cores':>6}  "
+    print(head + " ".join(f"{s:>9}" for s in STAGES))
     for w, r in best.items():
         per = " ".join(f"{1000 * r.get(s, 0) / n:>7.2f}ms" for s in STAGES)
-        print(f"{w:>8} {r['wall']:>8.2f} {n / r['wall']:>8.1f}  {per}")
+        busy = r["cpu"] / r["wall"]  # CPU seconds per wall second: how many cores it got
+        print(f"{w:>8} {r['wall']:>8.2f} {n / r['wall']:>8.1f} {busy:>6.2f}  {per}")
     r = best[1]
     outside = sum(r.get(s, 0) for s in STAGES if s != "load")
     print(
