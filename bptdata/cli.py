@@ -353,9 +353,11 @@ def train(data, out, config, max_steps, resume, device):
 
     from .train import train as run_train
 
+    from .dataset import DatasetError
+
     try:
         r = run_train(data, out, config=config, max_steps=max_steps, resume=resume, device=device)
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, ValueError, DatasetError) as exc:
         raise click.ClickException(str(exc)) from exc
     if os.environ.get("RANK", "0") != "0":
         return  # under torchrun, rank 0 reports
