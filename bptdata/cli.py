@@ -351,9 +351,8 @@ def train(data, out, config, max_steps, resume, device):
     """
     import os
 
-    from .train import train as run_train
-
     from .dataset import DatasetError
+    from .train import train as run_train
 
     try:
         r = run_train(data, out, config=config, max_steps=max_steps, resume=resume, device=device)
