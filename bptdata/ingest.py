@@ -325,6 +325,8 @@ def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work=pr
                 )
         elif out.status in ("timeout", "crashed"):
             rejects.append(Reject(rel, "load", out.status, out.detail).as_row())
+        elif out.detail.startswith("MemoryError"):  # escaped the per-step handlers
+            rejects.append(Reject(rel, "load", "out_of_memory", out.detail).as_row())
         else:
             rejects.append(Reject(rel, "load", "internal_error", out.detail).as_row())
     # this process's CPU time while the child worked: sending, receiving, unpickling results

@@ -27,6 +27,15 @@ class Outcome:
     detail: str = ""
 
 
+def _address_space() -> int:
+    """Bytes of address space this process maps now (Linux; 0 where unknown)."""
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
 def _serve(conn, parent_end, max_memory_mb: int, preload: tuple[str, ...] = ()) -> None:
     import importlib
 
@@ -41,7 +50,9 @@ def _serve(conn, parent_end, max_memory_mb: int, preload: tuple[str, ...] = ()) 
         try:
             import resource
 
-            limit = max_memory_mb * 1024 * 1024
+            # on top of what the fork inherited: the parent's imports (torch maps gigabytes
+            # of address space) must not eat the budget of the file being loaded
+            limit = _address_space() + max_memory_mb * 1024 * 1024
             resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
         except (ImportError, ValueError, OSError):
             pass
@@ -87,7 +98,8 @@ class Sandbox:
     Parameters
     ----------
     max_memory_mb : int
-        Address-space limit of the child (``RLIMIT_AS``); 0 for none.
+        Address space (``RLIMIT_AS``) the child may map beyond what it inherits at fork; 0 for
+        no limit.
     preload : tuple of str
         Modules the child imports before the limit applies (native extensions need room to map).
     """

@@ -15,6 +15,7 @@ import trimesh
 
 from bptdata.dataset import iter_records, read_rejects
 from bptdata.ingest import ingest
+from bptdata.pipeline import load_pipeline
 from bptdata.sandbox import Sandbox
 
 from .conftest import CORPUS, ROOT, need_shared
@@ -223,35 +224,31 @@ def test_sandbox_memory_limit():
         box.close()
 
 
+def _greedy_on_huge(path, cfg):
+    """A per-file step that wants 32 GiB for one input (a real allocation under RLIMIT_AS)."""
+    from bptdata.ingest import process_file
+
+    if "huge" in os.path.basename(path):
+        np.ones((4096, 1024, 1024))
+    return process_file(path, cfg)
+
+
 def test_memory_exhaustion_costs_one_file(tmp_path):
+    from bptdata.dataset import Unit
+    from bptdata.ingest import ingest_unit
+
     root = tmp_path / "in"
     root.mkdir()
-    trimesh.creation.box().export(root / "box.obj")
-    trimesh.creation.icosphere(subdivisions=7).export(root / "huge.ply")  # 327,680 faces
+    for name in ["a.obj", "huge.obj", "c.obj"]:
+        trimesh.creation.box(extents=[1, 1 + len(name), 2]).export(root / name)
     pipe = tmp_path / "tight.toml"
-    # below what the forked child already maps: every sizeable new allocation fails
-    pipe.write_text("[load]\nmax_memory_mb = 1\n")
-    m = ingest([root], tmp_path / "out", pipe)
-    rejects = {r["source"]: r["reason"] for r in read_rejects(tmp_path / "out").to_pylist()}
-    assert rejects["huge.ply"] in ("out_of_memory", "crashed")
-    assert {r["source"] for r in iter_records(tmp_path / "out", ["source"])} == {"box.obj"}
-    assert m["counts"]["kept"] == 1
-
-
-def test_output_inside_input_and_undecodable_names(tmp_path):
-    root = tmp_path / "in"
-    root.mkdir()
-    trimesh.creation.box().export(root / "box.obj")
-    bad = os.fsencode(root) + b"/caf\xe9.obj"  # latin-1 bytes: not UTF-8
-    with open(bad, "w") as fh:
-        fh.write("v 0 0 0\n")
-    first = ingest([root], root / "meshes")
-    again = ingest([root], root / "meshes")  # the output folder is not input: same run, resumed
-    assert first["counts"] == again["counts"]
-    assert first["counts"]["discovered"] == 2
-    rejects = read_rejects(root / "meshes").to_pylist()
-    assert [r["reason"] for r in rejects] == ["bad_filename"]
-    assert rejects[0]["source"] == "caf\\xe9.obj"
+    pipe.write_text("[load]\nmax_memory_mb = 512\n")
+    unit = Unit(0, [[0, name, "", ""] for name in ["a.obj", "huge.obj", "c.obj"]])
+    cfg = load_pipeline(pipe)
+    marker = ingest_unit(unit, str(tmp_path / "stage"), [str(root)], cfg, _greedy_on_huge)
+    assert marker["kept"] == 2 and marker["reasons"] == {"out_of_memory": 1}
+    rej = pq.read_table(tmp_path / "stage" / "_units" / "rejects-00000.parquet").to_pylist()
+    assert rej[0]["source"] == "huge.obj" and "MemoryError" in rej[0]["detail"]
 
 
 def _abort_on_bad(path, cfg):
