@@ -13,6 +13,7 @@ of bptdata installed. See the README section "Scale-out on Ray".
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import shutil
@@ -86,6 +87,38 @@ def _refresh_ray_config() -> None:
         pass
 
 
+_CLUSTER_VAR = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
+
+@contextlib.contextmanager
+def _loopback_only():
+    """While starting a private local instance, keep it on 127.0.0.1.
+
+    On Linux Ray advertises the machine's routable address even for a single-machine instance;
+    with this variable at ``0`` it binds and connects over loopback only (as it does on macOS
+    and Windows). Ray reads it at import and Ray's processes inherit it at start; both are put
+    back afterwards so a later connection to a real cluster advertises a reachable address.
+    """
+    before = os.environ.get(_CLUSTER_VAR)
+    os.environ.setdefault(_CLUSTER_VAR, "0")
+    constants, saved = None, None
+    if os.environ[_CLUSTER_VAR] == "0":
+        try:
+            from ray._private import ray_constants as constants
+
+            saved = constants.ENABLE_RAY_CLUSTER
+            constants.ENABLE_RAY_CLUSTER = False
+        except Exception:  # noqa: BLE001 - a Ray without the constant
+            constants = None
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(_CLUSTER_VAR, None)
+        if constants is not None:
+            constants.ENABLE_RAY_CLUSTER = saved
+
+
 def start_local_ray(workers: int) -> str:
     """Start a Ray instance on this machine with ``workers`` CPUs; return its temporary folder.
 
@@ -98,14 +131,15 @@ def start_local_ray(workers: int) -> str:
     # Ray's unix socket paths must stay under 107 bytes: keep the folder name short
     tmp = tempfile.mkdtemp(prefix="bptray-", dir="/tmp" if os.path.isdir("/tmp") else None)
     try:
-        ray.init(
-            num_cpus=workers,
-            include_dashboard=False,
-            log_to_driver=False,
-            logging_level=logging.ERROR,
-            object_store_memory=LOCAL_OBJECT_STORE_BYTES,
-            _temp_dir=tmp,
-        )
+        with _loopback_only():
+            ray.init(
+                num_cpus=workers,
+                include_dashboard=False,
+                log_to_driver=False,
+                logging_level=logging.ERROR,
+                object_store_memory=LOCAL_OBJECT_STORE_BYTES,
+                _temp_dir=tmp,
+            )
     except BaseException:
         remove_temp_dir(tmp)
         raise

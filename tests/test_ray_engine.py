@@ -282,8 +282,8 @@ def test_ray_joins_a_cluster_started_with_ray_start(tmp_path, ray_session):
     """The README's cluster recipe on one machine: `ray start --head`, then a driver process
     with --address (and no RAY_AUTH_MODE of its own) runs the units there."""
     import os
-    import re
     import signal
+    import socket
     import tempfile
     import time
 
@@ -294,19 +294,22 @@ def test_ray_joins_a_cluster_started_with_ray_start(tmp_path, ray_session):
     ray_bin = Path(sys.executable).with_name("ray")
     temp = tempfile.mkdtemp(prefix="bptray-")  # short: Ray's socket paths are length-limited
     log = open(tmp_path / "head.log", "w+")
+    with socket.socket() as sock:  # a free port: on loopback Ray prints no join command
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
     head = subprocess.Popen(
-        [str(ray_bin), "start", "--head", "--block", "--port", "0", "--num-cpus", "2",
+        [str(ray_bin), "start", "--head", "--block", "--port", str(port), "--num-cpus", "2",
          "--include-dashboard", "false", "--disable-usage-stats", "--temp-dir", temp],
         stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
     )  # fmt: skip
     try:
-        address = None
         deadline = time.monotonic() + 60
-        while address is None and time.monotonic() < deadline and head.poll() is None:
+        started = False
+        while not started and time.monotonic() < deadline and head.poll() is None:
             time.sleep(0.5)
-            found = re.search(r"ray start --address='([^']+)'", (tmp_path / "head.log").read_text())
-            address = found and found.group(1)
-        assert address, (tmp_path / "head.log").read_text()[-2000:]
+            started = "Ray runtime started" in (tmp_path / "head.log").read_text()
+        assert started, (tmp_path / "head.log").read_text()[-2000:]
+        address = f"127.0.0.1:{port}"
         script = tmp_path / "drive.py"
         script.write_text(_SCRIPT.format(root=str(ROOT)))
         proc = subprocess.run(
