@@ -27,9 +27,11 @@ demo: install ## generate a small corpus and run the whole chain on it
 
 bench: install ## print the benchmark figures quoted in the README
 	$(PYTHON) bench/bench_codec.py
+	$(PYTHON) bench/bench_ingest.py
 	$(PYTHON) bench/bench_tokenize.py
 	$(PYTHON) bench/bench_stats.py
 	$(PYTHON) bench/bench_train.py
+	$(PYTHON) bench/bench_engines.py
 
 lint: install ## ruff check and format check
 	$(BIN)/ruff check bptdata tests bench

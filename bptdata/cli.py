@@ -186,9 +186,7 @@ def tokenize(meshes_dir, out, max_len, num_points, workers, engine, address, sha
     help="Preset name in pipelines/ (default, reference) or a path to a TOML file.",
 )
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Workers.")
-@click.option(
-    "--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True
-)
+@click.option("--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True)
 @click.option("--address", default=None, help="Ray cluster address (with --engine ray).")
 def ingest(sources, out, pipeline, workers, engine, address):
     """Walk SOURCES and write a curated, de-duplicated meshes dataset to --out.
