@@ -24,6 +24,22 @@ def main():
     """
 
 
+def engine_options(fn):
+    """``--engine`` and ``--address``, shared by the stages that run units (bptdata.engine)."""
+    fn = click.option(
+        "--address",
+        default=None,
+        help="Ray cluster address, e.g. auto or HOST:6379 (with --engine ray; none: a local Ray).",
+    )(fn)
+    return click.option(
+        "--engine",
+        type=click.Choice(["local", "ray"]),
+        default="local",
+        show_default=True,
+        help="local: a process pool on this machine; ray: Ray tasks (the bptdata[ray] extra).",
+    )(fn)
+
+
 @main.command()
 @click.argument("files", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False))
 @click.option(
@@ -136,8 +152,7 @@ def decode(tokens, out, lenient):
     help="Surface points (with normals) stored per mesh.",
 )
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1))
-@click.option("--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True)
-@click.option("--address", default=None, help="Ray cluster address (with --engine ray).")
+@engine_options
 @click.option(
     "--shard-rows",
     default=128,
@@ -157,6 +172,7 @@ def tokenize(meshes_dir, out, max_len, num_points, workers, engine, address, sha
       bptdata tokenize data/meshes --out data/train --max-len 9600 --workers 4
     """
     from .dataset import DatasetError
+    from .engine import EngineError
     from .tokenize_stage import TokenizeError, summary, tokenize_dataset
 
     try:
@@ -171,7 +187,7 @@ def tokenize(meshes_dir, out, max_len, num_points, workers, engine, address, sha
             shard_rows=shard_rows,
             seed=seed,
         )
-    except (DatasetError, TokenizeError) as exc:
+    except (DatasetError, TokenizeError, EngineError) as exc:
         raise click.ClickException(str(exc)) from exc
     click.echo(summary(manifest))
 
@@ -186,8 +202,7 @@ def tokenize(meshes_dir, out, max_len, num_points, workers, engine, address, sha
     help="Preset name in pipelines/ (default, reference) or a path to a TOML file.",
 )
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Workers.")
-@click.option("--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True)
-@click.option("--address", default=None, help="Ray cluster address (with --engine ray).")
+@engine_options
 def ingest(sources, out, pipeline, workers, engine, address):
     """Walk SOURCES and write a curated, de-duplicated meshes dataset to --out.
 
@@ -199,13 +214,14 @@ def ingest(sources, out, pipeline, workers, engine, address):
       bptdata ingest assets/ --out data/meshes-ref --pipeline reference
     """
     from .dataset import DatasetError
+    from .engine import EngineError
     from .ingest import ingest as run_ingest
     from .ingest import summary_table
     from .pipeline import PipelineError
 
     try:
         manifest = run_ingest(list(sources), out, pipeline, workers, engine, address)
-    except (PipelineError, DatasetError, FileNotFoundError) as exc:
+    except (PipelineError, DatasetError, FileNotFoundError, EngineError) as exc:
         raise click.ClickException(str(exc)) from exc
     click.echo(summary_table(manifest))
     click.echo(f"wrote {out} ({len(manifest['shards'])} shards)")
@@ -281,8 +297,7 @@ def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed, worker
 )
 @click.option("--seed", default=0, show_default=True, help="Seed of the generated corpus.")
 @click.option("--workers", type=click.IntRange(min=1), help="Ingest/tokenize workers [all CPUs].")
-@click.option("--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True)
-@click.option("--address", default=None, help="Ray cluster address (with --engine ray).")
+@engine_options
 @click.option(
     "--steps", default=60, show_default=True, type=click.IntRange(min=1), help="Training steps."
 )

@@ -18,6 +18,10 @@ from .dataset import Unit
 ENGINES = ("local", "ray")
 
 
+class EngineError(RuntimeError):
+    """An engine that cannot run here (an unknown name, Ray not installed)."""
+
+
 def run_units(
     fn: Callable[..., dict],
     units: Sequence[Unit],
@@ -35,7 +39,7 @@ def run_units(
     Progress goes to stderr in items (``len(unit.items)``) per second.
     """
     if engine not in ENGINES:
-        raise ValueError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
+        raise EngineError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
     total = total_items if total_items is not None else sum(len(u.items) for u in units)
     bar = tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True, disable=None)
     results: dict[int, dict] = {}

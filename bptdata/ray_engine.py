@@ -30,8 +30,10 @@ def _import_ray():
     try:
         import ray
     except ImportError as exc:
-        raise ImportError(
-            "--engine ray needs Ray: pip install 'bptdata[ray]' (or pip install ray)"
+        from .engine import EngineError
+
+        raise EngineError(
+            f"--engine ray needs Ray ({exc}): pip install 'bptdata[ray]' (or pip install ray)"
         ) from exc
     return ray
 
