@@ -61,11 +61,14 @@ def unique_edges(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.n
     edges : (E, 2) int64, ``edges[:, 0] < edges[:, 1]``
     counts : (E,) int64
     """
-    f = np.asarray(faces, dtype=np.int64)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e.sort(axis=1)
-    key = e[:, 0] * num_vertices + e[:, 1]
-    ukey, counts = np.unique(key, return_counts=True)
+    f = np.asarray(faces).reshape(-1, 3)
+    a = f.reshape(-1)  # corner j of each face and the next one: edges (0, 1), (1, 2), (2, 0)
+    b = f[:, [1, 2, 0]].reshape(-1)
+    key = np.minimum(a, b).astype(np.int64) * num_vertices + np.maximum(a, b)
+    key.sort()  # the unique keys and their run lengths, as np.unique finds them
+    starts = np.flatnonzero(np.concatenate(([True], key[1:] != key[:-1])))
+    ukey = key[starts]
+    counts = np.diff(np.append(starts, len(key)))
     return np.stack([ukey // num_vertices, ukey % num_vertices], axis=1), counts
 
 
@@ -129,8 +132,9 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     n[:, 2] = u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]
     norm = np.sqrt((n * n).sum(axis=1))
     ok = norm > 0
-    n[ok] /= norm[ok, None]
-    n[~ok] = 0.0
+    np.divide(n, norm[:, None], out=n, where=ok[:, None])
+    if not ok.all():
+        n[~ok] = 0.0
     return n
 
 
@@ -147,8 +151,11 @@ def flat_vertex_share(
         return math.nan
     n = face_normals(vertices, faces)
     f = np.asarray(faces, dtype=np.int64).reshape(-1)
-    nn = np.repeat(n, 3, axis=0)
-    s = np.stack([np.bincount(f, weights=nn[:, k], minlength=nv) for k in range(3)], axis=1)
+    # per vertex, the sum of its faces' normals, added in face order (one bincount over the
+    # (corner, axis) pairs: bin 3 * vertex + axis)
+    bins = (f[:, None] * 3 + np.arange(3)).reshape(-1)
+    s = np.bincount(bins, weights=np.repeat(n, 3, axis=0).reshape(-1), minlength=3 * nv)
+    s = s.reshape(nv, 3)
     k = np.bincount(f, minlength=nv)
     boundary = np.zeros(nv, dtype=bool)
     boundary[edges[counts == 1].reshape(-1)] = True
@@ -180,24 +187,25 @@ def lattice_share(raw_vertices: np.ndarray, min_levels: int = 8) -> float:
     if not extent > 0:
         return 0.0
     u = (v - lo) / extent
-    on = np.zeros(len(v), dtype=np.int8)
     rounded = np.round(u, 9)
     ordered = np.sort(rounded, axis=0)
-    for axis in range(3):
-        x = rounded[:, axis]
-        xs = ordered[:, axis]
-        starts = np.flatnonzero(np.concatenate(([True], xs[1:] != xs[:-1])))
-        cnt = np.diff(np.append(starts, len(xs)))
-        levels = xs[starts[cnt >= 3]]
-        if len(levels) < min_levels:
-            continue
+    # per axis, the values at least three vertices share: in sorted order, a run start whose
+    # value recurs two places on
+    first = np.ones_like(ordered, dtype=bool)
+    first[1:] = ordered[1:] != ordered[:-1]
+    shared = first[:-2] & (ordered[2:] == ordered[:-2])
+    origin, step = np.zeros(3), np.full(3, np.inf)  # an axis without a grid: r = 0, never on
+    for axis in np.flatnonzero(shared.sum(axis=0) >= min_levels):
+        levels = ordered[:-2, axis][shared[:, axis]]
         gaps = np.diff(levels)
         h = float(np.partition(gaps, len(gaps) // 2)[len(gaps) // 2])  # a median, cheaply
-        if not h > 0:
-            continue
-        r = (x - levels[0]) / h
-        on += (np.abs(r - np.round(r)) < LATTICE_TOL).astype(np.int8)
-    return float((on >= 2).mean())
+        if h > 0:
+            origin[axis], step[axis] = levels[0], h
+    if not np.isfinite(step).any():
+        return 0.0
+    r = (rounded - origin) / step
+    on = (np.abs(r - np.round(r)) < LATTICE_TOL) & np.isfinite(step)
+    return float((on.sum(axis=1) >= 2).mean())
 
 
 def closest_point_distance(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
@@ -333,6 +341,7 @@ def measure(
         Also run pymeshlab's topological measures (else -1).
     """
     nv, nf = len(vertices), len(faces)
+    fv = np.asarray(vertices, dtype=np.float64)  # shared by the geometric measures
     edges, counts = unique_edges(faces, max(nv, 1))
     ne = len(edges)
     nonman = int((counts > 2).sum())
@@ -348,11 +357,11 @@ def measure(
         "nonmanifold_edges": nonman,
         "nonmanifold_edge_share": float(nonman / ne) if ne else math.nan,
         "components": count_components(edges, nv),
-        "edge_length_cv": edge_length_cv(vertices, edges),
+        "edge_length_cv": edge_length_cv(fv, edges),
         "valence_mean": vmean,
         "valence_std": vstd,
         "valence6_share": v6,
-        "flat_vertex_share": flat_vertex_share(vertices, faces, edges, counts),
+        "flat_vertex_share": flat_vertex_share(fv, faces, edges, counts),
         "lattice_share": lattice_share(raw_vertices),
         "decimation_residual": math.nan,
         "nonmanifold_vertices": -1,

@@ -42,7 +42,7 @@ def normalize(vertices: np.ndarray) -> np.ndarray:
     Parameters
     ----------
     vertices : (V, 3) float
-        Coordinates in any axis order.
+        Coordinates in any axis order (the result does not depend on it, column for column).
 
     Returns
     -------
@@ -52,8 +52,8 @@ def normalize(vertices: np.ndarray) -> np.ndarray:
     lo = v.min(axis=0)
     hi = v.max(axis=0)
     v = v - (lo + hi) / 2.0
-    scale = 2.0 * NORMALIZE_SCALE / ((hi - lo).max() + EXTENT_EPS)
-    return v * scale
+    v *= 2.0 * NORMALIZE_SCALE / ((hi - lo).max() + EXTENT_EPS)
+    return v
 
 
 def discretize(coords: np.ndarray, bits: int = QUANT_BITS) -> np.ndarray:
@@ -63,8 +63,13 @@ def discretize(coords: np.ndarray, bits: int = QUANT_BITS) -> np.ndarray:
     (round half to even, as numpy does).
     """
     n = 1 << bits
-    q = np.round((np.asarray(coords, dtype=np.float64) + 1.0) / 2.0 * n - 0.5)
-    return np.clip(q, 0, n - 1).astype(np.int16)
+    q = np.asarray(coords, dtype=np.float64) + 1.0  # the same steps as above, in place
+    q /= 2.0
+    q *= n
+    q -= 0.5
+    np.round(q, out=q)
+    np.clip(q, 0, n - 1, out=q)
+    return q.astype(np.int16)
 
 
 def dequantize(q: np.ndarray, bits: int = QUANT_BITS) -> np.ndarray:
@@ -104,26 +109,18 @@ def preprocess(
     if len(v) == 0 or n_in == 0:
         return Quantized(np.zeros((0, 3), np.int16), np.zeros((0, 3), np.int32), n_in)
 
-    # 1-3. reorder axes to (z, x, y), normalize, quantize
-    q = discretize(normalize(v[:, [2, 0, 1]]), bits)
+    # 1-3. normalize and quantize; per axis, so the reorder to (a, b, c) = (z, x, y) can wait
+    q = discretize(normalize(v), bits).astype(np.int64)
+    a, b, c = q[:, 2], q[:, 0], q[:, 1]
 
-    # 4. merge equal quantized vertices; encode a row as one integer so unique is 1-D
+    # 4-5. merge equal quantized vertices and sort them by (coarse block, c, b, a): one int64
+    # key per vertex that orders like lexsort((a, b, c, block)), so the sorted unique keys are
+    # the reference's vertex order and the inverse is each input vertex's rank in it
     n = 1 << bits
-    key = (q[:, 0].astype(np.int64) * n + q[:, 1]) * n + q[:, 2]
-    ukey, inverse = np.unique(key, return_inverse=True)
-    a = ukey // (n * n)
-    b = (ukey // n) % n
-    c = ukey % n
-
-    # 5. sort by (coarse block, c, b, a) in the reordered coordinates (a, b, c)
     cells = n // SORT_CELL
-    block = (c // SORT_CELL) * cells * cells + (b // SORT_CELL) * cells + (a // SORT_CELL)
-    # one int64 key per (unique) vertex sorts like lexsort((a, b, c, block)), many times faster
-    order = np.argsort(((block * n + c) * n + b) * n + a)
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    f = rank[inverse.reshape(-1)[f.reshape(-1)]].reshape(-1, 3)
-    qv = np.stack([a, b, c], axis=1)[order]
+    block = (c // SORT_CELL) * (cells * cells) + (b // SORT_CELL) * cells + a // SORT_CELL
+    ukey, rank = np.unique(((block * n + c) * n + b) * n + a, return_inverse=True)
+    f = rank.reshape(-1)[f]
 
     # 6. drop faces that repeat a vertex, rotate smallest index first, stable sort
     keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
@@ -134,30 +131,28 @@ def preprocess(
         (first == 1)[:, None], f[:, [1, 2, 0]], np.where((first == 2)[:, None], f[:, [2, 0, 1]], f)
     )
     # sorted triple of a face whose smallest index comes first
-    s = np.stack([f[:, 0], np.minimum(f[:, 1], f[:, 2]), np.maximum(f[:, 1], f[:, 2])], axis=1)
-    nv = len(qv)
+    lo, hi = np.minimum(f[:, 1], f[:, 2]), np.maximum(f[:, 1], f[:, 2])
+    nv = len(ukey)
     if nv < _ONE_KEY_MAX_VERTICES:  # the triple fits one int64 key: stable argsort == lexsort
-        order = np.argsort((s[:, 0] * nv + s[:, 1]) * nv + s[:, 2], kind="stable")
+        key = (f[:, 0] * nv + lo) * nv + hi
+        order = np.argsort(key, kind="stable")
+        f = f[order]
+        if drop_duplicate_faces and len(f):
+            key = key[order]
+            f = f[np.concatenate(([True], key[1:] != key[:-1]))]
     else:
-        order = np.lexsort((s[:, 2], s[:, 1], s[:, 0]))
-    f = f[order]
-    if drop_duplicate_faces and len(f):
-        s = s[order]
-        dup = np.zeros(len(f), dtype=bool)
-        dup[1:] = (s[1:] == s[:-1]).all(axis=1)
-        f = f[~dup]
+        order = np.lexsort((hi, lo, f[:, 0]))
+        f = f[order]
+        if drop_duplicate_faces and len(f):
+            s = np.stack([f[:, 0], lo[order], hi[order]], axis=1)
+            f = f[np.concatenate(([True], (s[1:] != s[:-1]).any(axis=1)))]
 
-    # 7. drop unreferenced vertices, keep order
-    used = np.zeros(len(qv), dtype=bool)
+    # 7-8. drop unreferenced vertices (order kept); back to the file's axis order (x, y, z) =
+    # (b, c, a), decoded from the keys
+    qv = np.stack([(ukey // n) % n, (ukey // (n * n)) % n, ukey % n], axis=1)
+    used = np.zeros(nv, dtype=bool)
     used[f.reshape(-1)] = True
-    remap = np.cumsum(used) - 1
-    f = remap[f]
-    qv = qv[used]
-
-    # 8. back to the file's axis order: (z, x, y) -> (x, y, z)
-    qv = qv[:, [1, 2, 0]]
-    return Quantized(
-        np.ascontiguousarray(qv, dtype=np.int16),
-        np.ascontiguousarray(f, dtype=np.int32),
-        collapsed,
-    )
+    if not used.all():
+        f = (np.cumsum(used) - 1)[f]
+        qv = qv[used]
+    return Quantized(qv.astype(np.int16), f.astype(np.int32), collapsed)
