@@ -338,7 +338,9 @@ def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work=pr
     # the write's own time joins the counters of the marker just written (rewritten atomically)
     marker["counters"]["write"] = time.process_time() - start
     write_json_atomic(marker, Path(stage) / UNITS_DIR / f"{unit.index:05d}.json")
-    return marker
+    # for the commit pass, not on disk: the kept rows' uids and sources, so that it need not
+    # read them back from the shard
+    return {**marker, "rows": [(r.uid, r.source) for r in records]}
 
 
 # ---------------------------------------------------------------------------- dedup + commit
@@ -355,11 +357,16 @@ def _link(src: Path, dst: Path) -> None:
     os.replace(tmp, dst)
 
 
-def commit_units(out: Path, stage: Path, units: list[Unit], dedup: bool) -> int:
+def commit_units(
+    out: Path, stage: Path, units: list[Unit], dedup: bool, rows: dict | None = None
+) -> int:
     """Move staged units into ``out`` in unit order, rejecting later copies of a uid.
 
+    ``rows`` maps a unit index to its kept rows' ``(uid, source)`` pairs where this run staged
+    the unit (:func:`ingest_unit` returns them); other staged units are read from their shard.
     Returns the number of duplicates found in units not committed before.
     """
+    rows = rows or {}
     final = done_units(out)
     staged = done_units(stage)
     seen: dict[str, str] = {}
@@ -374,13 +381,15 @@ def commit_units(out: Path, stage: Path, units: list[Unit], dedup: bool) -> int:
             continue
         marker = staged[i]
         shard = stage / shard_name(i)
-        table = pq.read_table(shard, columns=["uid", "source"]) if marker["shard"] else None
         dup_rows = []
-        if dedup and table is not None:
+        if dedup and marker["shard"]:
+            if i in rows:
+                pairs = rows[i]
+            else:
+                t = pq.read_table(shard, columns=["uid", "source"])
+                pairs = zip(t.column("uid").to_pylist(), t.column("source").to_pylist())
             keep = []
-            for j, (uid, src) in enumerate(
-                zip(table.column("uid").to_pylist(), table.column("source").to_pylist())
-            ):
+            for j, (uid, src) in enumerate(pairs):
                 if uid in seen:
                     dup_rows.append((j, f"same quantized mesh as {seen[uid]} (kept)"))
                     keep.append(False)
@@ -411,6 +420,19 @@ def commit_units(out: Path, stage: Path, units: list[Unit], dedup: bool) -> int:
 
 
 # ---------------------------------------------------------------------------- the stage
+
+
+def _unit_bytes(unit: Unit, roots: list[str]) -> int:
+    """Bytes of the files a unit will load (its expected cost)."""
+    total = 0
+    for root_i, rel, reason, _ in unit.items:
+        if not reason:
+            root = roots[root_i]
+            try:
+                total += os.path.getsize(os.path.join(root, rel) if os.path.isdir(root) else root)
+            except OSError:
+                pass
+    return total
 
 
 def ingest(
@@ -465,9 +487,12 @@ def ingest(
     stage = prepare_output(out / STAGE_DIR, fingerprint)
     final, staged = done_units(out), done_units(stage)
     todo = [u for u in units if u.index not in final and u.index not in staged]
+    # largest units first (by bytes to read), so that with several workers no big unit is left
+    # to run alone at the end; the output does not depend on the order
+    todo.sort(key=lambda u: -_unit_bytes(u, roots))
     start = time.perf_counter()
     try:
-        run_units(
+        markers = run_units(
             ingest_unit,
             todo,
             (str(stage), [r if os.path.isdir(r) else os.path.dirname(r) for r in roots], cfg),
@@ -482,7 +507,7 @@ def ingest(
         close_sandboxes()  # the one this process started for workers=1
     process_wall = time.perf_counter() - start
     start, cpu = time.perf_counter(), time.process_time()
-    commit_units(out, stage, units, cfg.dedup.enabled)
+    commit_units(out, stage, units, cfg.dedup.enabled, {m["unit"]: m["rows"] for m in markers})
     manifest = {
         "kind": "meshes",
         "bptdata_version": __version__,
