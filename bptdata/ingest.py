@@ -358,7 +358,11 @@ def _link(src: Path, dst: Path) -> None:
 
 
 def commit_units(
-    out: Path, stage: Path, units: list[Unit], dedup: bool, rows: dict | None = None
+    out: Path,
+    stage: Path,
+    units: list[Unit],
+    dedup: bool,
+    rows: dict | None = None,
 ) -> int:
     """Move staged units into ``out`` in unit order, rejecting later copies of a uid.
 
@@ -404,19 +408,26 @@ def commit_units(
             _link(stage / UNITS_DIR / f"{i:05d}.json", out / UNITS_DIR / f"{i:05d}.json")
             continue
         found += len(dup_rows)
-        table = pq.read_table(shard)
-        rejects = pq.read_table(stage / UNITS_DIR / f"rejects-{i:05d}.parquet").to_pylist()
-        names = ["uid", "num_vertices", "num_faces", *METRIC_NAMES, "file_sha256"]
-        picked = table.select(["source", *names]).take(pa.array([j for j, _ in dup_rows]))
-        for r, (_, detail) in zip(picked.to_pylist(), dup_rows):
-            metrics = {k: r[k] for k in names}
-            rejects.append(Reject(r["source"], "dedup", "duplicate", detail, metrics).as_row())
-        kept = table.filter(pa.array(keep))
-        result = UnitResult(
-            kept if kept.num_rows else None, rejects, marker["counters"], marker["discovered"]
-        )
-        write_unit(out, i, result)
+        _rewrite_unit(out, stage, i, marker, dup_rows, keep)
     return found
+
+
+def _rewrite_unit(
+    out: Path, stage: Path, i: int, marker: dict, dup_rows: list[tuple], keep: list[bool]
+) -> None:
+    """Write staged unit ``i`` to ``out`` without its duplicate rows, which become rejects."""
+    table = pq.read_table(stage / shard_name(i))
+    rejects = pq.read_table(stage / UNITS_DIR / f"rejects-{i:05d}.parquet").to_pylist()
+    names = ["uid", "num_vertices", "num_faces", *METRIC_NAMES, "file_sha256"]
+    picked = table.select(["source", *names]).take(pa.array([j for j, _ in dup_rows]))
+    for r, (_, detail) in zip(picked.to_pylist(), dup_rows):
+        metrics = {k: r[k] for k in names}
+        rejects.append(Reject(r["source"], "dedup", "duplicate", detail, metrics).as_row())
+    kept = table.filter(pa.array(keep))
+    result = UnitResult(
+        kept if kept.num_rows else None, rejects, marker["counters"], marker["discovered"]
+    )
+    write_unit(out, i, result)
 
 
 # ---------------------------------------------------------------------------- the stage
@@ -507,7 +518,8 @@ def ingest(
         close_sandboxes()  # the one this process started for workers=1
     process_wall = time.perf_counter() - start
     start, cpu = time.perf_counter(), time.process_time()
-    commit_units(out, stage, units, cfg.dedup.enabled, {m["unit"]: m["rows"] for m in markers})
+    rows = {m["unit"]: m["rows"] for m in markers}
+    commit_units(out, stage, units, cfg.dedup.enabled, rows)
     manifest = {
         "kind": "meshes",
         "bptdata_version": __version__,
