@@ -25,6 +25,7 @@ from bptdata.ingest import ingest
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SRC = ROOT.parent / "shared" / "corpus" / "artist"
 STAGES = ["precheck", "load", "quantize", "metrics", "filter", "hash", "ipc", "write", "commit"]
+OUTSIDE = [s for s in STAGES if s != "load"]  # the work outside the load
 
 
 def run(src: Path, workers: int) -> dict:
@@ -69,17 +70,29 @@ def main() -> None:
     n = best[1]["files"]
     print(f"bptdata ingest, default preset, {src} ({n} files, {best[1]['kept']} kept)")
     head = f"{'workers':>8} {'wall s':>8} {'files/s':>8} {'cores':>6}  "
-    print(head + " ".join(f"{s:>9}" for s in STAGES))
+    print(head + " ".join(f"{s:>9}" for s in STAGES) + f" {'(parse)':>9}")
     for w, r in best.items():
-        per = " ".join(f"{1000 * r.get(s, 0) / n:>7.2f}ms" for s in STAGES)
+        per = " ".join(f"{1000 * r.get(s, 0) / n:>7.2f}ms" for s in STAGES + ["parse"])
         busy = r["cpu"] / r["wall"]  # CPU seconds per wall second: how many cores it got
         print(f"{w:>8} {r['wall']:>8.2f} {n / r['wall']:>8.1f} {busy:>6.2f}  {per}")
+    for w, r in best.items():
+        print(
+            f"wall, {w} worker(s): units {r['wall_process']:.3f} s, dedup + commit + manifest "
+            f"{r['wall_commit']:.3f} s, the rest (discover, set-up) "
+            f"{r['wall'] - r['wall_process'] - r['wall_commit']:.3f} s"
+        )
     r = best[1]
-    outside = sum(r.get(s, 0) for s in STAGES if s != "load")
+    outside = sum(r.get(s, 0) for s in OUTSIDE)
     print(
         f"per file (1 worker): load {1000 * r['load'] / n:.2f} ms; everything else "
-        f"(precheck, quantize, metrics, filter, hash, ipc, write, commit) {1000 * outside / n:.2f} ms "
+        f"({', '.join(OUTSIDE)}) {1000 * outside / n:.2f} ms "
         f"= {outside / r['load']:.2f}x the load (target <= 1.0)"
+    )
+    flatten = r["load"] - r["parse"]  # bptdata's scene flattening and array checks
+    print(
+        f"  strictly: trimesh.load_scene {1000 * r['parse'] / n:.2f} ms; everything else, the "
+        f"scene flattening included, {1000 * (outside + flatten) / n:.2f} ms "
+        f"= {(outside + flatten) / r['parse']:.2f}x"
     )
     med = {w: statistics.median(v) for w, v in walls.items()}
     print(

@@ -64,8 +64,8 @@ SOURCE_FIELDS = [pa.field("file_sha256", pa.string())]  # sha256 of the input fi
 #: the columns of a meshes-dataset shard: schema.MESH_FIELDS, the metrics, provenance
 MESHES_SCHEMA = pa.schema(MESH_FIELDS + METRIC_FIELDS + SOURCE_FIELDS)
 STAGE_DIR = "_stage"
-#: per-file timing counters (seconds), summed over a unit
-STAGES = ("precheck", "load", "quantize", "metrics", "filter", "hash", "ipc", "write")
+#: per-file timing counters (seconds), summed over a unit; ``parse`` is a part of ``load``
+STAGES = ("precheck", "load", "parse", "quantize", "metrics", "filter", "hash", "ipc", "write")
 
 
 def mesh_uid(vertices: np.ndarray, faces: np.ndarray) -> str:
@@ -192,7 +192,8 @@ def process_file(path: str, cfg: Pipeline) -> dict:
 
     Returns ``{"status": "keep", uid, vertices, faces, metrics, t}`` or
     ``{"status": "reject", stage, reason, detail, metrics, t}``; ``t`` has CPU seconds per
-    stage (CPU, not wall time, so that the figures mean something on a shared machine).
+    stage (CPU, not wall time, so that the figures mean something on a shared machine);
+    ``parse``, trimesh's own parse, is the part of ``load`` before the scene is flattened.
     """
     clock = time.process_time
     t: dict = {}
@@ -204,7 +205,7 @@ def process_file(path: str, cfg: Pipeline) -> dict:
     t["precheck"] = clock() - start
     start = clock()
     try:
-        raw, refused = load_mesh_safe(path, cfg.load.max_faces, check_header=False)
+        raw, refused = load_mesh_safe(path, cfg.load.max_faces, check_header=False, times=t)
     except LoadError as exc:
         return _reject("load", exc.reason, exc.detail)
     except MemoryError:

@@ -8,6 +8,7 @@ geometry's vertices, and a transform that mirrors flips the winding of its faces
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,7 +66,7 @@ def scene_to_arrays(scene: trimesh.Scene) -> RawMesh:
     return RawMesh(np.concatenate(verts), np.concatenate(faces))
 
 
-def load_mesh(path: str | os.PathLike, resolver=None) -> RawMesh:
+def load_mesh(path: str | os.PathLike, resolver=None, times: dict | None = None) -> RawMesh:
     """Load ``path`` as one triangle mesh (scene flattened, no processing).
 
     Parameters
@@ -74,6 +75,9 @@ def load_mesh(path: str | os.PathLike, resolver=None) -> RawMesh:
         Any file trimesh reads (OBJ, GLB, glTF, PLY, STL, OFF, ...).
     resolver : trimesh resolver, optional
         Where referenced files (glTF buffers, OBJ materials) are looked up.
+    times : dict, optional
+        When given, the CPU seconds of trimesh's own parse are added under ``"parse"`` (the
+        rest, flattening the scene, is bptdata's).
 
     Raises
     ------
@@ -81,10 +85,14 @@ def load_mesh(path: str | os.PathLike, resolver=None) -> RawMesh:
         ``load_error`` when trimesh fails; ``no_faces`` when nothing triangular is in it.
     """
     path = os.fspath(path)
+    start = time.process_time()
     try:
         scene = trimesh.load_scene(path, resolver=resolver, process=False)
     except Exception as exc:  # trimesh raises many types on bad input
         raise LoadError(path, "load_error", f"{type(exc).__name__}: {exc}") from exc
+    finally:
+        if times is not None:
+            times["parse"] = times.get("parse", 0.0) + time.process_time() - start
     raw = scene_to_arrays(scene)
     if len(raw.faces) == 0:
         raise LoadError(path, "no_faces", "the file holds no triangle faces")
@@ -285,12 +293,16 @@ def precheck(path: str | os.PathLike, max_faces: int | None = None) -> None:
 
 
 def load_mesh_safe(
-    path: str | os.PathLike, max_faces: int | None = None, check_header: bool = True
+    path: str | os.PathLike,
+    max_faces: int | None = None,
+    check_header: bool = True,
+    times: dict | None = None,
 ) -> tuple[RawMesh, list]:
     """:func:`load_mesh` with a :class:`SafeResolver`, header prechecks and array checks.
 
     Returns the mesh and the references the resolver refused (the caller decides whether that
     rejects the file). ``check_header=False`` skips :func:`precheck` (run it yourself first).
+    ``times`` as in :func:`load_mesh`.
 
     Raises
     ------
@@ -304,7 +316,7 @@ def load_mesh_safe(
         precheck(path, max_faces)
     resolver = SafeResolver(path)
     try:
-        raw = load_mesh(path, resolver=resolver)
+        raw = load_mesh(path, resolver=resolver, times=times)
     except LoadError as exc:
         if resolver.refused:
             raise LoadError(path, "unsafe_reference", "; ".join(resolver.refused)) from exc
