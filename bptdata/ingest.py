@@ -199,10 +199,18 @@ def process_file(path: str, cfg: Pipeline) -> dict:
     t: dict = {}
     start = clock()
     try:
-        precheck(path, cfg.load.max_faces)
+        with open(path, "rb") as fh:  # read once, for the header checks and the file hash
+            data = fh.read()
+        precheck(path, cfg.load.max_faces, data)
+    except OSError as exc:
+        return _reject("load", "load_error", f"cannot read: {exc.strerror or exc}")
     except LoadError as exc:
         return _reject("load", exc.reason, exc.detail)
     t["precheck"] = clock() - start
+    start = clock()
+    file_sha256 = hashlib.sha256(data).hexdigest()
+    del data
+    t["hash"] = clock() - start
     start = clock()
     try:
         raw, refused = load_mesh_safe(path, cfg.load.max_faces, check_header=False, times=t)
@@ -256,9 +264,8 @@ def process_file(path: str, cfg: Pipeline) -> dict:
     t["filter"] = clock() - start
     start = clock()
     uid = mesh_uid(q.vertices, q.faces)
-    with open(path, "rb") as fh:
-        m["file_sha256"] = hashlib.file_digest(fh, "sha256").hexdigest()
-    t["hash"] = clock() - start
+    m["file_sha256"] = file_sha256
+    t["hash"] += clock() - start
     if verdict:
         return _reject("filter", verdict[0], verdict[1], m, t)
     return {

@@ -7,6 +7,7 @@ geometry's vertices, and a transform that mirrors flips the winding of its faces
 
 from __future__ import annotations
 
+import io
 import os
 import time
 from dataclasses import dataclass
@@ -211,20 +212,26 @@ def _gltf_faces(doc: dict) -> int:
     return total
 
 
-def precheck_faces(path: str | os.PathLike) -> int | None:
+def _open(path: str, data: bytes | None):
+    """The file, or its bytes already read, as a binary file object."""
+    return open(path, "rb") if data is None else io.BytesIO(data)
+
+
+def precheck_faces(path: str | os.PathLike, data: bytes | None = None) -> int | None:
     """Triangles a file declares, read from its header without parsing the geometry.
 
     Covers binary STL, PLY, OFF, OBJ (``f`` lines; polygons count once), GLB and glTF. Returns
     None when the format is not covered or the header cannot be read (the loader decides).
+    ``data``: the file's bytes when the caller has read them already (the file is not opened).
     """
     import json
     import struct
 
     path = os.fspath(path)
     name = path.lower()
-    size = os.path.getsize(path)
+    size = os.path.getsize(path) if data is None else len(data)
     try:
-        with open(path, "rb") as fh:
+        with _open(path, data) as fh:
             if name.endswith(".obj"):  # count "f " lines in bounded chunks
                 n, tail = 0, b"\n"
                 while chunk := fh.read(1 << 24):
@@ -256,15 +263,15 @@ def precheck_faces(path: str | os.PathLike) -> int | None:
     return None
 
 
-def _check_truncated(path: str) -> None:
+def _check_truncated(path: str, data: bytes | None = None) -> None:
     """``truncated_file`` when a binary header declares more bytes than the file holds."""
     import struct
 
     name = path.lower()
     if not name.endswith((".glb", ".stl")):
         return
-    size = os.path.getsize(path)
-    with open(path, "rb") as fh:
+    size = os.path.getsize(path) if data is None else len(data)
+    with _open(path, data) as fh:
         head = fh.read(84)
     if name.endswith(".glb") and len(head) >= 12 and head[:4] == b"glTF":
         declared = struct.unpack("<I", head[8:12])[0]
@@ -282,12 +289,17 @@ def _check_truncated(path: str) -> None:
             )
 
 
-def precheck(path: str | os.PathLike, max_faces: int | None = None) -> None:
-    """Header checks before any parsing: ``truncated_file``, ``too_many_faces`` (LoadError)."""
+def precheck(
+    path: str | os.PathLike, max_faces: int | None = None, data: bytes | None = None
+) -> None:
+    """Header checks before any parsing: ``truncated_file``, ``too_many_faces`` (LoadError).
+
+    ``data``: the file's bytes when the caller has read them already (the file is not opened).
+    """
     path = os.fspath(path)
-    _check_truncated(path)
+    _check_truncated(path, data)
     if max_faces is not None:
-        declared = precheck_faces(path)
+        declared = precheck_faces(path, data)
         if declared is not None and declared > max_faces:
             raise LoadError(path, "too_many_faces", f"header declares {declared} > {max_faces}")
 
