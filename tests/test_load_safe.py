@@ -70,6 +70,7 @@ def test_precheck_faces(tmp_path):
         p = tmp_path / f"s.{ext}"
         sphere.export(p)
         assert precheck_faces(p) == 320, ext
+        assert precheck_faces(p, p.read_bytes()) == 320, ext  # the bytes already read
     (tmp_path / "x.dae").write_text("<COLLADA/>")
     assert precheck_faces(tmp_path / "x.dae") is None
 
