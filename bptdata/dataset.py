@@ -221,7 +221,7 @@ def finalize(out: str | os.PathLike, manifest: dict, num_units: int) -> dict:
     missing = [i for i in range(num_units) if i not in markers]
     if missing:
         raise DatasetError(f"{out}: units {missing[:5]} not finished; re-run the same command")
-    tables = [pq.read_table(_rejects_path(out, i)) for i in range(num_units)]
+    tables = [pq.ParquetFile(_rejects_path(out, i)).read() for i in range(num_units)]
     rej = pa.concat_tables(tables) if tables else rejects_table([])
     write_parquet_atomic(rej, out / REJECTS, row_group_size=4096)
     reasons: Counter = Counter()

@@ -354,6 +354,11 @@ def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work=pr
 # ---------------------------------------------------------------------------- dedup + commit
 
 
+def _read(path: Path, columns: list[str] | None = None) -> pa.Table:
+    """One Parquet file as a table (without the dataset layer: 2-3x cheaper on small files)."""
+    return pq.ParquetFile(path).read(columns=columns)
+
+
 def _link(src: Path, dst: Path) -> None:
     tmp = dst.with_name(dst.name + ".tmp")
     if tmp.exists():
@@ -387,7 +392,7 @@ def commit_units(
         i = u.index
         if i in final:
             if dedup and final[i]["shard"]:
-                t = pq.read_table(out / shard_name(i), columns=["uid", "source"])
+                t = _read(out / shard_name(i), ["uid", "source"])
                 for uid, src in zip(t.column("uid").to_pylist(), t.column("source").to_pylist()):
                     seen.setdefault(uid, src)
             continue
@@ -398,7 +403,7 @@ def commit_units(
             if i in rows:
                 pairs = rows[i]
             else:
-                t = pq.read_table(shard, columns=["uid", "source"])
+                t = _read(shard, ["uid", "source"])
                 pairs = zip(t.column("uid").to_pylist(), t.column("source").to_pylist())
             keep = []
             for j, (uid, src) in enumerate(pairs):
@@ -424,17 +429,17 @@ def _rewrite_unit(
     out: Path, stage: Path, i: int, marker: dict, dup_rows: list[tuple], keep: list[bool]
 ) -> None:
     """Write staged unit ``i`` to ``out`` without its duplicate rows, which become rejects."""
-    table = pq.read_table(stage / shard_name(i))
-    rejects = pq.read_table(stage / UNITS_DIR / f"rejects-{i:05d}.parquet").to_pylist()
     names = ["uid", "num_vertices", "num_faces", *METRIC_NAMES, "file_sha256"]
+    # a unit left with no rows (a folder that repeats another) needs no meshes read back
+    columns = None if any(keep) else ["source", *names]
+    table = _read(stage / shard_name(i), columns)
+    rejects = _read(stage / UNITS_DIR / f"rejects-{i:05d}.parquet").to_pylist()
     picked = table.select(["source", *names]).take(pa.array([j for j, _ in dup_rows]))
     for r, (_, detail) in zip(picked.to_pylist(), dup_rows):
         metrics = {k: r[k] for k in names}
         rejects.append(Reject(r["source"], "dedup", "duplicate", detail, metrics).as_row())
-    kept = table.filter(pa.array(keep))
-    result = UnitResult(
-        kept if kept.num_rows else None, rejects, marker["counters"], marker["discovered"]
-    )
+    kept = table.filter(pa.array(keep)) if any(keep) else None
+    result = UnitResult(kept, rejects, marker["counters"], marker["discovered"])
     write_unit(out, i, result)
 
 
