@@ -2,10 +2,17 @@
 
 Runs the default preset on the artist corpus (../shared/corpus/artist, 223 GLBs) with 1 and 2
 workers, side by side in one process (this machine's cores are shared, so compare ratios), each
-``--repeat`` times (alternated), best and median wall time reported. Targets (issue 3): the per-file cost outside the load
-(trimesh's parse) at most the load itself; 2 workers at least 1.8x one.
+``--repeat`` times (alternated), best and median wall time reported. Targets (issue 3): the
+per-file cost outside the load (trimesh's parse) at most the load itself; 2 workers at least 1.8x
+one. Stage figures are CPU ms per discovered file; the wall time of the unit phase (workers) and
+of the serial dedup/commit/manifest phase are printed apart.
 
-Usage: python bench/bench_ingest.py [SRC] [--repeat N]
+``--copies K`` ingests K copies of SRC as K separate roots in one run, for K times the work
+(the fixed costs of a run, pool and sandbox start-up, weigh less); every copy after the first is
+rejected as ``duplicate`` at commit, so the commit figure then is that of a corpus of duplicates,
+not of SRC.
+
+Usage: python bench/bench_ingest.py [SRC] [--repeat N] [--copies K]
 """
 
 from __future__ import annotations
@@ -28,12 +35,12 @@ STAGES = ["precheck", "load", "quantize", "metrics", "filter", "hash", "ipc", "w
 OUTSIDE = [s for s in STAGES if s != "load"]  # the work outside the load
 
 
-def run(src: Path, workers: int) -> dict:
+def run(srcs: list[Path], workers: int) -> dict:
     out = Path(tempfile.mkdtemp(prefix=f"bench-ingest-w{workers}-"))
     try:
         cpu0 = _cpu()
         start = time.perf_counter()
-        m = ingest([src], out / "meshes", "default", workers=workers)
+        m = ingest(srcs, out / "meshes", "default", workers=workers)
         wall = time.perf_counter() - start
         cpu = _cpu() - cpu0
     finally:
@@ -54,21 +61,30 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("src", nargs="?", default=str(DEFAULT_SRC))
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--copies", type=int, default=1, help="K copies of SRC as K roots")
     args = ap.parse_args()
     logging.disable(logging.WARNING)
     src = Path(args.src)
     if not src.exists():
         raise SystemExit(f"{src}: not found (the artist corpus lives in ../shared/corpus)")
-    run(src, 1)  # warm the page cache and the imports
-    best, walls = {}, {1: [], 2: []}
-    for _ in range(args.repeat):
-        for w in (1, 2):  # alternated, so both see the same load from other jobs
-            r = run(src, w)
-            walls[w].append(r["wall"])
-            if w not in best or r["wall"] < best[w]["wall"]:
-                best[w] = r
+    copies = Path(tempfile.mkdtemp(prefix="bench-ingest-src-"))
+    try:
+        srcs = [src]
+        if args.copies > 1:  # copies, not links: safe loading refuses links out of a root
+            srcs = [shutil.copytree(src, copies / f"copy-{k}") for k in range(args.copies)]
+        run(srcs, 1)  # warm the page cache and the imports
+        best, walls = {}, {1: [], 2: []}
+        for _ in range(args.repeat):
+            for w in (1, 2):  # alternated, so both see the same load from other jobs
+                r = run(srcs, w)
+                walls[w].append(r["wall"])
+                if w not in best or r["wall"] < best[w]["wall"]:
+                    best[w] = r
+    finally:
+        shutil.rmtree(copies, ignore_errors=True)
     n = best[1]["files"]
-    print(f"bptdata ingest, default preset, {src} ({n} files, {best[1]['kept']} kept)")
+    what = f"{src}" + (f" x {args.copies} copies as separate roots" if args.copies > 1 else "")
+    print(f"bptdata ingest, default preset, {what} ({n} files, {best[1]['kept']} kept)")
     head = f"{'workers':>8} {'wall s':>8} {'files/s':>8} {'cores':>6}  "
     print(head + " ".join(f"{s:>9}" for s in STAGES) + f" {'(parse)':>9}")
     for w, r in best.items():
