@@ -261,15 +261,19 @@ class TokenStream(IterableDataset):
             for k in order[reader::readers]:
                 si, g, start, stop = units[k]
                 for row in _read_rows(self.shards[si], g, start, stop, self.columns):
-                    if is_val(row["uid"], self.val_fraction) == (self.split == "val"):
-                        found += 1
-                        yield epoch, row
+                    if is_val(row["uid"], self.val_fraction) != (self.split == "val"):
+                        continue
+                    if len(row["tokens"]) + 2 > self.max_len:
+                        continue  # does not fit the context (with BOS and EOS)
+                    found += 1
+                    yield epoch, row
             if not self.repeat:
                 return
             if not found:
                 raise DatasetError(
-                    f"{self.data_dir}: reader {reader} of {readers} got no {self.split} rows; "
-                    "use fewer ranks or loader workers, or more data"
+                    f"{self.data_dir}: reader {reader} of {readers} got no {self.split} rows "
+                    f"that fit the context ({self.max_len - 2} tokens); use fewer ranks or "
+                    "loader workers, more data, or tokenize with a matching --max-len"
                 )
             epoch += 1
 
@@ -291,12 +295,10 @@ class TokenStream(IterableDataset):
     def _shuffled(
         self, samples: Iterator[tuple[int, dict]], reader: int
     ) -> Iterator[tuple[int, dict]]:
-        """(epoch, row) of the rows that fit the context, through a shuffle buffer."""
+        """(epoch, row) through a shuffle buffer."""
         rng = np.random.default_rng([self.seed, reader, 0xB0F])
         buf: list[tuple[int, dict]] = []
         for item in samples:
-            if len(item[1]["tokens"]) + 2 > self.max_len:
-                continue
             if not self.shuffle or self.shuffle_buffer <= 1:
                 yield item
                 continue
@@ -429,6 +431,24 @@ def _rng_state() -> dict:
 # ---------------------------------------------------------------------------- the loop
 
 
+#: train settings a resume may change: they do not alter what the steps so far computed
+RESUMABLE_CHANGES = {
+    "max_steps",
+    "log_every",
+    "val_every",
+    "val_batches",
+    "ckpt_every",
+    "num_workers",
+    "compile",
+}
+
+
+def _changed_train_settings(saved: dict, given: dict) -> list[str]:
+    """Names of the train settings that differ between a checkpoint and the given config."""
+    keys = (set(saved) | set(given)) - RESUMABLE_CHANGES
+    return sorted(k for k in keys if saved.get(k) != given.get(k))
+
+
 def _setup_ddp() -> tuple[int, int, int, bool]:
     """(rank, local rank, world size, whether this call created the process group)."""
     if "RANK" not in os.environ or int(os.environ.get("WORLD_SIZE", "1")) == 1:
@@ -535,6 +555,13 @@ def train(
             )
         if meta["model"] != mcfg.to_dict():
             raise ValueError(f"{out}: checkpoint model config differs from the given config")
+        changed = _changed_train_settings(meta.get("train", {}), asdict(tcfg))
+        if changed:
+            raise ValueError(
+                f"{out}: the run was trained with other settings ({', '.join(changed)}); "
+                "resume with the same config (only max_steps, the log/val/ckpt intervals, num_workers and compile may "
+                "change) or use a new --out"
+            )
         model.load_state_dict(
             torch.load(out / f"model_{step:06d}.pt", map_location=dev, weights_only=True)
         )

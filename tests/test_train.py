@@ -190,6 +190,23 @@ def test_resume_refuses_other_data(data, tmp_path):
         train(other, tmp_path / "run", tiny_config(max_steps=2), resume=True, log=lambda s: None)
 
 
+def test_resume_refuses_other_train_settings(data, tmp_path):
+    train(data, tmp_path / "run", tiny_config(max_steps=1), log=lambda s: None)
+    changed = tiny_config(max_steps=2, seed=7, val_fraction=0.5)
+    with pytest.raises(ValueError, match="seed, val_fraction"):
+        train(data, tmp_path / "run", changed, resume=True, log=lambda s: None)
+    # a longer schedule is what resume is for
+    more = train(data, tmp_path / "run", tiny_config(max_steps=2), resume=True, log=lambda s: None)
+    assert more["step"] == 2
+
+
+def test_rows_too_long_for_the_context_fail_instead_of_spinning(data):
+    # every row is longer than 8 tokens: the reader must say so, not cycle epochs forever
+    ds = TokenStream(data, num_points=16, batch_tokens=150, max_len=8, shuffle=False)
+    with pytest.raises(Exception, match="no train rows that fit the context"):
+        next(iter(ds))
+
+
 def test_non_finite_steps_are_skipped(data, tmp_path, monkeypatch):
     import bptdata.train as tr
 
