@@ -291,14 +291,46 @@ def _decode_valid(t: np.ndarray, vocab: Vocab) -> np.ndarray | None:
     return tri.astype(np.int16)
 
 
+def _as_token_array(tokens, lenient: bool) -> np.ndarray | None:
+    """``tokens`` as a 1-D integer array; None (lenient) or MalformedTokens when it is not one."""
+    try:
+        t = np.asarray(tokens)
+    except (ValueError, TypeError) as exc:  # ragged or nested input
+        if lenient:
+            return None
+        raise MalformedTokens(f"tokens are not a flat sequence of integers ({exc})") from exc
+    if t.ndim > 1 and not lenient:
+        raise MalformedTokens(f"tokens must be one-dimensional, got shape {t.shape}")
+    t = t.reshape(-1)
+    if t.dtype == object:  # Python ints too large for int64, or mixed objects
+        ints = [x if isinstance(x, int) and not isinstance(x, bool) else None for x in t.tolist()]
+        if any(x is None for x in ints):
+            if lenient:
+                return None
+            raise MalformedTokens("tokens must be integers, got non-integer objects")
+        for pos, x in enumerate(ints):  # beyond int64: outside the vocabulary anyway
+            if not -(2**63) <= x < 2**63 and not lenient:
+                raise MalformedTokens(f"token id {x} outside the vocabulary", pos)
+        return np.array([x if -(2**63) <= x < 2**63 else -1 for x in ints], dtype=np.int64)
+    if not np.issubdtype(t.dtype, np.integer):
+        if lenient:
+            return None
+        raise MalformedTokens(f"tokens must be integers, got dtype {t.dtype}")
+    return t
+
+
 def _decode(tokens, vocab: Vocab, lenient: bool, vectorized: bool = True) -> Decoded:
-    t = np.asarray(tokens).reshape(-1)
+    t = _as_token_array(tokens, lenient)
+    if t is None:  # lenient, and nothing in it is a token
+        try:
+            count = max(len(tokens), 1)
+        except TypeError:  # a scalar or None
+            count = 1
+        return Decoded(np.zeros((0, 3, 3), np.int16), count)
     if t.size == 0:
         if lenient:
             return Decoded(np.zeros((0, 3, 3), np.int16), 0)
         raise MalformedTokens("empty token stream")
-    if not np.issubdtype(t.dtype, np.integer):
-        raise MalformedTokens(f"tokens must be integers, got dtype {t.dtype}")
     fast = _decode_valid(t, vocab) if vectorized else None
     if fast is not None:
         return Decoded(fast, 0)

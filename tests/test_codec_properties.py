@@ -375,3 +375,23 @@ def test_error_degenerate_face():
 def test_error_not_integers():
     with pytest.raises(MalformedTokens, match="tokens must be integers"):
         decode(np.array([0.0, 512.0, 513.0]))
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        [[0, 512], [1]],  # ragged
+        [0, [512]],  # nested
+        [True, False],  # bools are not token ids
+        [0.5, 512.0],
+        "abc",
+        None,
+        [0, 2**70, 513],  # beyond int64
+        np.zeros((2, 3), dtype=np.int64),  # 2-D
+    ],
+)
+def test_non_token_input_is_malformed_not_a_crash(bad):
+    with pytest.raises(MalformedTokens):
+        decode(bad)
+    res = decode_lenient(bad)  # never raises; nothing valid in these decodes to a face
+    assert res.triangles.shape == (0, 3, 3) and res.skipped >= 1
