@@ -506,7 +506,13 @@ def ingest(
     n = cfg.discover.files_per_unit
     units = [Unit(k // n, items[k : k + n]) for k in range(0, len(items), n)]
     config = cfg.to_dict()
-    fingerprint = {"kind": "meshes", "config": config, "inputs": roots, "entries": seen}
+    fingerprint = {
+        "kind": "meshes",
+        "version": __version__,  # a resume never mixes units of two bptdata versions
+        "config": config,
+        "inputs": roots,
+        "entries": seen,
+    }
     out = prepare_output(out, fingerprint)
     stage = prepare_output(out / STAGE_DIR, fingerprint)
     final, staged = done_units(out), done_units(stage)
