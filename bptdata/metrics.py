@@ -16,6 +16,11 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+try:  # the C fast path of the core measures (bptdata/_mesh.c): the same values bit for bit
+    from . import _mesh
+except ImportError:  # pragma: no cover - built without a C compiler
+    _mesh = None
+
 #: the metric columns of a meshes dataset, in order (after schema.MESH_FIELDS)
 METRIC_FIELDS = [
     pa.field("faces_raw", pa.int32()),  # triangles as loaded (scene flattened)
@@ -305,6 +310,26 @@ def topology(vertices: np.ndarray, faces: np.ndarray) -> dict:
     }
 
 
+def _core_numpy(vertices: np.ndarray, faces: np.ndarray, raw_vertices: np.ndarray) -> dict:
+    """The measures bptdata/_mesh.c computes in one pass, with the numpy functions above."""
+    nv = len(vertices)
+    fv = np.asarray(vertices, dtype=np.float64)  # shared by the geometric measures
+    edges, counts = unique_edges(faces, max(nv, 1))
+    vmean, vstd, v6 = valence_stats(edges, nv)
+    return {
+        "num_edges": len(edges),
+        "boundary_edges": int((counts == 1).sum()),
+        "nonmanifold_edges": int((counts > 2).sum()),
+        "components": count_components(edges, nv),
+        "edge_length_cv": edge_length_cv(fv, edges),
+        "valence_mean": vmean,
+        "valence_std": vstd,
+        "valence6_share": v6,
+        "flat_vertex_share": flat_vertex_share(fv, faces, edges, counts),
+        "lattice_share": lattice_share(raw_vertices),
+    }
+
+
 def measure(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -316,6 +341,7 @@ def measure(
     decimate_min_faces: int = 2000,
     with_topology: bool = False,
     decimate_max_edge_cv: float = 0.0,
+    impl: str = "auto",
 ) -> dict:
     """Every metric of :data:`METRIC_FIELDS` for one quantized mesh.
 
@@ -339,13 +365,27 @@ def measure(
         it (NaN above): the only ones the ``overtessellated`` rule can reject.
     with_topology : bool
         Also run pymeshlab's topological measures (else -1).
+    impl : {"auto", "numpy"}
+        ``auto`` measures edges, parts, edge lengths, valence, flatness and the lattice in C
+        where it is built and takes the input (the same values bit for bit, tested), ``numpy``
+        with the functions above (the reference).
     """
-    nv, nf = len(vertices), len(faces)
-    fv = np.asarray(vertices, dtype=np.float64)  # shared by the geometric measures
-    edges, counts = unique_edges(faces, max(nv, 1))
-    ne = len(edges)
-    nonman = int((counts > 2).sum())
-    vmean, vstd, v6 = valence_stats(edges, nv)
+    if impl not in ("auto", "numpy"):
+        raise ValueError(f"impl must be 'auto' or 'numpy', not {impl!r}")
+    nf = len(faces)
+    core = None
+    if impl == "auto" and _mesh is not None:
+        core = _mesh.metrics(
+            np.ascontiguousarray(vertices, dtype=np.int16),
+            np.ascontiguousarray(faces, dtype=np.int32),
+            np.ascontiguousarray(raw_vertices, dtype=np.float64),
+            1.0 - FLAT_TOL,
+            LATTICE_TOL,
+            8,
+        )
+    if core is None:
+        core = _core_numpy(vertices, faces, raw_vertices)
+    ne, nonman = core["num_edges"], core["nonmanifold_edges"]
     out = {
         "faces_raw": int(faces_raw),
         "vertices_raw": int(len(raw_vertices)),
@@ -353,16 +393,16 @@ def measure(
         "collapsed_share": float(collapsed / faces_raw) if faces_raw else math.nan,
         "duplicate_faces": int(duplicate_faces),
         "num_edges": ne,
-        "boundary_edges": int((counts == 1).sum()),
+        "boundary_edges": core["boundary_edges"],
         "nonmanifold_edges": nonman,
         "nonmanifold_edge_share": float(nonman / ne) if ne else math.nan,
-        "components": count_components(edges, nv),
-        "edge_length_cv": edge_length_cv(fv, edges),
-        "valence_mean": vmean,
-        "valence_std": vstd,
-        "valence6_share": v6,
-        "flat_vertex_share": flat_vertex_share(fv, faces, edges, counts),
-        "lattice_share": lattice_share(raw_vertices),
+        "components": core["components"],
+        "edge_length_cv": core["edge_length_cv"],
+        "valence_mean": core["valence_mean"],
+        "valence_std": core["valence_std"],
+        "valence6_share": core["valence6_share"],
+        "flat_vertex_share": core["flat_vertex_share"],
+        "lattice_share": core["lattice_share"],
         "decimation_residual": math.nan,
         "nonmanifold_vertices": -1,
         "genus": -1,

@@ -13,6 +13,14 @@ import numpy as np
 
 from .constants import EXTENT_EPS, NORMALIZE_SCALE, QUANT_BITS, SORT_CELL
 
+try:  # the C fast path (bptdata/_mesh.c): the same output bit for bit, without numpy's overhead
+    from . import _mesh
+except ImportError:  # pragma: no cover - built without a C compiler
+    _mesh = None
+
+#: whether the C fast path of :func:`preprocess` (and of the core metrics) is built
+HAVE_C = _mesh is not None
+
 #: below this many vertices a face's sorted triple packs into one int64 sort key (nv**3 < 2**63)
 _ONE_KEY_MAX_VERTICES = 1 << 21
 
@@ -83,6 +91,7 @@ def preprocess(
     faces: np.ndarray,
     bits: int = QUANT_BITS,
     drop_duplicate_faces: bool = False,
+    impl: str = "auto",
 ) -> Quantized:
     """The reference preprocessing of DESIGN.md section 2, as a pure function.
 
@@ -97,14 +106,39 @@ def preprocess(
     drop_duplicate_faces : bool
         Also drop faces that repeat another face's vertex set after quantization
         (the reference keeps them; bptdata's ``default`` pipeline drops them).
+    impl : {"auto", "c", "numpy"}
+        ``auto`` runs the C fast path (:data:`HAVE_C`) where it takes the input and numpy
+        otherwise; both give identical arrays (tested). ``numpy`` is the reference below.
 
     Returns
     -------
     Quantized
         Vertices (x, y, z) and faces in the reference order.
     """
+    if impl not in ("auto", "c", "numpy"):
+        raise ValueError(f"impl must be 'auto', 'c' or 'numpy', not {impl!r}")
+    if impl == "c" and _mesh is None:
+        raise RuntimeError(
+            "the C preprocessing (bptdata._mesh) is not built; reinstall with a C compiler"
+        )
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if impl != "numpy" and _mesh is not None and v.ndim == 2 and v.shape[1] == 3:
+        # None: input the C path does not take (non-finite, out-of-range, empty); numpy decides
+        out = _mesh.preprocess(
+            np.ascontiguousarray(v),
+            np.ascontiguousarray(f),
+            bits,
+            SORT_CELL,
+            drop_duplicate_faces,
+            2.0 * NORMALIZE_SCALE,
+            EXTENT_EPS,
+        )
+        if out is not None:
+            qv = np.frombuffer(out[0], dtype=np.int16).reshape(-1, 3)
+            return Quantized(qv, np.frombuffer(out[1], dtype=np.int32).reshape(-1, 3), out[2])
+    if impl == "c":
+        raise ValueError("the C preprocessing does not take this input (see impl='auto')")
     n_in = len(f)
     if len(v) == 0 or n_in == 0:
         return Quantized(np.zeros((0, 3), np.int16), np.zeros((0, 3), np.int32), n_in)

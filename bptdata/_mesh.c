@@ -1,0 +1,656 @@
+/* Fast paths of bptdata.quantize.preprocess and of bptdata.metrics' per-mesh measures, in C.
+ *
+ * Same results as the numpy reference, bit for bit: the same IEEE-754 double operations in the
+ * same order (build with -ffp-contract=off, no fast-math), numpy's pairwise summation reproduced
+ * for every float sum (np_sum), the same sort orders (stable LSD radix sorts). The reference
+ * pays numpy's per-call overhead some 150 times per mesh, which dominates on the small meshes
+ * that make up most asset sets; here a mesh is a few linear passes and sorts.
+ *
+ * Each function returns None for input it does not take (non-finite coordinates, indices out
+ * of range, sizes beyond its integer keys): the caller then runs the numpy reference, which
+ * handles or reports those cases. No numpy C API: arrays come in through the buffer protocol
+ * (C-contiguous, item size checked), results go out as bytearrays and Python numbers.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+typedef int64_t i64;
+typedef uint64_t u64;
+
+/* ---------------------------------------------------------------- numpy's pairwise sum */
+
+/* np.add.reduce of a contiguous float64 array (numpy's DOUBLE_pairwise_sum, from 0.0) */
+static double np_sum(const double *a, i64 n) {
+    if (n < 8) {
+        double res = 0.;
+        for (i64 i = 0; i < n; i++) res += a[i];
+        return res;
+    }
+    if (n <= 128) {
+        double r[8];
+        i64 i;
+        for (int j = 0; j < 8; j++) r[j] = a[j];
+        for (i = 8; i < n - (n % 8); i += 8)
+            for (int j = 0; j < 8; j++) r[j] += a[i + j];
+        double res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        for (; i < n; i++) res += a[i];
+        return res;
+    }
+    i64 n2 = n / 2;
+    n2 -= n2 % 8;
+    return np_sum(a, n2) + np_sum(a + n2, n - n2);
+}
+
+/* x.std() of numpy (ddof 0) given x.mean(); overwrites tmp (n doubles) */
+static double np_std(const double *x, i64 n, double mean, double *tmp) {
+    for (i64 i = 0; i < n; i++) {
+        double d = x[i] - mean;
+        tmp[i] = d * d;
+    }
+    return sqrt(np_sum(tmp, n) / (double)n);
+}
+
+/* ---------------------------------------------------------------- stable LSD radix sort */
+
+/* sort keys ascending, carrying idx along (may be NULL); stable; keys <= maxkey.
+ * Digits of 8 to 11 bits (by n), as few passes as maxkey needs, every digit's histogram from
+ * one counting pass, passes where all keys share the digit skipped.
+ * Returns 0, or -1 when out of memory. */
+static int radix_sort(u64 *key, i64 *idx, i64 n, u64 maxkey) {
+    if (n < 2) return 0;
+    if (n <= 32) { /* insertion sort: stable */
+        for (i64 i = 1; i < n; i++) {
+            u64 k = key[i];
+            i64 p = idx ? idx[i] : 0;
+            i64 j = i - 1;
+            while (j >= 0 && key[j] > k) {
+                key[j + 1] = key[j];
+                if (idx) idx[j + 1] = idx[j];
+                j--;
+            }
+            key[j + 1] = k;
+            if (idx) idx[j + 1] = p;
+        }
+        return 0;
+    }
+    int nbits = 0;
+    while (nbits < 64 && (maxkey >> nbits) != 0) nbits++;
+    if (nbits == 0) return 0;
+    int b = 8;
+    while (b < 11 && ((i64)1 << b) < n) b++;
+    int passes = (nbits + b - 1) / b;
+    b = (nbits + passes - 1) / passes; /* balance the digits */
+    const i64 nb = (i64)1 << b;
+    const u64 mask = (u64)nb - 1;
+    i64 *count = calloc((size_t)(nb * passes), sizeof(i64));
+    u64 *k2 = malloc((size_t)n * sizeof(u64));
+    i64 *i2 = idx ? malloc((size_t)n * sizeof(i64)) : NULL;
+    if (!count || !k2 || (idx && !i2)) {
+        free(count);
+        free(k2);
+        free(i2);
+        return -1;
+    }
+    for (i64 i = 0; i < n; i++) {
+        u64 k = key[i];
+        for (int p = 0; p < passes; p++) count[p * nb + ((k >> (p * b)) & mask)]++;
+    }
+    u64 *ks = key, *kd = k2;
+    i64 *is = idx, *id = i2;
+    for (int p = 0; p < passes; p++) {
+        i64 *c = count + p * nb;
+        const int shift = p * b;
+        if (c[(ks[0] >> shift) & mask] == n) continue; /* one digit everywhere */
+        i64 pos = 0;
+        for (i64 d = 0; d < nb; d++) {
+            i64 t = c[d];
+            c[d] = pos;
+            pos += t;
+        }
+        if (idx) {
+            for (i64 i = 0; i < n; i++) {
+                i64 q = c[(ks[i] >> shift) & mask]++;
+                kd[q] = ks[i];
+                id[q] = is[i];
+            }
+        } else {
+            for (i64 i = 0; i < n; i++) kd[c[(ks[i] >> shift) & mask]++] = ks[i];
+        }
+        u64 *kt = ks;
+        ks = kd;
+        kd = kt;
+        i64 *it = is;
+        is = id;
+        id = it;
+    }
+    if (ks != key) {
+        memcpy(key, ks, (size_t)n * sizeof(u64));
+        if (idx) memcpy(idx, is, (size_t)n * sizeof(i64));
+    }
+    free(count);
+    free(k2);
+    free(i2);
+    return 0;
+}
+
+/* the k-th smallest of a[0..n) (0-based; reorders a): what np.partition(a, k)[k] is */
+static double kth_smallest(double *a, i64 n, i64 k) {
+    i64 lo = 0, hi = n - 1;
+    while (lo < hi) {
+        double x = a[lo], y = a[(lo + hi) / 2], z = a[hi]; /* median of three as pivot */
+        double pivot = x < y ? (y < z ? y : (x < z ? z : x)) : (x < z ? x : (y < z ? z : y));
+        i64 i = lo, j = hi;
+        while (i <= j) {
+            while (a[i] < pivot) i++;
+            while (a[j] > pivot) j--;
+            if (i <= j) {
+                double t = a[i];
+                a[i] = a[j];
+                a[j] = t;
+                i++;
+                j--;
+            }
+        }
+        if (k <= j) {
+            hi = j;
+        } else if (k >= i) {
+            lo = i;
+        } else {
+            return a[k];
+        }
+    }
+    return a[k];
+}
+
+/* ---------------------------------------------------------------- buffers */
+
+static int get_buf(PyObject *obj, Py_buffer *view, Py_ssize_t itemsize, const char *what) {
+    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return -1;
+    if (view->itemsize != itemsize || view->len % (3 * itemsize) != 0) {
+        PyErr_Format(PyExc_TypeError, "%s must be a C-contiguous (N, 3) buffer of %d-byte items",
+                     what, (int)itemsize);
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+/* ---------------------------------------------------------------- preprocess */
+
+/* The reference preprocessing (bptdata.quantize.preprocess, DESIGN.md section 2):
+ * normalize, quantize, merge and sort vertices by (block, c, b, a), drop degenerate faces,
+ * rotate each face smallest index first, stable-sort faces, optionally drop repeats, drop
+ * unreferenced vertices. Fills *out_v (int16, 3 per vertex) and *out_f (int32, 3 per face).
+ * Returns 0, 1 for input it does not take, -1 out of memory. */
+static int preprocess(const double *v, i64 nv0, const i64 *f, i64 nf0, int bits, int sort_cell,
+                      int drop_dup, double scale2, double eps, int16_t **out_v, i64 *out_nv,
+                      int32_t **out_f, i64 *out_nf, i64 *collapsed) {
+    int rc = -1;
+    u64 *key = NULL, *fkey = NULL;
+    i64 *order = NULL, *rank = NULL, *g = NULL, *forder = NULL, *newidx = NULL;
+    u64 *ukey = NULL;
+    const i64 n = (i64)1 << bits;
+    const i64 cells = n / sort_cell;
+    double lo[3], hi[3];
+    for (int k = 0; k < 3; k++) lo[k] = hi[k] = v[k];
+    for (i64 i = 0; i < nv0; i++) {
+        for (int k = 0; k < 3; k++) {
+            double x = v[3 * i + k];
+            if (!isfinite(x)) return 1;
+            if (x < lo[k]) lo[k] = x;
+            if (x > hi[k]) hi[k] = x;
+        }
+    }
+    for (i64 k = 0; k < 3 * nf0; k++)
+        if (f[k] < 0 || f[k] >= nv0) return 1;
+    double ctr[3], ext = hi[0] - lo[0];
+    for (int k = 0; k < 3; k++) {
+        ctr[k] = (lo[k] + hi[k]) / 2.0;
+        double e = hi[k] - lo[k];
+        if (e > ext) ext = e;
+    }
+    const double scale = scale2 / (ext + eps);
+    const double nd = (double)n;
+    u64 maxkey = 0;
+    key = malloc((size_t)nv0 * sizeof(u64));
+    order = malloc((size_t)nv0 * sizeof(i64));
+    rank = malloc((size_t)nv0 * sizeof(i64));
+    if (!key || !order || !rank) goto done;
+    for (i64 i = 0; i < nv0; i++) {
+        i64 q[3];
+        for (int k = 0; k < 3; k++) {
+            double t = v[3 * i + k] - ctr[k];
+            t *= scale;
+            t += 1.0;
+            t /= 2.0;
+            t *= nd;
+            t -= 0.5;
+            t = rint(t);
+            if (t < 0) t = 0;
+            if (t > (double)(n - 1)) t = (double)(n - 1);
+            q[k] = (i64)t;
+        }
+        i64 a = q[2], b = q[0], c = q[1];
+        i64 block = (c / sort_cell) * (cells * cells) + (b / sort_cell) * cells + a / sort_cell;
+        key[i] = (u64)(((block * n + c) * n + b) * n + a);
+        if (key[i] > maxkey) maxkey = key[i];
+        order[i] = i;
+    }
+    if (radix_sort(key, order, nv0, maxkey) < 0) goto done;
+    ukey = malloc((size_t)nv0 * sizeof(u64));
+    if (!ukey) goto done;
+    i64 nv = 0;
+    for (i64 i = 0; i < nv0; i++) {
+        if (i == 0 || key[i] != key[i - 1]) ukey[nv++] = key[i];
+        rank[order[i]] = nv - 1;
+    }
+    /* faces: rank, drop degenerate, rotate smallest first */
+    g = malloc((size_t)(3 * (nf0 > 0 ? nf0 : 1)) * sizeof(i64));
+    if (!g) goto done;
+    i64 nf = 0;
+    for (i64 j = 0; j < nf0; j++) {
+        i64 x = rank[f[3 * j]], y = rank[f[3 * j + 1]], z = rank[f[3 * j + 2]];
+        if (x == y || y == z || x == z) continue;
+        i64 *o = g + 3 * nf++;
+        if (y < x && y < z) {
+            o[0] = y, o[1] = z, o[2] = x;
+        } else if (z < x && z < y) {
+            o[0] = z, o[1] = x, o[2] = y;
+        } else {
+            o[0] = x, o[1] = y, o[2] = z;
+        }
+    }
+    *collapsed = nf0 - nf;
+    /* stable sort by (first, min(rest), max(rest)) */
+    fkey = malloc((size_t)(nf > 0 ? nf : 1) * sizeof(u64));
+    forder = malloc((size_t)(nf > 0 ? nf : 1) * sizeof(i64));
+    if (!fkey || !forder) goto done;
+    for (i64 j = 0; j < nf; j++) forder[j] = j;
+    if (nv < ((i64)1 << 21)) {
+        for (i64 j = 0; j < nf; j++) {
+            i64 *o = g + 3 * j;
+            i64 l = o[1] < o[2] ? o[1] : o[2], h = o[1] < o[2] ? o[2] : o[1];
+            fkey[j] = (u64)((o[0] * nv + l) * nv + h);
+        }
+        if (radix_sort(fkey, forder, nf, (u64)nv * nv * nv) < 0) goto done;
+    } else { /* lexsort: stable passes on the least significant part first */
+        for (int part = 2; part >= 0; part--) {
+            for (i64 j = 0; j < nf; j++) {
+                i64 *o = g + 3 * forder[j];
+                i64 l = o[1] < o[2] ? o[1] : o[2], h = o[1] < o[2] ? o[2] : o[1];
+                fkey[j] = (u64)(part == 0 ? o[0] : part == 1 ? l : h);
+            }
+            if (radix_sort(fkey, forder, nf, (u64)nv) < 0) goto done;
+        }
+    }
+    /* drop repeats (same sorted triple as the previous face), mark used vertices */
+    newidx = calloc((size_t)(nv > 0 ? nv : 1), sizeof(i64));
+    *out_f = malloc((size_t)(3 * (nf > 0 ? nf : 1)) * sizeof(int32_t));
+    if (!newidx || !*out_f) goto done;
+    i64 m = 0;
+    i64 pl = -1, ph = -1, p0 = -1;
+    for (i64 j = 0; j < nf; j++) {
+        i64 *o = g + 3 * forder[j];
+        i64 l = o[1] < o[2] ? o[1] : o[2], h = o[1] < o[2] ? o[2] : o[1];
+        if (drop_dup && j > 0 && o[0] == p0 && l == pl && h == ph) continue;
+        p0 = o[0], pl = l, ph = h;
+        for (int k = 0; k < 3; k++) {
+            newidx[o[k]] = 1;
+            (*out_f)[3 * m + k] = (int32_t)o[k];
+        }
+        m++;
+    }
+    i64 used = 0;
+    for (i64 i = 0; i < nv; i++) newidx[i] = newidx[i] ? used++ : -1;
+    for (i64 k = 0; k < 3 * m; k++) (*out_f)[k] = (int32_t)newidx[(*out_f)[k]];
+    *out_v = malloc((size_t)(3 * (used > 0 ? used : 1)) * sizeof(int16_t));
+    if (!*out_v) goto done;
+    for (i64 i = 0; i < nv; i++) {
+        if (newidx[i] < 0) continue;
+        i64 kk = (i64)ukey[i], o = 3 * newidx[i];
+        (*out_v)[o] = (int16_t)((kk / n) % n);
+        (*out_v)[o + 1] = (int16_t)((kk / (n * n)) % n);
+        (*out_v)[o + 2] = (int16_t)(kk % n);
+    }
+    *out_nv = used;
+    *out_nf = m;
+    rc = 0;
+done:
+    free(key);
+    free(order);
+    free(rank);
+    free(ukey);
+    free(g);
+    free(fkey);
+    free(forder);
+    free(newidx);
+    return rc;
+}
+
+static PyObject *py_preprocess(PyObject *self, PyObject *args) {
+    PyObject *vobj, *fobj;
+    int bits, sort_cell, drop_dup;
+    double scale2, eps;
+    if (!PyArg_ParseTuple(args, "OOiipdd", &vobj, &fobj, &bits, &sort_cell, &drop_dup, &scale2,
+                          &eps))
+        return NULL;
+    if (bits < 1 || bits > 10 || sort_cell < 1) Py_RETURN_NONE; /* keys fit 62 bits */
+    Py_buffer vb, fb;
+    if (get_buf(vobj, &vb, 8, "vertices") < 0) return NULL;
+    if (get_buf(fobj, &fb, 8, "faces") < 0) {
+        PyBuffer_Release(&vb);
+        return NULL;
+    }
+    i64 nv0 = vb.len / 24, nf0 = fb.len / 24;
+    int16_t *ov = NULL;
+    int32_t *of = NULL;
+    i64 onv = 0, onf = 0, collapsed = 0;
+    int rc = 1;
+    if (nv0 > 0 && nf0 > 0 && nv0 < ((i64)1 << 31) && nf0 < ((i64)1 << 31)) {
+        Py_BEGIN_ALLOW_THREADS
+        rc = preprocess((const double *)vb.buf, nv0, (const i64 *)fb.buf, nf0, bits, sort_cell,
+                        drop_dup, scale2, eps, &ov, &onv, &of, &onf, &collapsed);
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&vb);
+    PyBuffer_Release(&fb);
+    PyObject *result = NULL;
+    if (rc < 0) {
+        PyErr_NoMemory();
+    } else if (rc > 0) {
+        result = Py_None;
+        Py_INCREF(result);
+    } else {
+        PyObject *pv = PyByteArray_FromStringAndSize((const char *)ov, 6 * onv);
+        PyObject *pf = PyByteArray_FromStringAndSize((const char *)of, 12 * onf);
+        if (pv && pf) result = Py_BuildValue("(OOL)", pv, pf, (long long)collapsed);
+        Py_XDECREF(pv);
+        Py_XDECREF(pf);
+    }
+    free(ov);
+    free(of);
+    return result;
+}
+
+/* ---------------------------------------------------------------- metrics */
+
+typedef struct {
+    i64 num_edges, boundary, nonmanifold, components;
+    double edge_cv, vmean, vstd, v6, flat_share, lattice;
+} Metrics;
+
+static i64 find(i64 *p, i64 x) {
+    while (p[x] != x) {
+        p[x] = p[p[x]];
+        x = p[x];
+    }
+    return x;
+}
+
+/* lattice_share of bptdata.metrics over raw vertices (V0, 3); returns 0, 1 (not taken), -1 */
+static int lattice(const double *v, i64 n, int min_levels, double tol, double *out) {
+    if (n == 0) {
+        *out = NAN;
+        return 0;
+    }
+    double lo[3], hi[3];
+    for (int k = 0; k < 3; k++) lo[k] = hi[k] = v[k];
+    for (i64 i = 0; i < n; i++)
+        for (int k = 0; k < 3; k++) {
+            double x = v[3 * i + k];
+            if (!isfinite(x)) return 1;
+            if (x < lo[k]) lo[k] = x;
+            if (x > hi[k]) hi[k] = x;
+        }
+    double extent = hi[0] - lo[0];
+    for (int k = 1; k < 3; k++)
+        if (hi[k] - lo[k] > extent) extent = hi[k] - lo[k];
+    if (!(extent > 0)) {
+        *out = 0.0;
+        return 0;
+    }
+    int rc = -1;
+    /* np.round(u, 9) = rint(u * 1e9) / 1e9: the integers K = rint(u * 1e9) <= 1e9 order and
+     * compare exactly like the rounded values (K -> K / 1e9 is strictly increasing there) */
+    double *r = malloc((size_t)(3 * n) * sizeof(double));
+    u64 *col = malloc((size_t)n * sizeof(u64));
+    double *lev = malloc((size_t)n * sizeof(double));
+    unsigned char *on = calloc((size_t)n, 1);
+    if (!r || !col || !lev || !on) goto done;
+    for (i64 i = 0; i < 3 * n; i++) {
+        double u = (v[i] - lo[i % 3]) / extent;
+        r[i] = rint(u * 1e9);
+    }
+    int any = 0;
+    for (int k = 0; k < 3; k++) {
+        for (i64 i = 0; i < n; i++) col[i] = (u64)r[3 * i + k];
+        if (radix_sort(col, NULL, n, 1000000000u) < 0) goto done;
+        /* the values at least three vertices share: a run start equal to the value 2 on */
+        i64 nl = 0;
+        for (i64 i = 0; i + 2 < n; i++)
+            if ((i == 0 || col[i] != col[i - 1]) && col[i + 2] == col[i])
+                lev[nl++] = (double)col[i] / 1e9;
+        if (nl < min_levels || nl < 2) continue;
+        double origin = lev[0]; /* the grid's origin: the smallest shared value */
+        for (i64 i = 0; i + 1 < nl; i++) lev[i] = lev[i + 1] - lev[i]; /* gaps, in place */
+        double h = kth_smallest(lev, nl - 1, (nl - 1) / 2);            /* their median */
+        if (!(h > 0)) continue;
+        any = 1;
+        for (i64 i = 0; i < n; i++) {
+            double t = (r[3 * i + k] / 1e9 - origin) / h;
+            if (fabs(t - rint(t)) < tol) on[i]++;
+        }
+    }
+    if (!any) {
+        *out = 0.0;
+    } else {
+        i64 c = 0;
+        for (i64 i = 0; i < n; i++) c += on[i] >= 2;
+        *out = (double)c / (double)n;
+    }
+    rc = 0;
+done:
+    free(r);
+    free(col);
+    free(lev);
+    free(on);
+    return rc;
+}
+
+/* returns 0, 1 (not taken), -1 (out of memory) */
+static int metrics(const int16_t *qv, i64 nv, const int32_t *f, i64 nf, double flat_keep,
+                   Metrics *out) {
+    int rc = -1;
+    i64 ne = 3 * nf;
+    u64 *key = malloc((size_t)ne * sizeof(u64));
+    i64 *ea = malloc((size_t)ne * sizeof(i64)), *eb = malloc((size_t)ne * sizeof(i64));
+    i64 *cnt = malloc((size_t)ne * sizeof(i64));
+    i64 *val = calloc((size_t)nv, sizeof(i64)), *par = malloc((size_t)nv * sizeof(i64));
+    i64 *corners = calloc((size_t)nv, sizeof(i64));
+    unsigned char *bnd = calloc((size_t)nv, 1);
+    double *len = malloc((size_t)ne * sizeof(double)), *tmp = NULL;
+    double *nrm = malloc((size_t)(3 * nf) * sizeof(double));
+    double *s = calloc((size_t)(3 * nv), sizeof(double));
+    if (!key || !ea || !eb || !cnt || !val || !par || !corners || !bnd || !len || !nrm || !s)
+        goto done;
+    for (i64 k = 0; k < 3 * nf; k++)
+        if (f[k] < 0 || f[k] >= nv) {
+            rc = 1;
+            goto done;
+        }
+    /* unique undirected edges in (min, max) order, with how many faces share each */
+    for (i64 j = 0; j < nf; j++)
+        for (int c = 0; c < 3; c++) {
+            i64 a = f[3 * j + c], b = f[3 * j + (c + 1) % 3];
+            key[3 * j + c] = (u64)((a < b ? a : b) * nv + (a < b ? b : a));
+        }
+    if (radix_sort(key, NULL, ne, (u64)nv * (u64)nv) < 0) goto done;
+    i64 E = 0;
+    for (i64 i = 0; i < ne; i++) {
+        if (i == 0 || key[i] != key[i - 1]) {
+            ea[E] = (i64)(key[i] / (u64)nv);
+            eb[E] = (i64)(key[i] % (u64)nv);
+            cnt[E++] = 0;
+        }
+        cnt[E - 1]++;
+    }
+    out->num_edges = E;
+    out->boundary = out->nonmanifold = 0;
+    for (i64 e = 0; e < E; e++) {
+        out->boundary += cnt[e] == 1;
+        out->nonmanifold += cnt[e] > 2;
+        if (cnt[e] == 1) bnd[ea[e]] = bnd[eb[e]] = 1;
+        val[ea[e]]++;
+        val[eb[e]]++;
+    }
+    /* connected components (union-find; the count is what numpy's version finds too) */
+    for (i64 i = 0; i < nv; i++) par[i] = i;
+    i64 comps = nv;
+    for (i64 e = 0; e < E; e++) {
+        i64 x = find(par, ea[e]), y = find(par, eb[e]);
+        if (x != y) {
+            par[x > y ? x : y] = x < y ? x : y;
+            comps--;
+        }
+    }
+    out->components = comps;
+    /* edge-length coefficient of variation */
+    tmp = malloc((size_t)(E > nv ? E : nv) * sizeof(double));
+    if (!tmp) goto done;
+    for (i64 e = 0; e < E; e++) {
+        double d2 = 0.0;
+        for (int k = 0; k < 3; k++) {
+            double d = (double)qv[3 * ea[e] + k] - (double)qv[3 * eb[e] + k];
+            d2 = k ? d2 + d * d : d * d;
+        }
+        len[e] = sqrt(d2);
+    }
+    if (E == 0) {
+        out->edge_cv = NAN;
+    } else {
+        double mean = np_sum(len, E) / (double)E;
+        out->edge_cv = mean > 0 ? np_std(len, E, mean, tmp) / mean : NAN;
+    }
+    /* valence mean, std, share of 6 */
+    i64 vsum = 0, six = 0;
+    for (i64 i = 0; i < nv; i++) {
+        vsum += val[i];
+        six += val[i] == 6;
+        tmp[i] = (double)val[i];
+    }
+    out->vmean = (double)vsum / (double)nv;
+    {
+        double *t2 = malloc((size_t)nv * sizeof(double));
+        if (!t2) goto done;
+        out->vstd = np_std(tmp, nv, out->vmean, t2);
+        free(t2);
+    }
+    out->v6 = (double)six / (double)nv;
+    /* flat vertex share: unit face normals summed per vertex, in face order */
+    for (i64 j = 0; j < nf; j++) {
+        const int16_t *a = qv + 3 * f[3 * j], *b = qv + 3 * f[3 * j + 1], *c = qv + 3 * f[3 * j + 2];
+        double u[3], w[3], *n = nrm + 3 * j;
+        for (int k = 0; k < 3; k++) {
+            u[k] = (double)b[k] - (double)a[k];
+            w[k] = (double)c[k] - (double)a[k];
+        }
+        n[0] = u[1] * w[2] - u[2] * w[1];
+        n[1] = u[2] * w[0] - u[0] * w[2];
+        n[2] = u[0] * w[1] - u[1] * w[0];
+        double norm = sqrt((n[0] * n[0] + n[1] * n[1]) + n[2] * n[2]);
+        for (int k = 0; k < 3; k++) n[k] = norm > 0 ? n[k] / norm : 0.0;
+        for (int c2 = 0; c2 < 3; c2++) {
+            i64 x = f[3 * j + c2];
+            corners[x]++;
+            for (int k = 0; k < 3; k++) s[3 * x + k] += n[k];
+        }
+    }
+    i64 interior = 0, flat = 0;
+    for (i64 i = 0; i < nv; i++) {
+        if (bnd[i] || corners[i] < 3) continue;
+        interior++;
+        double *t = s + 3 * i;
+        double mag = sqrt((t[0] * t[0] + t[1] * t[1]) + t[2] * t[2]);
+        flat += mag >= (double)corners[i] * flat_keep;
+    }
+    out->flat_share = interior ? (double)flat / (double)interior : 0.0;
+    rc = 0;
+done:
+    free(key);
+    free(ea);
+    free(eb);
+    free(cnt);
+    free(val);
+    free(par);
+    free(corners);
+    free(bnd);
+    free(len);
+    free(tmp);
+    free(nrm);
+    free(s);
+    return rc;
+}
+
+static PyObject *py_metrics(PyObject *self, PyObject *args) {
+    PyObject *vobj, *fobj, *robj;
+    double flat_keep, lattice_tol;
+    int min_levels;
+    if (!PyArg_ParseTuple(args, "OOOddi", &vobj, &fobj, &robj, &flat_keep, &lattice_tol,
+                          &min_levels))
+        return NULL;
+    Py_buffer vb, fb, rb;
+    if (get_buf(vobj, &vb, 2, "vertices") < 0) return NULL;
+    if (get_buf(fobj, &fb, 4, "faces") < 0) {
+        PyBuffer_Release(&vb);
+        return NULL;
+    }
+    if (get_buf(robj, &rb, 8, "raw_vertices") < 0) {
+        PyBuffer_Release(&vb);
+        PyBuffer_Release(&fb);
+        return NULL;
+    }
+    i64 nv = vb.len / 6, nf = fb.len / 12, nr = rb.len / 24;
+    Metrics m = {0};
+    int rc = 1;
+    if (nv > 0 && nf > 0 && nv < ((i64)1 << 31) && nf < ((i64)1 << 31)) {
+        Py_BEGIN_ALLOW_THREADS
+        rc = metrics((const int16_t *)vb.buf, nv, (const int32_t *)fb.buf, nf, flat_keep, &m);
+        if (rc == 0) rc = lattice((const double *)rb.buf, nr, min_levels, lattice_tol, &m.lattice);
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&vb);
+    PyBuffer_Release(&fb);
+    PyBuffer_Release(&rb);
+    if (rc < 0) return PyErr_NoMemory();
+    if (rc > 0) Py_RETURN_NONE;
+    return Py_BuildValue("{sLsLsLsLsdsdsdsdsdsd}", "num_edges", (long long)m.num_edges,
+                         "boundary_edges", (long long)m.boundary, "nonmanifold_edges",
+                         (long long)m.nonmanifold, "components", (long long)m.components,
+                         "edge_length_cv", m.edge_cv, "valence_mean", m.vmean, "valence_std",
+                         m.vstd, "valence6_share", m.v6, "flat_vertex_share", m.flat_share,
+                         "lattice_share", m.lattice);
+}
+
+static PyMethodDef methods[] = {
+    {"preprocess", py_preprocess, METH_VARARGS,
+     "preprocess(vertices, faces, bits, sort_cell, drop_duplicate_faces, scale2, eps)\n"
+     "-> (int16 vertex bytes, int32 face bytes, collapsed) or None (input not taken);\n"
+     "vertices (V, 3) float64 and faces (F, 3) int64, C-contiguous."},
+    {"metrics", py_metrics, METH_VARARGS,
+     "metrics(vertices, faces, raw_vertices, 1 - flat_tol, lattice_tol, min_levels)\n"
+     "-> dict of the core measures or None (input not taken); vertices (V, 3) int16, faces\n"
+     "(F, 3) int32, raw_vertices (V0, 3) float64, C-contiguous."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_mesh",
+    "C fast paths of bptdata.quantize.preprocess and bptdata.metrics (same results as numpy).",
+    -1, methods,
+};
+
+PyMODINIT_FUNC PyInit__mesh(void) { return PyModule_Create(&module); }
