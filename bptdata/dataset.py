@@ -5,7 +5,8 @@ Layout of a dataset folder::
     shard-00000.parquet ...   kept rows, one shard per unit that kept any
     rejects.parquet           every rejected input with stage, reason, detail, metrics
     manifest.json             version, full configuration, inputs, counts, shards with sha256
-    _units/                   per-unit done markers (JSON) and rejects; what a resume reads
+    _units/                   per-unit done markers (JSON, with the unit's rejects); what a
+                              resume reads
 
 A stage splits its input into :class:`Unit` s whose contents depend only on the input and the
 configuration, never on the worker count. A unit's files are written under a temporary name and
@@ -18,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import time
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -74,8 +76,39 @@ def _done_path(out: Path, index: int) -> Path:
     return out / UNITS_DIR / f"{index:05d}.json"
 
 
-def _rejects_path(out: Path, index: int) -> Path:
-    return out / UNITS_DIR / f"rejects-{index:05d}.parquet"
+_LISTS = (pa.types.is_list, pa.types.is_large_list, pa.types.is_fixed_size_list)
+
+
+def _leaves(name: str, type_: pa.DataType) -> list[tuple[str, pa.DataType]]:
+    """Parquet leaf column paths of an Arrow field (``faces.list.element.list.element``), typed."""
+    if any(is_list(type_) for is_list in _LISTS):
+        return _leaves(name + ".list.element", type_.value_type)
+    if pa.types.is_struct(type_):
+        return [p for f in type_ for p in _leaves(f"{name}.{f.name}", f.type)]
+    return [(name, type_)]
+
+
+def column_options(
+    schema: pa.Schema, strings: bool = False
+) -> tuple[dict[str, str], dict[str, str]]:
+    """Per Parquet leaf: the compression, and the encoding where it is not the default.
+
+    zstd for nested columns (meshes, tokens, points), where the bytes are, and their integer
+    leaves delta-encoded (DELTA_BINARY_PACKED: sorted face indices and block-ordered
+    coordinates become small deltas; about 25% faster to write and 5% smaller than plain +
+    zstd). Scalar columns stay uncompressed: a shard's metric column holds a few dozen values,
+    and each zstd column costs a compression context (about 0.08 ms). ``strings``: compress
+    string columns too (the rejects table: long JSON details, many rows).
+    """
+    compression, encoding = {}, {}
+    for f in schema:
+        nested = pa.types.is_nested(f.type)
+        text = strings and (pa.types.is_string(f.type) or pa.types.is_large_string(f.type))
+        for path, leaf in _leaves(f.name, f.type):
+            compression[path] = "zstd" if nested or text else "none"
+            if nested and pa.types.is_integer(leaf):
+                encoding[path] = "DELTA_BINARY_PACKED"
+    return compression, encoding
 
 
 def write_parquet_atomic(
@@ -83,23 +116,37 @@ def write_parquet_atomic(
     path: Path,
     row_group_size: int = ROW_GROUP_ROWS,
     use_dictionary: bool | list[str] = True,
-) -> None:
+    compress_strings: bool = False,
+) -> str:
     """Write ``table`` to ``path`` through a temporary name and a rename (never half a file).
 
     ``use_dictionary`` as in :func:`pyarrow.parquet.write_table`; columns of unique values
-    (float points, uids) write faster and smaller without it.
+    (float points, uids, per-mesh metrics) write faster without it; it is never used for the
+    delta-encoded columns. Compression and encodings as :func:`column_options` says. Returns
+    the file's sha256 (of the bytes written).
     """
-    tmp = path.with_name(path.name + ".tmp")
+    compression, encoding = column_options(table.schema, compress_strings)
+    if use_dictionary is True:  # a column with an explicit encoding cannot also use one
+        use_dictionary = [f.name for f in table.schema if not pa.types.is_nested(f.type)]
+    elif use_dictionary:
+        use_dictionary = [c for c in use_dictionary if c not in encoding]
+    sink = pa.BufferOutputStream()
     pq.write_table(
         table,
-        tmp,
+        sink,
         row_group_size=row_group_size,
-        compression="zstd",
+        compression=compression,
+        column_encoding=encoding or None,
         write_statistics=False,
         store_schema=True,
         use_dictionary=use_dictionary,
     )
+    data = sink.getvalue()
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
     os.replace(tmp, path)
+    return hashlib.sha256(data).hexdigest()
 
 
 def write_json_atomic(obj, path: Path) -> None:
@@ -135,14 +182,37 @@ def _jsonable(obj):
     return obj
 
 
+def reject_rows(rows: list[dict]) -> list[dict]:
+    """Reject rows as they are stored: the columns of REJECT_SCHEMA, metrics as JSON text."""
+    out = []
+    for r in rows:
+        m = r.get("metrics") or {}
+        out.append(
+            {
+                "source": str(r["source"]),
+                "stage": str(r["stage"]),
+                "reason": str(r["reason"]),
+                "detail": str(r.get("detail", "")),
+                "metrics": m if isinstance(m, str) else json.dumps(_jsonable(m), sort_keys=True),
+            }
+        )
+    return out
+
+
 def write_unit(
     out: str | os.PathLike,
     index: int,
     result: UnitResult,
     row_group_size: int = ROW_GROUP_ROWS,
-    use_dictionary: bool | list[str] = True,
+    use_dictionary: bool | list[str] = False,
+    timer: str | None = None,
 ) -> dict:
-    """Write one unit's shard and rejects atomically, then its done marker; return the marker."""
+    """Write one unit's shard atomically, then its done marker (with the rejects); return it.
+
+    ``timer``: a counter name under which the CPU seconds of this write are added to the
+    marker's counters.
+    """
+    start = time.process_time()
     out = Path(out)
     (out / UNITS_DIR).mkdir(parents=True, exist_ok=True)
     shard = None
@@ -150,19 +220,22 @@ def write_unit(
     if result.table is not None and result.table.num_rows:
         rows = result.table.num_rows
         path = out / shard_name(index)
-        write_parquet_atomic(result.table, path, row_group_size, use_dictionary)
-        shard = {"path": path.name, "rows": rows, "sha256": sha256_file(path)}
-    rej = rejects_table(result.rejects)
-    write_parquet_atomic(rej, _rejects_path(out, index))
+        digest = write_parquet_atomic(result.table, path, row_group_size, use_dictionary)
+        shard = {"path": path.name, "rows": rows, "sha256": digest}
+    rejects = reject_rows(result.rejects)
+    counters = dict(result.counters)
     marker = {
         "unit": index,
         "discovered": result.discovered,
         "kept": rows,
-        "rejected": len(result.rejects),
-        "reasons": dict(sorted(Counter(r["reason"] for r in result.rejects).items())),
+        "rejected": len(rejects),
+        "reasons": dict(sorted(Counter(r["reason"] for r in rejects).items())),
         "shard": shard,
-        "counters": result.counters,
+        "counters": counters,
+        "rejects": rejects,
     }
+    if timer:
+        counters[timer] = counters.get(timer, 0.0) + time.process_time() - start
     write_json_atomic(_jsonable(marker), _done_path(out, index))
     return marker
 
@@ -177,7 +250,8 @@ def done_units(out: str | os.PathLike) -> dict[int, dict]:
                 m = json.loads(p.read_text())
             except (OSError, json.JSONDecodeError):
                 continue  # torn marker: the unit runs again
-            found[int(m["unit"])] = m
+            if isinstance(m, dict) and "unit" in m and "rejects" in m:
+                found[int(m["unit"])] = m
     return found
 
 
@@ -209,21 +283,25 @@ def prepare_output(out: str | os.PathLike, fingerprint: dict) -> Path:
     return out
 
 
-def finalize(out: str | os.PathLike, manifest: dict, num_units: int) -> dict:
-    """Merge the units' markers and rejects into ``manifest.json`` and ``rejects.parquet``.
+def finalize(
+    out: str | os.PathLike, manifest: dict, num_units: int, markers: dict | None = None
+) -> dict:
+    """Merge the units' markers into ``manifest.json`` and ``rejects.parquet``.
 
     ``manifest`` holds the stage's own keys (kind, version, config, inputs...); counts, shards
     and the rejects table are added here. Timings are not in the manifest, so its bytes are the
-    same on every run.
+    same on every run. ``markers``: the done markers of ``out`` when the caller has them (else
+    they are read).
     """
     out = Path(out)
-    markers = done_units(out)
+    markers = done_units(out) if markers is None else markers
     missing = [i for i in range(num_units) if i not in markers]
     if missing:
         raise DatasetError(f"{out}: units {missing[:5]} not finished; re-run the same command")
-    tables = [pq.ParquetFile(_rejects_path(out, i)).read() for i in range(num_units)]
-    rej = pa.concat_tables(tables) if tables else rejects_table([])
-    write_parquet_atomic(rej, out / REJECTS, row_group_size=4096)
+    rej = rejects_table([r for i in range(num_units) for r in markers[i]["rejects"]])
+    rejects_sha256 = write_parquet_atomic(
+        rej, out / REJECTS, row_group_size=4096, compress_strings=True
+    )
     reasons: Counter = Counter()
     for m in markers.values():
         reasons.update(m["reasons"])
@@ -239,16 +317,16 @@ def finalize(out: str | os.PathLike, manifest: dict, num_units: int) -> dict:
     manifest["rejects"] = {
         "path": REJECTS,
         "rows": rej.num_rows,
-        "sha256": sha256_file(out / REJECTS),
+        "sha256": rejects_sha256,
     }
     write_json_atomic(_jsonable(manifest), out / MANIFEST)
     return manifest
 
 
-def merged_counters(out: str | os.PathLike) -> dict:
+def merged_counters(out: str | os.PathLike, markers: dict | None = None) -> dict:
     """Sum of every finished unit's additive counters (timings and the like)."""
     total: Counter = Counter()
-    for m in done_units(out).values():
+    for m in (done_units(out) if markers is None else markers).values():
         total.update(
             {k: v for k, v in m.get("counters", {}).items() if isinstance(v, (int, float))}
         )

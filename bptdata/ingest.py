@@ -46,7 +46,6 @@ from .dataset import (
     merged_counters,
     prepare_output,
     shard_name,
-    write_json_atomic,
     write_unit,
 )
 from .engine import run_units
@@ -340,15 +339,43 @@ def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work=pr
     # this process's CPU time while the child worked: sending, receiving, unpickling results
     t["ipc"] += time.process_time() - cpu
     start = time.process_time()
-    table = records_table(records)
+    if cfg.dedup.enabled:  # repeats inside the unit; those of earlier units are found at commit
+        first: dict[str, str] = {}
+        dups = []
+        for j, r in enumerate(records):
+            if r.uid in first:
+                dups.append((j, f"same quantized mesh as {first[r.uid]} (kept)"))
+            else:
+                first[r.uid] = r.source
+        table = records_table(records)
+        if dups:
+            rejects.extend(_duplicate_rejects(table, dups))
+            drop = {j for j, _ in dups}
+            records = [r for j, r in enumerate(records) if j not in drop]
+            table = table.filter(pa.array([j not in drop for j in range(table.num_rows)]))
+    else:
+        table = records_table(records)
+    t["write"] += time.process_time() - start
     counters = {k: float(v) for k, v in sorted(t.items())}
-    marker = write_unit(stage, unit.index, UnitResult(table, rejects, counters, len(unit.items)))
-    # the write's own time joins the counters of the marker just written (rewritten atomically)
-    marker["counters"]["write"] = time.process_time() - start
-    write_json_atomic(marker, Path(stage) / UNITS_DIR / f"{unit.index:05d}.json")
+    result = UnitResult(table, rejects, counters, len(unit.items))
+    marker = write_unit(stage, unit.index, result, timer="write")
     # for the commit pass, not on disk: the kept rows' uids and sources, so that it need not
     # read them back from the shard
     return {**marker, "rows": [(r.uid, r.source) for r in records]}
+
+
+#: the columns a duplicate's reject row keeps as its metrics
+DUPLICATE_METRICS = ["uid", "num_vertices", "num_faces", *METRIC_NAMES, "file_sha256"]
+
+
+def _duplicate_rejects(table: pa.Table, dup_rows: list[tuple[int, str]]) -> list[dict]:
+    """Reject rows (stage ``dedup``) for the rows ``dup_rows`` = [(row, detail)] of ``table``."""
+    picked = table.select(["source", *DUPLICATE_METRICS]).take(pa.array([j for j, _ in dup_rows]))
+    out = []
+    for r, (_, detail) in zip(picked.to_pylist(), dup_rows):
+        metrics = {k: r[k] for k in DUPLICATE_METRICS}
+        out.append(Reject(r["source"], "dedup", "duplicate", detail, metrics).as_row())
+    return out
 
 
 # ---------------------------------------------------------------------------- dedup + commit
@@ -376,18 +403,19 @@ def commit_units(
     units: list[Unit],
     dedup: bool,
     rows: dict | None = None,
-) -> int:
+) -> dict[int, dict]:
     """Move staged units into ``out`` in unit order, rejecting later copies of a uid.
 
-    ``rows`` maps a unit index to its kept rows' ``(uid, source)`` pairs where this run staged
-    the unit (:func:`ingest_unit` returns them); other staged units are read from their shard.
-    Returns the number of duplicates found in units not committed before.
+    A unit has already rejected the repeats inside it; here a row whose uid an earlier unit
+    kept becomes a ``duplicate`` reject and its unit is rewritten. ``rows`` maps a unit index
+    to its kept rows' ``(uid, source)`` pairs where this run staged the unit (:func:`ingest_unit`
+    returns them); other staged units are read from their shard. Returns the done markers of
+    ``out``, by unit index.
     """
     rows = rows or {}
     final = done_units(out)
     staged = done_units(stage)
     seen: dict[str, str] = {}
-    found = 0
     for u in units:
         i = u.index
         if i in final:
@@ -397,50 +425,53 @@ def commit_units(
                     seen.setdefault(uid, src)
             continue
         marker = staged[i]
-        shard = stage / shard_name(i)
         dup_rows = []
         if dedup and marker["shard"]:
             if i in rows:
                 pairs = rows[i]
             else:
-                t = _read(shard, ["uid", "source"])
+                t = _read(stage / shard_name(i), ["uid", "source"])
                 pairs = zip(t.column("uid").to_pylist(), t.column("source").to_pylist())
-            keep = []
             for j, (uid, src) in enumerate(pairs):
                 if uid in seen:
                     dup_rows.append((j, f"same quantized mesh as {seen[uid]} (kept)"))
-                    keep.append(False)
                 else:
                     seen[uid] = src
-                    keep.append(True)
         if not dup_rows:
             if marker["shard"]:
                 _link(stage / shard_name(i), out / shard_name(i))
-            rej = f"rejects-{i:05d}.parquet"
-            _link(stage / UNITS_DIR / rej, out / UNITS_DIR / rej)
             _link(stage / UNITS_DIR / f"{i:05d}.json", out / UNITS_DIR / f"{i:05d}.json")
+            final[i] = marker
             continue
-        found += len(dup_rows)
-        _rewrite_unit(out, stage, i, marker, dup_rows, keep)
-    return found
+        final[i] = _rewrite_unit(out, stage, i, marker, dup_rows, seen)
+    return final
 
 
 def _rewrite_unit(
-    out: Path, stage: Path, i: int, marker: dict, dup_rows: list[tuple], keep: list[bool]
-) -> None:
-    """Write staged unit ``i`` to ``out`` without its duplicate rows, which become rejects."""
-    names = ["uid", "num_vertices", "num_faces", *METRIC_NAMES, "file_sha256"]
+    out: Path, stage: Path, i: int, marker: dict, dup_rows: list[tuple], seen: dict
+) -> dict:
+    """Write staged unit ``i`` to ``out`` without its duplicate rows, which become rejects.
+
+    ``seen``: uid -> the source kept for it (the first in discovery order); a repeat inside the
+    unit whose copy the unit kept is now a duplicate of an earlier unit's source, and its
+    detail says so.
+    """
+    keep = [True] * marker["shard"]["rows"]
+    for j, _ in dup_rows:
+        keep[j] = False
     # a unit left with no rows (a folder that repeats another) needs no meshes read back
-    columns = None if any(keep) else ["source", *names]
+    columns = None if any(keep) else ["source", *DUPLICATE_METRICS]
     table = _read(stage / shard_name(i), columns)
-    rejects = _read(stage / UNITS_DIR / f"rejects-{i:05d}.parquet").to_pylist()
-    picked = table.select(["source", *names]).take(pa.array([j for j, _ in dup_rows]))
-    for r, (_, detail) in zip(picked.to_pylist(), dup_rows):
-        metrics = {k: r[k] for k in names}
-        rejects.append(Reject(r["source"], "dedup", "duplicate", detail, metrics).as_row())
+    rejects = []
+    for r in marker["rejects"]:
+        if r["stage"] == "dedup":
+            uid = json.loads(r["metrics"]).get("uid")
+            if uid in seen:
+                r = {**r, "detail": f"same quantized mesh as {seen[uid]} (kept)"}
+        rejects.append(r)
+    rejects += _duplicate_rejects(table, dup_rows)
     kept = table.filter(pa.array(keep)) if any(keep) else None
-    result = UnitResult(kept, rejects, marker["counters"], marker["discovered"])
-    write_unit(out, i, result)
+    return write_unit(out, i, UnitResult(kept, rejects, marker["counters"], marker["discovered"]))
 
 
 # ---------------------------------------------------------------------------- the stage
@@ -538,7 +569,7 @@ def ingest(
     process_wall = time.perf_counter() - start
     start, cpu = time.perf_counter(), time.process_time()
     rows = {m["unit"]: m["rows"] for m in markers}
-    commit_units(out, stage, units, cfg.dedup.enabled, rows)
+    final = commit_units(out, stage, units, cfg.dedup.enabled, rows)
     manifest = {
         "kind": "meshes",
         "bptdata_version": __version__,
@@ -547,9 +578,9 @@ def ingest(
         "inputs": roots,
         "columns": MESHES_SCHEMA.names,
     }
-    manifest = finalize(out, manifest, len(units))
+    manifest = finalize(out, manifest, len(units), final)
     shutil.rmtree(stage, ignore_errors=True)
-    timings = merged_counters(out)
+    timings = merged_counters(out, final)
     timings["wall_process"] = process_wall
     timings["wall_commit"] = time.perf_counter() - start
     timings["commit"] = time.process_time() - cpu  # dedup, links, manifest (main process)

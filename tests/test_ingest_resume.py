@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from bptdata.dataset import DatasetError
+from bptdata.dataset import DatasetError, iter_records, read_rejects
 from bptdata.ingest import ingest
 
 from .conftest import CORPUS, ROOT, need_shared
@@ -110,3 +110,38 @@ def test_sigkill_midway_then_resume(small_input, tmp_path):
     # resume with another worker count: same bytes as the uninterrupted run
     ingest([src], out, pipe, workers=2)
     assert dataset_bytes(out) == dataset_bytes(reference)
+
+
+def test_duplicates_inside_and_across_units(tmp_path):
+    """Units of 2: a.obj | b.obj c.obj | d.obj e.obj, where a = c = d and b = e.
+
+    c repeats a (an earlier unit), d repeats c inside its unit: both must name a, the first in
+    discovery order, whatever the worker count; e repeats b, across units.
+    """
+    import trimesh
+
+    src = tmp_path / "in"
+    src.mkdir()
+    x, y = trimesh.creation.box(extents=[1, 2, 3]), trimesh.creation.icosphere(1)
+    for name, mesh in [("a", x), ("b", y), ("c", x), ("d", x), ("e", y)]:
+        mesh.export(src / f"{name}.obj")
+    pipe = tmp_path / "p.toml"
+    pipe.write_text(PIPELINE)
+    runs = {}
+    for w in (1, 2):
+        m = ingest([src], tmp_path / f"out{w}", pipe, workers=w)
+        assert m["counts"] == {
+            "discovered": 5,
+            "kept": 2,
+            "rejected": 3,
+            "reasons": {"duplicate": 3},
+        }
+        rej = {r["source"]: r for r in read_rejects(tmp_path / f"out{w}").to_pylist()}
+        assert rej["c.obj"]["detail"] == "same quantized mesh as a.obj (kept)"
+        assert rej["d.obj"]["detail"] == "same quantized mesh as a.obj (kept)"
+        assert rej["e.obj"]["detail"] == "same quantized mesh as b.obj (kept)"
+        assert {r["stage"] for r in rej.values()} == {"dedup"}
+        kept = [r["source"] for r in iter_records(tmp_path / f"out{w}", ["source"])]
+        assert kept == ["a.obj", "b.obj"]
+        runs[w] = dataset_bytes(tmp_path / f"out{w}")
+    assert runs[1] == runs[2]

@@ -10,7 +10,6 @@ import textwrap
 import time
 
 import numpy as np
-import pyarrow.parquet as pq
 import trimesh
 
 from bptdata.dataset import iter_records, read_rejects
@@ -239,15 +238,15 @@ def test_memory_exhaustion_costs_one_file(tmp_path):
 
     root = tmp_path / "in"
     root.mkdir()
-    for name in ["a.obj", "huge.obj", "c.obj"]:
-        trimesh.creation.box(extents=[1, 1 + len(name), 2]).export(root / name)
+    for k, name in enumerate(["a.obj", "huge.obj", "c.obj"]):  # three different meshes
+        trimesh.creation.box(extents=[1, 2 + k, 2]).export(root / name)
     pipe = tmp_path / "tight.toml"
     pipe.write_text("[load]\nmax_memory_mb = 512\n")
     unit = Unit(0, [[0, name, "", ""] for name in ["a.obj", "huge.obj", "c.obj"]])
     cfg = load_pipeline(pipe)
     marker = ingest_unit(unit, str(tmp_path / "stage"), [str(root)], cfg, _greedy_on_huge)
     assert marker["kept"] == 2 and marker["reasons"] == {"out_of_memory": 1}
-    rej = pq.read_table(tmp_path / "stage" / "_units" / "rejects-00000.parquet").to_pylist()
+    rej = json.loads((tmp_path / "stage" / "_units" / "00000.json").read_text())["rejects"]
     assert rej[0]["source"] == "huge.obj" and "MemoryError" in rej[0]["detail"]
 
 
@@ -267,12 +266,12 @@ def test_native_crash_costs_one_file(tmp_path):
 
     root = tmp_path / "in"
     root.mkdir()
-    for name in ["a.obj", "bad.obj", "c.obj"]:
-        trimesh.creation.box(extents=[1, 1 + len(name), 2]).export(root / name)
+    for k, name in enumerate(["a.obj", "bad.obj", "c.obj"]):  # three different meshes
+        trimesh.creation.box(extents=[1, 2 + k, 2]).export(root / name)
     unit = Unit(0, [[0, name, "", ""] for name in ["a.obj", "bad.obj", "c.obj"]])
     marker = ingest_unit(unit, str(tmp_path / "stage"), [str(root)], load_pipeline(), _abort_on_bad)
     assert marker["kept"] == 2 and marker["reasons"] == {"crashed": 1}
-    rej = pq.read_table(tmp_path / "stage" / "_units" / "rejects-00000.parquet").to_pylist()
+    rej = json.loads((tmp_path / "stage" / "_units" / "00000.json").read_text())["rejects"]
     assert rej[0]["source"] == "bad.obj" and "SIGABRT" in rej[0]["detail"]
 
 
