@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import errno
 import hashlib
+import importlib
 import json
 import os
 import shutil
@@ -294,14 +295,18 @@ def records_table(records: list[MeshRecord]) -> pa.Table | None:
     return pa.table(cols, schema=MESHES_SCHEMA)
 
 
+def _preload(cfg: Pipeline) -> tuple[str, ...]:
+    """Native modules the sandbox child needs (imported before its memory limit applies)."""
+    return ("fast_simplification",) + (("pymeshlab",) if cfg.metrics.topology else ())
+
+
 def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work=process_file) -> dict:
     """Process one unit's files and write them to the staging dataset ``stage`` (engine fn).
 
     ``work(path, cfg)`` runs in the sandbox child for each file (:func:`process_file`); a
     crash or hang in it costs that file (``crashed``, ``timeout``), the unit goes on.
     """
-    preload = ("fast_simplification",) + (("pymeshlab",) if cfg.metrics.topology else ())
-    box = get_sandbox(cfg.load.max_memory_mb, preload)
+    box = get_sandbox(cfg.load.max_memory_mb, _preload(cfg))
     records: list[MeshRecord] = []
     rejects: list[dict] = []
     t: Counter = Counter()
@@ -347,14 +352,12 @@ def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work=pr
                 dups.append((j, f"same quantized mesh as {first[r.uid]} (kept)"))
             else:
                 first[r.uid] = r.source
-        table = records_table(records)
-        if dups:
-            rejects.extend(_duplicate_rejects(table, dups))
+        if dups:  # their metrics as the shard would store them (float32), then gone from it
+            picked = records_table([records[j] for j, _ in dups])
+            rejects.extend(_duplicate_rejects(picked, [d for _, d in dups]))
             drop = {j for j, _ in dups}
             records = [r for j, r in enumerate(records) if j not in drop]
-            table = table.filter(pa.array([j not in drop for j in range(table.num_rows)]))
-    else:
-        table = records_table(records)
+    table = records_table(records)
     t["write"] += time.process_time() - start
     counters = {k: float(v) for k, v in sorted(t.items())}
     result = UnitResult(table, rejects, counters, len(unit.items))
@@ -368,11 +371,10 @@ def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work=pr
 DUPLICATE_METRICS = ["uid", "num_vertices", "num_faces", *METRIC_NAMES, "file_sha256"]
 
 
-def _duplicate_rejects(table: pa.Table, dup_rows: list[tuple[int, str]]) -> list[dict]:
-    """Reject rows (stage ``dedup``) for the rows ``dup_rows`` = [(row, detail)] of ``table``."""
-    picked = table.select(["source", *DUPLICATE_METRICS]).take(pa.array([j for j, _ in dup_rows]))
+def _duplicate_rejects(picked: pa.Table, details: list[str]) -> list[dict]:
+    """Reject rows (stage ``dedup``) for the rows of ``picked``, one detail each."""
     out = []
-    for r, (_, detail) in zip(picked.to_pylist(), dup_rows):
+    for r, detail in zip(picked.select(["source", *DUPLICATE_METRICS]).to_pylist(), details):
         metrics = {k: r[k] for k in DUPLICATE_METRICS}
         out.append(Reject(r["source"], "dedup", "duplicate", detail, metrics).as_row())
     return out
@@ -469,7 +471,8 @@ def _rewrite_unit(
             if uid in seen:
                 r = {**r, "detail": f"same quantized mesh as {seen[uid]} (kept)"}
         rejects.append(r)
-    rejects += _duplicate_rejects(table, dup_rows)
+    picked = table.take(pa.array([j for j, _ in dup_rows]))
+    rejects += _duplicate_rejects(picked, [d for _, d in dup_rows])
     kept = table.filter(pa.array(keep)) if any(keep) else None
     return write_unit(out, i, UnitResult(kept, rejects, marker["counters"], marker["discovered"]))
 
@@ -551,6 +554,8 @@ def ingest(
     # largest units first (by bytes to read), so that with several workers no big unit is left
     # to run alone at the end; the output does not depend on the order
     todo.sort(key=lambda u: -_unit_bytes(u, roots))
+    for name in _preload(cfg):  # once here, so every forked worker and child has them
+        importlib.import_module(name)
     start = time.perf_counter()
     try:
         markers = run_units(
