@@ -31,7 +31,17 @@ from bptdata.ingest import ingest
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SRC = ROOT.parent / "shared" / "corpus" / "artist"
-STAGES = ["precheck", "load", "quantize", "metrics", "filter", "hash", "ipc", "write", "commit"]
+STAGES = [
+    "precheck",
+    "load",
+    "quantize",
+    "metrics",
+    "filter",
+    "hash",
+    "write",
+    "supervise",
+    "commit",
+]
 OUTSIDE = [s for s in STAGES if s != "load"]  # the work outside the load
 
 

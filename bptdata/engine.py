@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
 
 from tqdm import tqdm
 
@@ -33,10 +33,14 @@ def run_units(
     desc: str = "units",
     total_items: int | None = None,
     unit: str = "file",
+    threads: bool = False,
 ) -> list[dict]:
     """Run ``fn(unit, *args)`` for every unit and return the markers it returned, in unit order.
 
-    Progress goes to stderr in items (``len(unit.items)``) per second.
+    Progress goes to stderr in items (``len(unit.items)``) per second. ``threads``: the local
+    engine runs ``fn`` in ``workers`` threads of this process instead of worker processes, for
+    an ``fn`` that only supervises its own child process (ingest's sandbox) and so holds the GIL
+    for little: no worker processes to start, and nothing pickled to them.
     """
     if engine not in ENGINES:
         raise EngineError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
@@ -55,10 +59,13 @@ def run_units(
                 results[u.index] = fn(u, *args)
                 bar.update(len(u.items))
         else:
-            # fork keeps start-up cheap; the workers are non-daemonic, so a unit may run its
-            # own supervised child process (ingest does, to survive native crashes)
-            ctx = mp.get_context("fork")
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            if threads:
+                pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="bptdata-unit")
+            else:
+                # fork keeps start-up cheap; the workers are non-daemonic, so a unit may run
+                # its own supervised child process
+                pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"))
+            with pool:
                 futures = {pool.submit(fn, u, *args): u for u in units}
                 pending = set(futures)
                 while pending:

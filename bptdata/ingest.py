@@ -65,7 +65,7 @@ SOURCE_FIELDS = [pa.field("file_sha256", pa.string())]  # sha256 of the input fi
 MESHES_SCHEMA = pa.schema(MESH_FIELDS + METRIC_FIELDS + SOURCE_FIELDS)
 STAGE_DIR = "_stage"
 #: per-file timing counters (seconds), summed over a unit; ``parse`` is a part of ``load``
-STAGES = ("precheck", "load", "parse", "quantize", "metrics", "filter", "hash", "ipc", "write")
+STAGES = ("precheck", "load", "parse", "quantize", "metrics", "filter", "hash", "write")
 
 
 def mesh_uid(vertices: np.ndarray, faces: np.ndarray) -> str:
@@ -303,46 +303,73 @@ def _preload(cfg: Pipeline) -> tuple[str, ...]:
 def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work=process_file) -> dict:
     """Process one unit's files and write them to the staging dataset ``stage`` (engine fn).
 
-    ``work(path, cfg)`` runs in the sandbox child for each file (:func:`process_file`); a
-    crash or hang in it costs that file (``crashed``, ``timeout``), the unit goes on.
+    The whole unit runs in this thread's sandbox child (:func:`_unit_in_child`): ``work(path,
+    cfg)`` for each file (:func:`process_file`), then the unit's shard and marker, so that no
+    mesh crosses a pipe. The child reports each file before starting it; a crash or hang costs
+    that file (``crashed``, ``timeout``): the unit runs again in a fresh child with the file
+    marked, the others giving the same results. Returns the done marker, plus the kept rows'
+    ``(uid, source)`` pairs for the commit.
+
+    Raises
+    ------
+    RuntimeError
+        When the unit's own code (not a file's) fails or dies, e.g. writing the shard.
     """
     box = get_sandbox(cfg.load.max_memory_mb, _preload(cfg))
+    failed: dict[int, tuple[str, str]] = {}  # unit item -> (crashed or timeout, detail)
+    while True:
+        args = (unit, stage, roots, cfg, work, failed)
+        out, step = box.supervise(_unit_in_child, args, cfg.load.timeout_s)
+        if out.status == "ok":
+            return out.value
+        writing = step == len(unit.items)
+        if out.status in ("timeout", "crashed") and step is not None and not writing:
+            if step not in failed:
+                failed[step] = (out.status, out.detail)
+                continue
+        where = "writing it" if writing else f"at item {step}"
+        raise RuntimeError(f"ingest unit {unit.index}: {out.status} {where}: {out.detail}")
+
+
+def _unit_in_child(
+    unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work, failed: dict, progress
+) -> dict:
+    """The body of :func:`ingest_unit`, in the sandbox child; ``failed`` files are not run."""
     records: list[MeshRecord] = []
     rejects: list[dict] = []
     t: Counter = Counter()
-    todo = []
     for _, rel, reason, detail in unit.items:
         if reason:
             rejects.append(Reject(rel, "discover", reason, detail).as_row())
-        else:
-            todo.append(rel)
-    batch = [
-        (os.path.join(roots[root_i], rel), cfg)
-        for root_i, rel, reason, _ in unit.items
-        if not reason
-    ]
-    cpu = time.process_time()
-    for rel, out in zip(todo, box.map(work, batch, cfg.load.timeout_s)):
+    for k, (root_i, rel, reason, _) in enumerate(unit.items):
+        if reason:
+            continue
+        progress(k)
+        if k in failed:
+            status, detail = failed[k]
+            rejects.append(Reject(rel, "load", status, detail).as_row())
+            continue
         t["files"] += 1
-        if out.status == "ok":
-            res = out.value
-            t.update(res["t"])
-            if res["status"] == "keep":
-                records.append(
-                    MeshRecord(res["uid"], rel, res["vertices"], res["faces"], res["metrics"])
-                )
-            else:
-                rejects.append(
-                    Reject(rel, res["stage"], res["reason"], res["detail"], res["metrics"]).as_row()
-                )
-        elif out.status in ("timeout", "crashed"):
-            rejects.append(Reject(rel, "load", out.status, out.detail).as_row())
-        elif out.detail.startswith("MemoryError"):  # escaped the per-step handlers
-            rejects.append(Reject(rel, "load", "out_of_memory", out.detail).as_row())
+        try:
+            res = work(os.path.join(roots[root_i], rel), cfg)
+        except MemoryError:  # escaped the per-step handlers
+            detail = "MemoryError: over the memory limit"
+            rejects.append(Reject(rel, "load", "out_of_memory", detail).as_row())
+            continue
+        except Exception as exc:
+            detail = f"{type(exc).__name__}: {exc}"
+            rejects.append(Reject(rel, "load", "internal_error", detail).as_row())
+            continue
+        t.update(res["t"])
+        if res["status"] == "keep":
+            records.append(
+                MeshRecord(res["uid"], rel, res["vertices"], res["faces"], res["metrics"])
+            )
         else:
-            rejects.append(Reject(rel, "load", "internal_error", out.detail).as_row())
-    # this process's CPU time while the child worked: sending, receiving, unpickling results
-    t["ipc"] += time.process_time() - cpu
+            rejects.append(
+                Reject(rel, res["stage"], res["reason"], res["detail"], res["metrics"]).as_row()
+            )
+    progress(len(unit.items))  # writing
     start = time.process_time()
     if cfg.dedup.enabled:  # repeats inside the unit; those of earlier units are found at commit
         first: dict[str, str] = {}
@@ -556,7 +583,7 @@ def ingest(
     todo.sort(key=lambda u: -_unit_bytes(u, roots))
     for name in _preload(cfg):  # once here, so every forked worker and child has them
         importlib.import_module(name)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     try:
         markers = run_units(
             ingest_unit,
@@ -568,10 +595,12 @@ def ingest(
             desc="ingest",
             unit="file",
             total_items=sum(len(u.items) for u in todo),
+            threads=True,  # a unit's work is in its sandbox child; a thread only supervises
         )
     finally:
-        close_sandboxes()  # the one this process started for workers=1
+        close_sandboxes()  # the children this process's threads started
     process_wall = time.perf_counter() - start
+    supervise = time.process_time() - cpu  # this process while the children worked
     start, cpu = time.perf_counter(), time.process_time()
     rows = {m["unit"]: m["rows"] for m in markers}
     final = commit_units(out, stage, units, cfg.dedup.enabled, rows)
@@ -587,6 +616,7 @@ def ingest(
     shutil.rmtree(stage, ignore_errors=True)
     timings = merged_counters(out, final)
     timings["wall_process"] = process_wall
+    timings["supervise"] = supervise
     timings["wall_commit"] = time.perf_counter() - start
     timings["commit"] = time.process_time() - cpu  # dedup, links, manifest (main process)
     manifest["timings"] = timings

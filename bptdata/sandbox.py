@@ -1,11 +1,13 @@
 """A supervised child process for work that may crash or hang (native mesh libraries).
 
-:class:`Sandbox` keeps one forked child per process and sends it ``fn(*args)`` calls over a pipe.
-A call that runs past its timeout gets the child killed (``timeout``); a child that dies (a
-segfault or abort in native code, the memory limit) gives ``crashed``. Either way the next call
-starts a fresh child, so one bad file costs one file. Forking once per worker, not per file, and
-streaming a batch of calls whose results come back as each is ready, keeps the cost per call to
-pickling its result.
+:class:`Sandbox` keeps one forked child per process (per thread) and sends it ``fn(*args)`` calls
+over a pipe. A call that runs past its timeout gets the child killed (``timeout``); a child that
+dies (a segfault or abort in native code, the memory limit) gives ``crashed``. Either way the
+next call starts a fresh child, so one bad file costs one file. Forking once per worker, not per
+file, keeps the cost per call small: :meth:`Sandbox.map` streams a batch of calls whose results
+come back as each is ready; :meth:`Sandbox.supervise` runs one long call that reports its
+progress, each report restarting the clock, so that the caller learns which step crashed or hung
+without the results of the others crossing the pipe.
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -36,10 +40,13 @@ def _address_space() -> int:
         return 0
 
 
-def _serve(conn, parent_end, max_memory_mb: int, preload: tuple[str, ...] = ()) -> None:
+def _serve(conn, parent_end, max_memory_mb: int, preload: tuple[str, ...], shared) -> None:
     import importlib
 
     parent_end.close()  # else the pipe never reports EOF when the parent closes or dies
+    for box in list(_SANDBOXES.values()):  # nor those of this process's other children
+        if box._conn is not None:
+            box._conn.close()
 
     for name in preload:  # native modules map their code before the memory limit applies
         try:
@@ -60,11 +67,18 @@ def _serve(conn, parent_end, max_memory_mb: int, preload: tuple[str, ...] = ()) 
     import faulthandler
 
     faulthandler.disable()  # a native crash is reported by the parent as `crashed`, once
+
+    def progress(step: int) -> None:  # shared memory, not the pipe: no syscall, no wake-up
+        shared[0] = step
+        shared[1] = time.monotonic()
+
     while True:
         try:
-            fn, batch = conn.recv()
+            kind, fn, batch = conn.recv()
         except (EOFError, OSError):
             return  # parent gone
+        if kind == "supervise":  # one call that reports progress: fn(*args, progress)
+            batch = [(*batch, progress)]
         for args in batch:  # one result per call, sent as soon as it is ready
             try:
                 msg = ("ok", fn(*args))
@@ -109,17 +123,22 @@ class Sandbox:
         self.preload = tuple(preload)
         self._proc = None
         self._conn = None
+        self._shared = None
         self.restarts = 0
 
     def _start(self) -> None:
         ctx = mp.get_context("fork")
-        parent, child = ctx.Pipe(duplex=True)
-        proc = ctx.Process(
-            target=_serve, args=(child, parent, self.max_memory_mb, self.preload), daemon=True
-        )
-        proc.start()
-        child.close()
-        self._proc, self._conn = proc, parent
+        # one start at a time: a fork from another thread between making these pipes and
+        # closing the child's ends here would leak them into that child, and then neither
+        # EOF (a crash) nor the process sentinel (join) would be seen
+        with _START_LOCK:
+            parent, child = ctx.Pipe(duplex=True)
+            shared = ctx.RawArray("d", 2)  # progress: the last step and when it was reached
+            args = (child, parent, self.max_memory_mb, self.preload, shared)
+            proc = ctx.Process(target=_serve, args=args, daemon=True)
+            proc.start()
+            child.close()
+            self._proc, self._conn, self._shared = proc, parent, shared
 
     def _kill(self) -> None:
         if self._proc is not None:
@@ -169,7 +188,7 @@ class Sandbox:
                     self._kill()
                 self._start()
             try:
-                self._conn.send((fn, pending))
+                self._conn.send(("map", fn, pending))
             except (OSError, BrokenPipeError) as exc:
                 code = self._proc.exitcode
                 self._kill()
@@ -197,13 +216,58 @@ class Sandbox:
                 else:
                     yield Outcome("error", detail=value)
 
+    def supervise(self, fn, args: tuple, timeout: float) -> tuple[Outcome, int | None]:
+        """Run ``fn(*args, progress)`` in the child; return its Outcome and the last progress.
+
+        ``progress(step)`` (an int >= 0) tells the parent the call reached ``step``, through
+        shared memory (no message, no wake-up); the call times out when ``timeout`` seconds
+        pass without a report or a result. The second value returned is the last step reported
+        (None before any): where a call that timed out or crashed was.
+        """
+        if self._proc is None or not self._proc.is_alive():
+            if self._proc is not None:
+                self._kill()
+            self._start()
+        shared = self._shared
+        shared[0], shared[1] = -1.0, time.monotonic()
+
+        def step() -> int | None:
+            return None if shared[0] < 0 else int(shared[0])
+
+        try:
+            self._conn.send(("supervise", fn, args))
+        except (OSError, BrokenPipeError) as exc:
+            code = self._proc.exitcode
+            self._kill()
+            return Outcome("crashed", detail=f"child gone ({exc}; {_signal_name(code)})"), step()
+        deadline = shared[1] + timeout
+        while True:
+            if not self._conn.poll(max(deadline - time.monotonic(), 0.0)):
+                deadline = shared[1] + timeout  # the last report restarts the clock
+                if deadline > time.monotonic():
+                    continue
+                self._kill()
+                detail = f"no progress within {timeout:g} s; child killed"
+                return Outcome("timeout", detail=detail), step()
+            try:
+                status, value = self._conn.recv()
+            except (EOFError, OSError):
+                self._proc.join(5)
+                code = self._proc.exitcode
+                self._kill()
+                return Outcome("crashed", detail=f"worker child {_signal_name(code)}"), step()
+            if status == "ok":
+                return Outcome("ok", value), step()
+            return Outcome("error", detail=value), step()
+
 
 _SANDBOXES: dict[tuple, Sandbox] = {}
+_START_LOCK = threading.Lock()
 
 
 def get_sandbox(max_memory_mb: int = 0, preload: tuple[str, ...] = ()) -> Sandbox:
-    """This process's sandbox (one per process and settings; a forked process gets its own)."""
-    key = (os.getpid(), max_memory_mb, tuple(preload))
+    """This thread's sandbox (one per process, thread and settings; a fork gets its own)."""
+    key = (os.getpid(), threading.get_ident(), max_memory_mb, tuple(preload))
     box = _SANDBOXES.get(key)
     if box is None:
         box = _SANDBOXES[key] = Sandbox(max_memory_mb, preload)
