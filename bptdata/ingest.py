@@ -192,35 +192,41 @@ def process_file(path: str, cfg: Pipeline) -> dict:
 
     Returns ``{"status": "keep", uid, vertices, faces, metrics, t}`` or
     ``{"status": "reject", stage, reason, detail, metrics, t}``; ``t`` has CPU seconds per
-    stage (CPU, not wall time, so that the figures mean something on a shared machine);
-    ``parse``, trimesh's own parse, is the part of ``load`` before the scene is flattened.
+    stage (CPU, not wall time, so that the figures mean something on a shared machine).
+    ``load`` is reading the file (once: the header checks, the hash and trimesh use the same
+    bytes), trimesh's own parse (``parse``, also given apart) and flattening the scene.
     """
     clock = time.process_time
     t: dict = {}
     start = clock()
     try:
-        with open(path, "rb") as fh:  # read once, for the header checks and the file hash
+        with open(path, "rb") as fh:
             data = fh.read()
-        precheck(path, cfg.load.max_faces, data)
     except OSError as exc:
         return _reject("load", "load_error", f"cannot read: {exc.strerror or exc}")
+    read = clock() - start
+    start = clock()
+    try:
+        precheck(path, cfg.load.max_faces, data)
     except LoadError as exc:
         return _reject("load", exc.reason, exc.detail)
     t["precheck"] = clock() - start
     start = clock()
     file_sha256 = hashlib.sha256(data).hexdigest()
-    del data
     t["hash"] = clock() - start
     start = clock()
     try:
-        raw, refused = load_mesh_safe(path, cfg.load.max_faces, check_header=False, times=t)
+        raw, refused = load_mesh_safe(
+            path, cfg.load.max_faces, check_header=False, times=t, data=data
+        )
     except LoadError as exc:
         return _reject("load", exc.reason, exc.detail)
     except MemoryError:
         return _reject("load", "out_of_memory", "over the memory limit while loading")
+    del data
     if refused and cfg.load.unsafe_reference == "reject":
         return _reject("load", "unsafe_reference", "refused: " + "; ".join(refused))
-    t["load"] = clock() - start
+    t["load"] = read + clock() - start
     start = clock()
     try:
         q = preprocess(

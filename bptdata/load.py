@@ -17,6 +17,8 @@ import trimesh
 from trimesh import transformations
 
 _IDENTITY4 = np.eye(4)
+#: formats trimesh unpacks (zip, bz2, tar.gz, tar.bz2): read from the path, not from bytes
+_ARCHIVES = frozenset(trimesh.exchange.load.compressed_loaders)
 _IDENTITY3 = np.eye(3)
 
 
@@ -67,7 +69,14 @@ def scene_to_arrays(scene: trimesh.Scene) -> RawMesh:
     return RawMesh(np.concatenate(verts), np.concatenate(faces))
 
 
-def load_mesh(path: str | os.PathLike, resolver=None, times: dict | None = None) -> RawMesh:
+def file_type(path: str | os.PathLike) -> str:
+    """The format trimesh reads ``path`` as: its extension, lower case (``tar.gz`` whole)."""
+    return trimesh.util.split_extension(os.fspath(path), special=["tar.gz", "tar.bz2"]).lower()
+
+
+def load_mesh(
+    path: str | os.PathLike, resolver=None, times: dict | None = None, data: bytes | None = None
+) -> RawMesh:
     """Load ``path`` as one triangle mesh (scene flattened, no processing).
 
     Parameters
@@ -79,6 +88,10 @@ def load_mesh(path: str | os.PathLike, resolver=None, times: dict | None = None)
     times : dict, optional
         When given, the CPU seconds of trimesh's own parse are added under ``"parse"`` (the
         rest, flattening the scene, is bptdata's).
+    data : bytes, optional
+        The file's bytes, when the caller has read them already: trimesh parses them instead
+        of reading the file again (its format still comes from the name; archives, whose
+        members are typed by the archive's name, are read from the path).
 
     Raises
     ------
@@ -88,7 +101,12 @@ def load_mesh(path: str | os.PathLike, resolver=None, times: dict | None = None)
     path = os.fspath(path)
     start = time.process_time()
     try:
-        scene = trimesh.load_scene(path, resolver=resolver, process=False)
+        kind = file_type(path)
+        if data is None or kind in _ARCHIVES:  # an archive's members are typed by its name
+            scene = trimesh.load_scene(path, resolver=resolver, process=False)
+        else:
+            source = io.BytesIO(data)
+            scene = trimesh.load_scene(source, file_type=kind, resolver=resolver, process=False)
     except Exception as exc:  # trimesh raises many types on bad input
         raise LoadError(path, "load_error", f"{type(exc).__name__}: {exc}") from exc
     finally:
@@ -309,12 +327,13 @@ def load_mesh_safe(
     max_faces: int | None = None,
     check_header: bool = True,
     times: dict | None = None,
+    data: bytes | None = None,
 ) -> tuple[RawMesh, list]:
     """:func:`load_mesh` with a :class:`SafeResolver`, header prechecks and array checks.
 
     Returns the mesh and the references the resolver refused (the caller decides whether that
     rejects the file). ``check_header=False`` skips :func:`precheck` (run it yourself first).
-    ``times`` as in :func:`load_mesh`.
+    ``times`` and ``data`` as in :func:`load_mesh`.
 
     Raises
     ------
@@ -325,10 +344,10 @@ def load_mesh_safe(
     """
     path = os.fspath(path)
     if check_header:
-        precheck(path, max_faces)
+        precheck(path, max_faces, data)
     resolver = SafeResolver(path)
     try:
-        raw = load_mesh(path, resolver=resolver, times=times)
+        raw = load_mesh(path, resolver=resolver, times=times, data=data)
     except LoadError as exc:
         if resolver.refused:
             raise LoadError(path, "unsafe_reference", "; ".join(resolver.refused)) from exc
