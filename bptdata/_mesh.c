@@ -635,6 +635,108 @@ static PyObject *py_metrics(PyObject *self, PyObject *args) {
                          "lattice_share", m.lattice);
 }
 
+/* ---------------------------------------------------------------- closest point */
+
+static inline double dot3(const double *x, const double *y) {
+    return (x[0] * y[0] + x[1] * y[1]) + x[2] * y[2];
+}
+
+static inline double dist3(const double *p, const double *q) {
+    double d0 = p[0] - q[0], d1 = p[1] - q[1], d2 = p[2] - q[2];
+    return sqrt((d0 * d0 + d1 * d1) + d2 * d2);
+}
+
+/* bptdata.metrics.closest_point_distance for point p and triangle (a, b, c): Ericson's
+ * region test, the regions tried in the reference's order, the same operations */
+static double closest_distance(const double *p, const double *a, const double *b, const double *c) {
+    double ab[3], ac[3], ap[3], bp[3], cp[3], bc[3], res[3];
+    for (int k = 0; k < 3; k++) {
+        ab[k] = b[k] - a[k];
+        ac[k] = c[k] - a[k];
+        ap[k] = p[k] - a[k];
+        bp[k] = p[k] - b[k];
+        cp[k] = p[k] - c[k];
+        bc[k] = c[k] - b[k];
+    }
+    double d1 = dot3(ab, ap), d2 = dot3(ac, ap), d3 = dot3(ab, bp), d4 = dot3(ac, bp);
+    double d5 = dot3(ab, cp), d6 = dot3(ac, cp);
+    double va = d3 * d6 - d5 * d4, vb = d5 * d2 - d1 * d6, vc = d1 * d4 - d3 * d2;
+    double denom = va + vb + vc;
+    if (d1 <= 0 && d2 <= 0) {
+        for (int k = 0; k < 3; k++) res[k] = a[k];
+    } else if (d3 >= 0 && d4 <= d3) {
+        for (int k = 0; k < 3; k++) res[k] = b[k];
+    } else if (d6 >= 0 && d5 <= d6) {
+        for (int k = 0; k < 3; k++) res[k] = c[k];
+    } else if (vc <= 0 && d1 >= 0 && d3 <= 0) {
+        double t = d1 / (d1 - d3);
+        for (int k = 0; k < 3; k++) res[k] = a[k] + ab[k] * t;
+    } else if (vb <= 0 && d2 >= 0 && d6 <= 0) {
+        double t = d2 / (d2 - d6);
+        for (int k = 0; k < 3; k++) res[k] = a[k] + ac[k] * t;
+    } else if (va <= 0 && (d4 - d3) >= 0 && (d5 - d6) >= 0) {
+        double t = (d4 - d3) / ((d4 - d3) + (d5 - d6));
+        for (int k = 0; k < 3; k++) res[k] = b[k] + bc[k] * t;
+    } else {
+        double v = vb / denom, w = vc / denom;
+        for (int k = 0; k < 3; k++) res[k] = a[k] + ab[k] * v + ac[k] * w;
+    }
+    if (!(isfinite(res[0]) && isfinite(res[1]) && isfinite(res[2]))) { /* zero area */
+        double da = dist3(p, a), db = dist3(p, b), dc = dist3(p, c);
+        const double *best = a;
+        double m = da;
+        if (db < m) best = b, m = db;
+        if (dc < m) best = c;
+        for (int k = 0; k < 3; k++) res[k] = best[k];
+    }
+    return dist3(p, res);
+}
+
+static PyObject *py_closest_distances(PyObject *self, PyObject *args) {
+    PyObject *pobj, *tobj, *iobj;
+    if (!PyArg_ParseTuple(args, "OOO", &pobj, &tobj, &iobj)) return NULL;
+    Py_buffer pb, tb, ib;
+    if (get_buf(pobj, &pb, 8, "points") < 0) return NULL;
+    if (PyObject_GetBuffer(tobj, &tb, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+        PyBuffer_Release(&pb);
+        return NULL;
+    }
+    if (PyObject_GetBuffer(iobj, &ib, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+        PyBuffer_Release(&pb);
+        PyBuffer_Release(&tb);
+        return NULL;
+    }
+    PyObject *result = NULL;
+    i64 np_ = pb.len / 24, nt = tb.len / 72, ni = ib.len / 8;
+    if (tb.itemsize != 8 || tb.len % 72 != 0 || ib.itemsize != 8 || np_ == 0 || ni % np_ != 0) {
+        PyErr_SetString(PyExc_TypeError,
+                        "points (N, 3) float64, triangles (T, 3, 3) float64, index (N, k) int64");
+        goto done;
+    }
+    const double *p = pb.buf, *t = tb.buf;
+    const i64 *idx = ib.buf;
+    i64 k = ni / np_;
+    for (i64 j = 0; j < ni; j++)
+        if (idx[j] < 0 || idx[j] >= nt) {
+            PyErr_SetString(PyExc_IndexError, "triangle index out of range");
+            goto done;
+        }
+    result = PyByteArray_FromStringAndSize(NULL, (Py_ssize_t)(8 * ni));
+    if (!result) goto done;
+    double *out = (double *)PyByteArray_AS_STRING(result);
+    Py_BEGIN_ALLOW_THREADS
+    for (i64 j = 0; j < ni; j++) {
+        const double *tri = t + 9 * idx[j];
+        out[j] = closest_distance(p + 3 * (j / k), tri, tri + 3, tri + 6);
+    }
+    Py_END_ALLOW_THREADS
+done:
+    PyBuffer_Release(&pb);
+    PyBuffer_Release(&tb);
+    PyBuffer_Release(&ib);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"preprocess", py_preprocess, METH_VARARGS,
      "preprocess(vertices, faces, bits, sort_cell, drop_duplicate_faces, scale2, eps)\n"
@@ -644,6 +746,10 @@ static PyMethodDef methods[] = {
      "metrics(vertices, faces, raw_vertices, 1 - flat_tol, lattice_tol, min_levels)\n"
      "-> dict of the core measures or None (input not taken); vertices (V, 3) int16, faces\n"
      "(F, 3) int32, raw_vertices (V0, 3) float64, C-contiguous."},
+    {"closest_distances", py_closest_distances, METH_VARARGS,
+     "closest_distances(points, triangles, index) -> float64 bytes (N * k): the distance of\n"
+     "points[i] to triangles[index[i, j]]; points (N, 3), triangles (T, 3, 3) float64,\n"
+     "index (N, k) int64, C-contiguous."},
     {NULL, NULL, 0, NULL},
 };
 

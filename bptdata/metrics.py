@@ -262,13 +262,16 @@ def decimation_residual(
     fraction: float = 0.1,
     k: int = 4,
     max_points: int = 1024,
+    impl: str = "auto",
 ) -> float:
     """Mean distance of the vertices to a quadric decimation to ``fraction`` of the faces.
 
     Relative to the bounding-box diagonal. Over-tessellated meshes (scans, remeshes) lose almost
     nothing; low-poly artist meshes lose a lot. Uses fast-simplification; the distance of each
     vertex is to the nearest of the ``k`` decimated faces whose centroids are closest, over at
-    most ``max_points`` vertices taken at an even stride (deterministic).
+    most ``max_points`` vertices taken at an even stride (deterministic). ``impl="auto"``
+    computes the point-to-face distances in C where built (the same values bit for bit as
+    :func:`closest_point_distance`, tested), ``"numpy"`` with it.
     """
     import fast_simplification
 
@@ -288,9 +291,13 @@ def decimation_residual(
         v = v[np.linspace(0, len(v) - 1, max_points).astype(np.int64)]
     kk = min(k, len(tri))
     _, idx = cKDTree(tri.mean(axis=1)).query(v, k=kk)
-    idx = np.asarray(idx).reshape(len(v), kk)
-    pts = np.repeat(v, kk, axis=0)
-    d = closest_point_distance(pts, tri[idx.reshape(-1)]).reshape(len(v), kk).min(axis=1)
+    idx = np.asarray(idx, dtype=np.int64).reshape(len(v), kk)
+    if impl == "auto" and _mesh is not None:
+        v, tri, idx = (np.ascontiguousarray(x) for x in (v, tri, idx))
+        d = np.frombuffer(_mesh.closest_distances(v, tri, idx), dtype=np.float64)
+    else:
+        d = closest_point_distance(np.repeat(v, kk, axis=0), tri[idx.reshape(-1)])
+    d = d.reshape(len(v), kk).min(axis=1)
     return float(d.mean() / diag)
 
 
@@ -411,7 +418,9 @@ def measure(
     }
     cv = out["edge_length_cv"]
     if nf >= decimate_min_faces and (decimate_max_edge_cv <= 0 or cv < decimate_max_edge_cv):
-        out["decimation_residual"] = decimation_residual(vertices, faces, decimate_fraction)
+        out["decimation_residual"] = decimation_residual(
+            vertices, faces, decimate_fraction, impl=impl
+        )
     if with_topology and nf:
         out.update(topology(vertices, faces))
     return out

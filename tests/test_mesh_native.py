@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bptdata import quantize
-from bptdata.metrics import measure
+from bptdata.metrics import closest_point_distance, decimation_residual, measure
 from bptdata.quantize import preprocess
 
 from .conftest import CORPUS, need_shared
@@ -101,6 +101,43 @@ def test_large_meshes_match():
     assert_same_metrics(q, v)
 
 
+def same_float(a: float, b: float) -> bool:
+    return a == b or (math.isnan(a) and math.isnan(b))
+
+
+@needs_c
+def test_decimation_residual_matches():
+    """Point-to-face distances in C: spheres, a bumpy grid, random soups (zero-area faces)."""
+    rng = np.random.default_rng(3)
+    meshes = [trimesh.creation.icosphere(s) for s in (2, 3, 4)]
+    meshes.append(trimesh.creation.torus(1, 0.3, 64, 32))
+    for m in meshes:
+        q = preprocess(m.vertices, m.faces, 7, True)
+        a = decimation_residual(q.vertices, q.faces, 0.1, impl="numpy")
+        assert a > 0 and same_float(a, decimation_residual(q.vertices, q.faces, 0.1))
+    for _ in range(20):
+        v = rng.integers(0, 128, (300, 3))
+        f = rng.integers(0, 300, (600, 3))
+        f[::7, 2] = f[::7, 1]  # zero-area faces: the nearest-corner branch
+        a = decimation_residual(v, f, 0.1, impl="numpy")
+        assert same_float(a, decimation_residual(v, f, 0.1))
+
+
+@needs_c
+def test_closest_distances_regions():
+    """Every region of the triangle (3 corners, 3 edges, inside) and degenerate triangles."""
+    from bptdata import _mesh
+
+    rng = np.random.default_rng(4)
+    tri = rng.normal(size=(400, 3, 3))
+    tri[:50, 2] = tri[:50, 1]  # segments
+    tri[50:80, 1:] = tri[50:80, :1]  # points
+    pts = rng.normal(size=(400, 3)) * 3
+    ref = closest_point_distance(pts, tri)
+    got = np.frombuffer(_mesh.closest_distances(pts, tri, np.arange(400)[:, None]), np.float64)
+    np.testing.assert_array_equal(got, ref)
+
+
 @needs_c
 def test_input_the_c_path_does_not_take_goes_to_numpy():
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=float)
@@ -137,5 +174,8 @@ def test_whole_corpus_matches():
             continue
         q = assert_same_preprocess(raw.vertices, raw.faces)
         assert_same_metrics(q, raw.vertices)
+        if len(q.faces) >= 2000:  # where ingest measures it
+            a = decimation_residual(q.vertices, q.faces, impl="numpy")
+            assert same_float(a, decimation_residual(q.vertices, q.faces)), p
         n += 1
     assert n > 250
