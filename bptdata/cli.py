@@ -213,12 +213,13 @@ def ingest(sources, out, pipeline, workers, engine, address):
       bptdata ingest assets/ more-assets/ --out data/meshes --workers 4
       bptdata ingest assets/ --out data/meshes-ref --pipeline reference
     """
-    from .dataset import DatasetError
+    from .dataset import DatasetError, arrow_without_pandas
     from .engine import EngineError
     from .ingest import ingest as run_ingest
     from .ingest import summary_table
     from .pipeline import PipelineError
 
+    arrow_without_pandas()  # this process is the command's: no pandas needed
     try:
         manifest = run_ingest(list(sources), out, pipeline, workers, engine, address)
     except (PipelineError, DatasetError, FileNotFoundError, EngineError) as exc:

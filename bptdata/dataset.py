@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 import time
 from collections import Counter
 from collections.abc import Iterator
@@ -77,6 +78,33 @@ def _done_path(out: Path, index: int) -> Path:
 
 
 _LISTS = (pa.types.is_list, pa.types.is_large_list, pa.types.is_fixed_size_list)
+
+
+def arrow_without_pandas() -> None:
+    """Spare a process of bptdata's own pyarrow's lazy ``import pandas`` (~0.25 s of CPU).
+
+    The first ``pa.array`` of a process imports pandas, if installed, to recognise pandas
+    input; bptdata never passes any. The import is made to fail once, which pyarrow remembers
+    (``to_pandas`` and ``Table.from_pandas`` still import it when called). For processes that
+    are bptdata's alone (sandbox children, the CLI), not a user's.
+    """
+    if "pandas" in sys.modules:
+        return
+    sys.meta_path.insert(0, _NoPandas)
+    try:
+        pa.array([0])
+    finally:
+        sys.meta_path.remove(_NoPandas)
+
+
+class _NoPandas:
+    """An import hook under which ``import pandas`` fails."""
+
+    @staticmethod
+    def find_spec(name, path=None, target=None):
+        if name == "pandas" or name.startswith("pandas."):
+            raise ImportError("pandas not wanted in this process")
+        return None
 
 
 def _leaves(name: str, type_: pa.DataType) -> list[tuple[str, pa.DataType]]:

@@ -42,6 +42,7 @@ from .dataset import (
     UNITS_DIR,
     Unit,
     UnitResult,
+    arrow_without_pandas,
     done_units,
     finalize,
     merged_counters,
@@ -341,6 +342,7 @@ def _unit_in_child(
     unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work, failed: dict, progress
 ) -> dict:
     """The body of :func:`ingest_unit`, in the sandbox child; ``failed`` files are not run."""
+    arrow_without_pandas()
     records: list[MeshRecord] = []
     rejects: list[dict] = []
     t: Counter = Counter()
@@ -491,11 +493,10 @@ def _rewrite_unit(
     unit whose copy the unit kept is now a duplicate of an earlier unit's source, and its
     detail says so.
     """
-    keep = [True] * marker["shard"]["rows"]
-    for j, _ in dup_rows:
-        keep[j] = False
+    drop = {j for j, _ in dup_rows}
+    n = marker["shard"]["rows"]
     # a unit left with no rows (a folder that repeats another) needs no meshes read back
-    columns = None if any(keep) else ["source", *DUPLICATE_METRICS]
+    columns = None if len(drop) < n else ["source", *DUPLICATE_METRICS]
     table = _read(stage / shard_name(i), columns)
     rejects = []
     for r in marker["rejects"]:
@@ -504,9 +505,11 @@ def _rewrite_unit(
             if uid in seen:
                 r = {**r, "detail": f"same quantized mesh as {seen[uid]} (kept)"}
         rejects.append(r)
-    picked = table.take(pa.array([j for j, _ in dup_rows]))
+    # rows picked by slicing, not with pyarrow.compute (whose first use costs ~0.2 s)
+    picked = pa.concat_tables([table.slice(j, 1) for j, _ in dup_rows])
     rejects += _duplicate_rejects(picked, [d for _, d in dup_rows])
-    kept = table.filter(pa.array(keep)) if any(keep) else None
+    kept = [table.slice(j, 1) for j in range(n) if j not in drop]
+    kept = pa.concat_tables(kept) if kept else None
     return write_unit(out, i, UnitResult(kept, rejects, marker["counters"], marker["discovered"]))
 
 

@@ -102,3 +102,30 @@ def test_hugging_face_datasets(train, reference, tmp_path):
 
 def test_iter_records(train, reference):
     _assert_same(_canon(iter_records(train)), reference)
+
+
+def test_arrow_without_pandas_skips_the_import_and_keeps_interop(tmp_path):
+    """The CLI and sandbox children spare pyarrow's lazy pandas import; pandas still works."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(
+        f"""
+        import sys
+        from pathlib import Path
+        import pyarrow as pa
+        from bptdata.dataset import arrow_without_pandas, write_parquet_atomic
+        arrow_without_pandas()
+        write_parquet_atomic(pa.table({{"a": [1, 2]}}), Path({str(tmp_path / "t.parquet")!r}))
+        assert "pandas" not in sys.modules
+        import pandas as pd
+        import pyarrow.parquet as pq
+        df = pq.read_table({str(tmp_path / "t.parquet")!r}).to_pandas()
+        assert df["a"].tolist() == [1, 2]
+        assert pa.Table.from_pandas(df).num_rows == 2
+        print("ok")
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
