@@ -57,7 +57,7 @@ from .metrics import METRIC_FIELDS, METRIC_NAMES, measure
 from .pipeline import DiscoverConfig, Pipeline, load_pipeline
 from .quantize import preprocess
 from .record import MeshRecord, Reject
-from .sandbox import close_sandboxes, get_sandbox
+from .sandbox import borrowed_sandbox, close_sandboxes
 from .schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
 
 #: provenance columns after the metrics
@@ -322,11 +322,11 @@ def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work=pr
     RuntimeError
         When the unit's own code (not a file's) fails or dies, e.g. writing the shard.
     """
-    box = get_sandbox(cfg.load.max_memory_mb, _preload(cfg))
     failed: dict[int, tuple[str, str]] = {}  # unit item -> (crashed or timeout, detail)
     while True:
         args = (unit, stage, roots, cfg, work, failed)
-        out, step = box.supervise(_unit_in_child, args, cfg.load.timeout_s)
+        with borrowed_sandbox(cfg.load.max_memory_mb, _preload(cfg)) as box:
+            out, step = box.supervise(_unit_in_child, args, cfg.load.timeout_s)
         if out.status == "ok":
             return out.value
         writing = step == len(unit.items)
@@ -440,19 +440,27 @@ def commit_units(
     units: list[Unit],
     dedup: bool,
     rows: dict | None = None,
+    final: dict | None = None,
+    staged: dict | None = None,
+    cfg: Pipeline | None = None,
+    workers: int = 1,
 ) -> dict[int, dict]:
     """Move staged units into ``out`` in unit order, rejecting later copies of a uid.
 
     A unit has already rejected the repeats inside it; here a row whose uid an earlier unit
     kept becomes a ``duplicate`` reject and its unit is rewritten. ``rows`` maps a unit index
     to its kept rows' ``(uid, source)`` pairs where this run staged the unit (:func:`ingest_unit`
-    returns them); other staged units are read from their shard. Returns the done markers of
-    ``out``, by unit index.
+    returns them); other staged units are read from their shard. ``final`` and ``staged``: the
+    done markers of ``out`` and ``stage`` when the caller has them (else they are read).
+    The rewrites run side by side, ``workers`` at a time, each in a sandbox child of this
+    process's pool (one that has written shards already: its allocator is warm; with ``cfg``'s
+    memory limit and modules). Returns the done markers of ``out``, by unit index.
     """
     rows = rows or {}
-    final = done_units(out)
-    staged = done_units(stage)
+    final = dict(done_units(out) if final is None else final)
+    staged = done_units(stage) if staged is None else staged
     seen: dict[str, str] = {}
+    rewrites: list[Unit] = []  # units with rows an earlier unit kept
     for u in units:
         i = u.index
         if i in final:
@@ -480,8 +488,38 @@ def commit_units(
             _link(stage / UNITS_DIR / f"{i:05d}.json", out / UNITS_DIR / f"{i:05d}.json")
             final[i] = marker
             continue
-        final[i] = _rewrite_unit(out, stage, i, marker, dup_rows, seen)
+        rewrites.append(Unit(i, [marker, dup_rows, _kept_sources(marker, seen)]))
+    cfg = cfg or load_pipeline("default")
+    args = (str(out), str(stage), cfg.load.max_memory_mb, _preload(cfg), cfg.load.timeout_s)
+    for m in run_units(
+        _rewrite_job, rewrites, args, workers=workers, threads=True, desc="dedup", unit="unit"
+    ):
+        final[m["unit"]] = m
     return final
+
+
+def _kept_sources(marker: dict, seen: dict[str, str]) -> dict[str, str]:
+    """uid -> the source kept for it, for the uids of a unit's in-unit duplicate rejects."""
+    uids = (json.loads(r["metrics"]).get("uid") for r in marker["rejects"] if r["stage"] == "dedup")
+    return {u: seen[u] for u in uids if u in seen}
+
+
+def _rewrite_job(
+    job: Unit, out: str, stage: str, max_memory_mb: int, preload: tuple, timeout: float
+) -> dict:
+    """Run :func:`_rewrite_unit` for ``job`` = Unit(i, [marker, dup_rows, kept]) in a child."""
+    marker, dup_rows, kept = job.items
+    args = (Path(out), Path(stage), job.index, marker, [tuple(d) for d in dup_rows], kept)
+    with borrowed_sandbox(max_memory_mb, preload) as box:
+        res, _ = box.supervise(_rewrite_in_child, args, timeout)
+    if res.status != "ok":
+        raise RuntimeError(f"rewriting unit {job.index}: {res.status}: {res.detail}")
+    return res.value
+
+
+def _rewrite_in_child(*args) -> dict:
+    *args, _progress = args
+    return _rewrite_unit(*args)
 
 
 def _rewrite_unit(
@@ -489,10 +527,11 @@ def _rewrite_unit(
 ) -> dict:
     """Write staged unit ``i`` to ``out`` without its duplicate rows, which become rejects.
 
-    ``seen``: uid -> the source kept for it (the first in discovery order); a repeat inside the
-    unit whose copy the unit kept is now a duplicate of an earlier unit's source, and its
-    detail says so.
+    ``seen``: uid -> the source kept for it (the first in discovery order), for the uids of
+    the unit's in-unit repeats: one whose copy the unit kept is now a duplicate of an earlier
+    unit's source, and its detail says so.
     """
+    start = time.process_time()
     drop = {j for j, _ in dup_rows}
     n = marker["shard"]["rows"]
     # a unit left with no rows (a folder that repeats another) needs no meshes read back
@@ -509,8 +548,11 @@ def _rewrite_unit(
     picked = pa.concat_tables([table.slice(j, 1) for j, _ in dup_rows])
     rejects += _duplicate_rejects(picked, [d for _, d in dup_rows])
     kept = [table.slice(j, 1) for j in range(n) if j not in drop]
-    kept = pa.concat_tables(kept) if kept else None
-    return write_unit(out, i, UnitResult(kept, rejects, marker["counters"], marker["discovered"]))
+    kept = pa.concat_tables(kept).combine_chunks() if kept else None  # one chunk: faster write
+    counters = dict(marker["counters"])  # the rewrite's CPU time is part of the commit's
+    counters["commit"] = counters.get("commit", 0.0) + time.process_time() - start
+    result = UnitResult(kept, rejects, counters, marker["discovered"])
+    return write_unit(out, i, result, timer="commit")
 
 
 # ---------------------------------------------------------------------------- the stage
@@ -606,13 +648,15 @@ def ingest(
             total_items=sum(len(u.items) for u in todo),
             threads=True,  # a unit's work is in its sandbox child; a thread only supervises
         )
+        process_wall = time.perf_counter() - start
+        supervise = time.process_time() - cpu  # this process while the children worked
+        start, cpu = time.perf_counter(), time.process_time()
+        rows = {m["unit"]: m.pop("rows") for m in markers}
+        staged.update((m["unit"], m) for m in markers)
+        dedup = cfg.dedup.enabled
+        final = commit_units(out, stage, units, dedup, rows, final, staged, cfg, workers)
     finally:
         close_sandboxes()  # the children this process's threads started
-    process_wall = time.perf_counter() - start
-    supervise = time.process_time() - cpu  # this process while the children worked
-    start, cpu = time.perf_counter(), time.process_time()
-    rows = {m["unit"]: m["rows"] for m in markers}
-    final = commit_units(out, stage, units, cfg.dedup.enabled, rows)
     manifest = {
         "kind": "meshes",
         "bptdata_version": __version__,
@@ -627,7 +671,8 @@ def ingest(
     timings["wall_process"] = process_wall
     timings["supervise"] = supervise
     timings["wall_commit"] = time.perf_counter() - start
-    timings["commit"] = time.process_time() - cpu  # dedup, links, manifest (main process)
+    # dedup, links, manifest (this process) and the rewrites (in children, from their markers)
+    timings["commit"] = timings.get("commit", 0.0) + time.process_time() - cpu
     manifest["timings"] = timings
     return manifest
 

@@ -18,6 +18,7 @@ import signal
 import threading
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -152,7 +153,7 @@ class Sandbox:
     def close(self) -> None:
         """Stop the child (it also exits by itself when this process goes away)."""
         if self._proc is not None:
-            self._conn.close()
+            self._conn.close()  # closing twice is harmless
             self._proc.join(1)
             if self._proc.is_alive():
                 self._proc.kill()
@@ -261,8 +262,10 @@ class Sandbox:
             return Outcome("error", detail=value), step()
 
 
-_SANDBOXES: dict[tuple, Sandbox] = {}
+_SANDBOXES: dict[tuple, Sandbox] = {}  # every sandbox of this process (and its forks' copies)
+_IDLE: dict[tuple, list[Sandbox]] = {}  # the pool of borrowed_sandbox: boxes not in use
 _START_LOCK = threading.Lock()
+_POOL_LOCK = threading.Lock()
 
 
 def get_sandbox(max_memory_mb: int = 0, preload: tuple[str, ...] = ()) -> Sandbox:
@@ -274,7 +277,36 @@ def get_sandbox(max_memory_mb: int = 0, preload: tuple[str, ...] = ()) -> Sandbo
     return box
 
 
+@contextmanager
+def borrowed_sandbox(max_memory_mb: int = 0, preload: tuple[str, ...] = ()) -> Iterator[Sandbox]:
+    """A sandbox of this process's pool for the ``with`` block (thread-safe).
+
+    Threads that run units side by side each borrow one; a later task reuses a child that has
+    done work already (its imports, caches and allocator warm) instead of forking a new one.
+    """
+    key = (os.getpid(), max_memory_mb, tuple(preload))
+    with _POOL_LOCK:
+        idle = _IDLE.setdefault(key, [])
+        box = idle.pop() if idle else None
+        if box is None:
+            box = Sandbox(max_memory_mb, preload)
+            _SANDBOXES[(os.getpid(), "pool", id(box))] = box
+    try:
+        yield box
+    finally:
+        with _POOL_LOCK:
+            _IDLE.setdefault(key, []).append(box)
+
+
 def close_sandboxes() -> None:
     """Stop this process's sandbox children (the next call starts fresh ones)."""
-    for key in [k for k in _SANDBOXES if k[0] == os.getpid()]:
-        _SANDBOXES.pop(key).close()
+    pid = os.getpid()
+    with _POOL_LOCK:
+        for key in [k for k in _IDLE if k[0] == pid]:
+            del _IDLE[key]
+        boxes = [_SANDBOXES.pop(k) for k in [k for k in _SANDBOXES if k[0] == pid]]
+    for box in boxes:  # every child sees EOF first, so that they exit side by side
+        if box._conn is not None:
+            box._conn.close()
+    for box in boxes:
+        box.close()
