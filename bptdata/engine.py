@@ -34,13 +34,16 @@ def run_units(
     total_items: int | None = None,
     unit: str = "file",
     threads: bool = False,
+    on_abort: Callable[[], None] | None = None,
 ) -> list[dict]:
     """Run ``fn(unit, *args)`` for every unit and return the markers it returned, in unit order.
 
     Progress goes to stderr in items (``len(unit.items)``) per second. ``threads``: the local
     engine runs ``fn`` in ``workers`` threads of this process instead of worker processes, for
     an ``fn`` that only supervises its own child process (ingest's sandbox) and so holds the GIL
-    for little: no worker processes to start, and nothing pickled to them.
+    for little: no worker processes to start, and nothing pickled to them. ``on_abort``: called
+    when the run stops early (a unit failed, Ctrl-C) before waiting for the units in flight,
+    to make them end now (ingest kills its sandbox children).
     """
     if engine not in ENGINES:
         raise EngineError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
@@ -68,12 +71,19 @@ def run_units(
             with pool:
                 futures = {pool.submit(fn, u, *args): u for u in units}
                 pending = set(futures)
-                while pending:
-                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in finished:
-                        u = futures[fut]
-                        results[u.index] = fut.result()
-                        bar.update(len(u.items))
+                try:
+                    while pending:
+                        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                        for fut in finished:
+                            u = futures[fut]
+                            results[u.index] = fut.result()
+                            bar.update(len(u.items))
+                except BaseException:
+                    for fut in pending:
+                        fut.cancel()  # the queued units never start
+                    if on_abort is not None:
+                        on_abort()
+                    raise
     finally:
         bar.close()
     return [results[u.index] for u in units]

@@ -57,7 +57,7 @@ from .metrics import METRIC_FIELDS, METRIC_NAMES, measure
 from .pipeline import DiscoverConfig, Pipeline, load_pipeline
 from .quantize import preprocess
 from .record import MeshRecord, Reject
-from .sandbox import borrowed_sandbox, close_sandboxes
+from .sandbox import borrowed_sandbox, close_sandboxes, stop_sandboxes
 from .schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
 
 #: provenance columns after the metrics
@@ -647,6 +647,7 @@ def ingest(
             unit="file",
             total_items=sum(len(u.items) for u in todo),
             threads=True,  # a unit's work is in its sandbox child; a thread only supervises
+            on_abort=stop_sandboxes,  # Ctrl-C or a failed unit: the children in flight die now
         )
         process_wall = time.perf_counter() - start
         supervise = time.process_time() - cpu  # this process while the children worked

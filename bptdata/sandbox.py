@@ -23,6 +23,10 @@ from dataclasses import dataclass
 from typing import Any
 
 
+class SandboxStopped(RuntimeError):
+    """A sandbox was asked to start while :func:`stop_sandboxes` is in effect."""
+
+
 @dataclass
 class Outcome:
     """How a sandboxed call ended: ``status`` is ``ok``, ``error``, ``timeout`` or ``crashed``."""
@@ -133,6 +137,8 @@ class Sandbox:
         # closing the child's ends here would leak them into that child, and then neither
         # EOF (a crash) nor the process sentinel (join) would be seen
         with _START_LOCK:
+            if _STOPPING.is_set():
+                raise SandboxStopped("sandboxes are stopping (the run was interrupted)")
             parent, child = ctx.Pipe(duplex=True)
             shared = ctx.RawArray("d", 2)  # progress: the last step and when it was reached
             args = (child, parent, self.max_memory_mb, self.preload, shared)
@@ -266,6 +272,7 @@ _SANDBOXES: dict[tuple, Sandbox] = {}  # every sandbox of this process (and its 
 _IDLE: dict[tuple, list[Sandbox]] = {}  # the pool of borrowed_sandbox: boxes not in use
 _START_LOCK = threading.Lock()
 _POOL_LOCK = threading.Lock()
+_STOPPING = threading.Event()  # set by stop_sandboxes, cleared by close_sandboxes
 
 
 def get_sandbox(max_memory_mb: int = 0, preload: tuple[str, ...] = ()) -> Sandbox:
@@ -298,6 +305,19 @@ def borrowed_sandbox(max_memory_mb: int = 0, preload: tuple[str, ...] = ()) -> I
             _IDLE.setdefault(key, []).append(box)
 
 
+def stop_sandboxes() -> None:
+    """Kill this process's sandbox children now; no new one starts until close_sandboxes().
+
+    For an interrupted run: the threads supervising children see them die, and what they would
+    retry fails with :class:`SandboxStopped` instead of starting another child.
+    """
+    _STOPPING.set()
+    for key, box in list(_SANDBOXES.items()):
+        proc = box._proc
+        if key[0] == os.getpid() and proc is not None and proc.is_alive():
+            proc.kill()
+
+
 def close_sandboxes() -> None:
     """Stop this process's sandbox children (the next call starts fresh ones)."""
     pid = os.getpid()
@@ -310,3 +330,4 @@ def close_sandboxes() -> None:
             box._conn.close()
     for box in boxes:
         box.close()
+    _STOPPING.clear()

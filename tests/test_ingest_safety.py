@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -307,3 +308,64 @@ def test_sandbox_child_exits_with_its_parent(tmp_path):
     else:
         os.kill(child, 9)
         raise AssertionError("sandbox child outlived its parent")
+
+
+def test_ctrl_c_stops_units_in_flight(tmp_path):
+    """SIGINT during a 2-worker ingest: the run ends at once, not when its units would finish.
+
+    Each unit's work sleeps 60 s in its sandbox child; Ctrl-C must kill the children in
+    flight (no retry, no new child) and raise KeyboardInterrupt within seconds.
+    """
+    root = tmp_path / "in"
+    root.mkdir()
+    for k in range(4):
+        trimesh.creation.box(extents=[1, 2 + k, 2]).export(root / f"m{k}.obj")
+    code = textwrap.dedent(
+        f"""
+        import os, sys, time
+        from bptdata import ingest as I
+        from bptdata.dataset import Unit
+        from bptdata.engine import run_units
+        from bptdata.pipeline import load_pipeline
+        from bptdata.sandbox import _SANDBOXES, close_sandboxes, stop_sandboxes
+        from tests.test_ingest_safety import _sleep_then_process
+
+        units = [Unit(k, [[0, f"m{{k}}.obj", "", ""]]) for k in range(4)]
+        args = ({str(tmp_path / "stage")!r}, [{str(root)!r}], load_pipeline(),
+                _sleep_then_process)
+        print("started", flush=True)
+        pids = []
+        try:
+            run_units(I.ingest_unit, units, args, workers=2, threads=True,
+                      on_abort=stop_sandboxes)
+        except KeyboardInterrupt:
+            pids = [b._proc.pid for b in _SANDBOXES.values() if b._proc is not None]
+            close_sandboxes()
+            print("interrupted", flush=True)
+        for pid in pids:  # every child is gone
+            try:
+                os.waitpid(pid, os.WNOHANG)
+                os.kill(pid, 0)
+                print("alive", pid, flush=True)
+            except (ProcessLookupError, ChildProcessError):
+                pass
+        """
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, text=True
+    )
+    assert proc.stdout.readline().strip() == "started"
+    time.sleep(2.0)  # the children are asleep in their first file
+    start = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=30)
+    assert time.monotonic() - start < 10, "Ctrl-C waited for the units in flight"
+    assert out.split() == ["interrupted"], out
+
+
+def _sleep_then_process(path, cfg):
+    """A per-file step that takes a minute (run in a sandbox child)."""
+    from bptdata.ingest import process_file
+
+    time.sleep(60)
+    return process_file(path, cfg)
