@@ -6,12 +6,14 @@ order of discovery and write Parquet shards, a rejects table and a manifest.
 
 Two passes keep the output deterministic for any worker count and across a kill and resume:
 
-1. every unit (``files_per_unit`` consecutive discovered entries) is processed independently and
-   written, atomically, to ``OUT/_stage`` (rows carry their uid);
+1. every unit (``files_per_unit`` consecutive discovered entries) is processed independently, in
+   a sandbox child that also rejects the repeats inside the unit and writes it, atomically, to
+   ``OUT/_stage`` (rows carry their uid); with several workers, one thread per worker
+   supervises a child (the local engine) or a Ray task does (the Ray engine);
 2. the main process walks the units in order, keeps the first row of each uid and rejects later
-   ones as ``duplicate``; a unit without duplicates is hard-linked into ``OUT`` as it is, one with
-   duplicates is rewritten. Then :func:`bptdata.dataset.finalize` writes the manifest and
-   ``_stage`` is removed.
+   ones as ``duplicate``; a unit without such rows is hard-linked into ``OUT`` as it is, the
+   others are rewritten (side by side, in the sandbox children). Then
+   :func:`bptdata.dataset.finalize` writes the manifest and ``_stage`` is removed.
 
 Example
 -------
@@ -488,13 +490,21 @@ def commit_units(
             _link(stage / UNITS_DIR / f"{i:05d}.json", out / UNITS_DIR / f"{i:05d}.json")
             final[i] = marker
             continue
-        rewrites.append(Unit(i, [marker, dup_rows, _kept_sources(marker, seen)]))
-    cfg = cfg or load_pipeline("default")
-    args = (str(out), str(stage), cfg.load.max_memory_mb, _preload(cfg), cfg.load.timeout_s)
-    for m in run_units(
-        _rewrite_job, rewrites, args, workers=workers, threads=True, desc="dedup", unit="unit"
-    ):
-        final[m["unit"]] = m
+        rewrites.append(Unit(i, [(marker, dup_rows, _kept_sources(marker, seen))]))
+    if rewrites:
+        cfg = cfg or load_pipeline("default")
+        args = (str(out), str(stage), cfg.load.max_memory_mb, _preload(cfg), cfg.load.timeout_s)
+        for m in run_units(
+            _rewrite_job,
+            rewrites,
+            args,
+            workers=workers,
+            threads=True,
+            on_abort=stop_sandboxes,
+            desc="dedup",
+            unit="unit",
+        ):
+            final[m["unit"]] = m
     return final
 
 
@@ -507,8 +517,8 @@ def _kept_sources(marker: dict, seen: dict[str, str]) -> dict[str, str]:
 def _rewrite_job(
     job: Unit, out: str, stage: str, max_memory_mb: int, preload: tuple, timeout: float
 ) -> dict:
-    """Run :func:`_rewrite_unit` for ``job`` = Unit(i, [marker, dup_rows, kept]) in a child."""
-    marker, dup_rows, kept = job.items
+    """Run :func:`_rewrite_unit` for ``job`` = Unit(i, [(marker, dup_rows, kept)]) in a child."""
+    ((marker, dup_rows, kept),) = job.items
     args = (Path(out), Path(stage), job.index, marker, [tuple(d) for d in dup_rows], kept)
     with borrowed_sandbox(max_memory_mb, preload) as box:
         res, _ = box.supervise(_rewrite_in_child, args, timeout)

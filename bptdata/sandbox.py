@@ -1,7 +1,8 @@
 """A supervised child process for work that may crash or hang (native mesh libraries).
 
-:class:`Sandbox` keeps one forked child per process (per thread) and sends it ``fn(*args)`` calls
-over a pipe. A call that runs past its timeout gets the child killed (``timeout``); a child that
+:class:`Sandbox` keeps one forked child and sends it ``fn(*args)`` calls over a pipe
+(:func:`get_sandbox` gives each thread its own; :func:`borrowed_sandbox` lends them from a
+per-process pool, so that later work reuses warm children). A call that runs past its timeout gets the child killed (``timeout``); a child that
 dies (a segfault or abort in native code, the memory limit) gives ``crashed``. Either way the
 next call starts a fresh child, so one bad file costs one file. Forking once per worker, not per
 file, keeps the cost per call small: :meth:`Sandbox.map` streams a batch of calls whose results
