@@ -5,9 +5,7 @@ copied ``--copies`` times under ``copy-K/`` so ingest has seconds of work (the c
 the whole pipeline; dedup rejects them at the end). Tokenize reads the meshes dataset of the
 first ingest run. One local Ray instance is started first (its start-up time is printed apart);
 then the four configurations run in turn, ``--repeats`` rounds, best time kept, each into a fresh
-folder, and every run's shards are checked to equal the first run's. (A process holding a Ray
-connection leaves Ray's signal handlers in the children it forks, so ingest's sandbox children
-print a stack trace to stderr when they are terminated at the end of a local run: harmless.)
+folder, and every run's shards are checked to equal the first run's.
 
 Usage::
 

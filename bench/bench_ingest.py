@@ -4,8 +4,12 @@ Runs the default preset on the artist corpus (../shared/corpus/artist, 223 GLBs)
 workers, side by side in one process (this machine's cores are shared, so compare ratios), each
 ``--repeat`` times (alternated), best and median wall time reported. Targets (issue 3): the
 per-file cost outside the load (trimesh's parse) at most the load itself; 2 workers at least 1.8x
-one. Stage figures are CPU ms per discovered file; the wall time of the unit phase (workers) and
-of the serial dedup/commit/manifest phase are printed apart.
+one. Stage figures are CPU ms per discovered file, in the process that does the stage: ``load``
+(reading the file once, trimesh's parse, the scene flattening; ``(parse)`` is trimesh's
+``load_scene`` alone), ``precheck``, ``quantize``, ``metrics``, ``filter``, ``hash`` and
+``write`` in the sandbox children, ``supervise`` the main process while they work (forking
+them, sending units, receiving markers), ``commit`` the dedup, links, rewrites and manifest.
+The wall time of the unit phase and of the serial dedup/commit/manifest phase are printed apart.
 
 ``--copies K`` ingests K copies of SRC as K separate roots in one run, for K times the work
 (the fixed costs of a run, pool and sandbox start-up, weigh less); every copy after the first is
@@ -19,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import multiprocessing
 import os
 import resource
 import shutil
@@ -52,6 +57,8 @@ def run(srcs: list[Path], workers: int) -> dict:
         start = time.perf_counter()
         m = ingest(srcs, out / "meshes", "default", workers=workers)
         wall = time.perf_counter() - start
+        for child in multiprocessing.active_children():  # ingest leaves idle children to exit
+            child.join()  # on their own; their CPU counts once they are reaped
         cpu = _cpu() - cpu0
     finally:
         shutil.rmtree(out, ignore_errors=True)

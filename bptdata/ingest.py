@@ -666,8 +666,9 @@ def ingest(
         staged.update((m["unit"], m) for m in markers)
         dedup = cfg.dedup.enabled
         final = commit_units(out, stage, units, dedup, rows, final, staged, cfg, workers)
+        close_sandboxes(wait=False)  # idle: they exit on their own
     finally:
-        close_sandboxes()  # the children this process's threads started
+        close_sandboxes()  # after an error: the children this process's threads started
     manifest = {
         "kind": "meshes",
         "bptdata_version": __version__,

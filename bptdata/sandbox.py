@@ -157,14 +157,19 @@ class Sandbox:
             self._proc = self._conn = None
             self.restarts += 1
 
-    def close(self) -> None:
-        """Stop the child (it also exits by itself when this process goes away)."""
+    def close(self, wait: bool = True) -> None:
+        """Stop the child (it also exits by itself when this process goes away).
+
+        The child exits when its pipe closes; ``wait=False`` does not wait for that (an idle
+        child is gone within milliseconds; multiprocessing reaps it at the next start or exit).
+        """
         if self._proc is not None:
             self._conn.close()  # closing twice is harmless
-            self._proc.join(1)
-            if self._proc.is_alive():
-                self._proc.kill()
+            if wait:
                 self._proc.join(1)
+                if self._proc.is_alive():
+                    self._proc.kill()
+                    self._proc.join(1)
             self._proc = self._conn = None
 
     def call(self, fn, args: tuple, timeout: float) -> Outcome:
@@ -319,8 +324,12 @@ def stop_sandboxes() -> None:
             proc.kill()
 
 
-def close_sandboxes() -> None:
-    """Stop this process's sandbox children (the next call starts fresh ones)."""
+def close_sandboxes(wait: bool = True) -> None:
+    """Stop this process's sandbox children (the next call starts fresh ones).
+
+    ``wait=False``: for idle children (their work done): close their pipes and go on, as
+    :meth:`Sandbox.close` does.
+    """
     pid = os.getpid()
     with _POOL_LOCK:
         for key in [k for k in _IDLE if k[0] == pid]:
@@ -330,5 +339,5 @@ def close_sandboxes() -> None:
         if box._conn is not None:
             box._conn.close()
     for box in boxes:
-        box.close()
+        box.close(wait)
     _STOPPING.clear()
