@@ -67,6 +67,21 @@ def run(srcs: list[Path], workers: int) -> dict:
     return {**t, "wall": wall, "cpu": cpu, "files": files, "kept": m["counts"]["kept"]}
 
 
+def reference_load(srcs: list[Path]) -> float:
+    """CPU seconds of the reference's load call, ``trimesh.load(path, force="mesh",
+    process=False)`` (the authors' ``load_process_mesh``), over the artist files of ``srcs``."""
+    import trimesh
+
+    files = [p for src in srcs for p in sorted(Path(src).rglob("*")) if p.is_file()]
+    start = time.process_time()
+    for p in files:
+        try:
+            trimesh.load(p, force="mesh", process=False)
+        except Exception:
+            pass
+    return time.process_time() - start
+
+
 def _cpu() -> float:
     """CPU seconds of this process and every finished descendant (workers, sandbox children)."""
     own = resource.getrusage(resource.RUSAGE_SELF)
@@ -126,6 +141,13 @@ def main() -> None:
         f"  strictly: trimesh.load_scene {1000 * r['parse'] / n:.2f} ms; everything else, the "
         f"scene flattening included, {1000 * (outside + flatten) / n:.2f} ms "
         f"= {(outside + flatten) / r['parse']:.2f}x"
+    )
+    ref = min(reference_load(srcs) for _ in range(2))
+    total = outside + r["load"]
+    print(
+        f"  for comparison: the reference's trimesh.load(force='mesh') {1000 * ref / n:.2f} ms a "
+        f"file; bptdata's whole per-file cost (load included) {1000 * total / n:.2f} ms "
+        f"= {total / ref:.2f}x it"
     )
     med = {w: statistics.median(v) for w, v in walls.items()}
     print(
