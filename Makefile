@@ -27,7 +27,7 @@ demo: install ## generate a small corpus and run the whole chain on it
 
 bench: install ## print the benchmark figures quoted in the README
 	$(PYTHON) bench/bench_codec.py
-	$(PYTHON) bench/bench_ingest.py
+	$(PYTHON) bench/bench_ingest.py --repeat 10
 	$(PYTHON) bench/bench_tokenize.py
 	$(PYTHON) bench/bench_stats.py
 	$(PYTHON) bench/bench_train.py
