@@ -78,7 +78,7 @@ AUDIT = textwrap.dedent(
             path = os.fsdecode(args[0])
             os.write(log, (str(os.getpid()) + "\\t" + os.path.abspath(path) + "\\n").encode())
 
-    sys.addaudithook(hook)  # inherited by the forked workers and their sandbox children
+    sys.addaudithook(hook)  # inherited by the forked sandbox children
     from bptdata.ingest import ingest
     roots = sys.argv[1].split(os.pathsep)
     ingest(roots, sys.argv[2], "default", workers=2)
@@ -99,7 +99,7 @@ def test_no_file_outside_the_input_is_opened(tmp_path):
         [sys.executable, str(script), roots, str(out), str(log)], cwd=ROOT, check=True, timeout=120
     )
     opened = [line.split("\t", 1) for line in log.read_text().splitlines()]
-    assert len({pid for pid, _ in opened}) >= 3  # main, workers and their children all audited
+    assert len({pid for pid, _ in opened}) >= 3  # main and both sandbox children audited
     allowed = [
         str(root),
         os.path.realpath(hostile),
