@@ -88,13 +88,18 @@ def arrow_without_pandas() -> None:
     (``to_pandas`` and ``Table.from_pandas`` still import it when called). For processes that
     are bptdata's alone (sandbox children, the CLI), not a user's.
     """
-    if "pandas" in sys.modules:
+    global _PANDAS_SPARED
+    if _PANDAS_SPARED == os.getpid() or "pandas" in sys.modules:
         return
     sys.meta_path.insert(0, _NoPandas)
     try:
         pa.array([0])
     finally:
         sys.meta_path.remove(_NoPandas)
+    _PANDAS_SPARED = os.getpid()
+
+
+_PANDAS_SPARED = 0  # the process arrow_without_pandas ran in (a fork inherits pyarrow's state)
 
 
 class _NoPandas:
