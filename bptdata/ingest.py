@@ -666,9 +666,11 @@ def ingest(
         staged.update((m["unit"], m) for m in markers)
         dedup = cfg.dedup.enabled
         final = commit_units(out, stage, units, dedup, rows, final, staged, cfg, workers)
-        close_sandboxes(wait=False)  # idle: they exit on their own
-    finally:
-        close_sandboxes()  # after an error: the children this process's threads started
+    except BaseException:  # Ctrl-C or an error: the children at work die now
+        stop_sandboxes()
+        close_sandboxes()
+        raise
+    close_sandboxes(wait=False)  # idle: they exit on their own
     manifest = {
         "kind": "meshes",
         "bptdata_version": __version__,
