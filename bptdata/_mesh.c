@@ -168,11 +168,22 @@ static double kth_smallest(double *a, i64 n, i64 k) {
 
 /* ---------------------------------------------------------------- buffers */
 
-static int get_buf(PyObject *obj, Py_buffer *view, Py_ssize_t itemsize, const char *what) {
+/* the item is a float (kind 'f') or a signed integer (kind 'i') of itemsize bytes */
+static int format_is(const Py_buffer *view, char kind) {
+    const char *fmt = view->format ? view->format : "B";
+    if (*fmt == '<' || *fmt == '=' || *fmt == '@') fmt++;
+    if (fmt[0] == 0 || fmt[1] != 0) return 0;
+    if (kind == 'f') return fmt[0] == 'd';
+    return strchr("hilq", fmt[0]) != NULL;
+}
+
+static int get_buf(PyObject *obj, Py_buffer *view, Py_ssize_t itemsize, char kind,
+                   const char *what) {
     if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return -1;
-    if (view->itemsize != itemsize || view->len % (3 * itemsize) != 0) {
-        PyErr_Format(PyExc_TypeError, "%s must be a C-contiguous (N, 3) buffer of %d-byte items",
-                     what, (int)itemsize);
+    if (view->itemsize != itemsize || view->len % (3 * itemsize) != 0 || !format_is(view, kind)) {
+        PyErr_Format(PyExc_TypeError,
+                     "%s must be a C-contiguous (N, 3) buffer of %d-byte %s", what, (int)itemsize,
+                     kind == 'f' ? "floats" : "integers");
         PyBuffer_Release(view);
         return -1;
     }
@@ -340,8 +351,8 @@ static PyObject *py_preprocess(PyObject *self, PyObject *args) {
         return NULL;
     if (bits < 1 || bits > 10 || sort_cell < 1) Py_RETURN_NONE; /* keys fit 62 bits */
     Py_buffer vb, fb;
-    if (get_buf(vobj, &vb, 8, "vertices") < 0) return NULL;
-    if (get_buf(fobj, &fb, 8, "faces") < 0) {
+    if (get_buf(vobj, &vb, 8, 'f', "vertices") < 0) return NULL;
+    if (get_buf(fobj, &fb, 8, 'i', "faces") < 0) {
         PyBuffer_Release(&vb);
         return NULL;
     }
@@ -603,12 +614,12 @@ static PyObject *py_metrics(PyObject *self, PyObject *args) {
                           &min_levels))
         return NULL;
     Py_buffer vb, fb, rb;
-    if (get_buf(vobj, &vb, 2, "vertices") < 0) return NULL;
-    if (get_buf(fobj, &fb, 4, "faces") < 0) {
+    if (get_buf(vobj, &vb, 2, 'i', "vertices") < 0) return NULL;
+    if (get_buf(fobj, &fb, 4, 'i', "faces") < 0) {
         PyBuffer_Release(&vb);
         return NULL;
     }
-    if (get_buf(robj, &rb, 8, "raw_vertices") < 0) {
+    if (get_buf(robj, &rb, 8, 'f', "raw_vertices") < 0) {
         PyBuffer_Release(&vb);
         PyBuffer_Release(&fb);
         return NULL;
@@ -696,7 +707,7 @@ static PyObject *py_closest_distances(PyObject *self, PyObject *args) {
     PyObject *pobj, *tobj, *iobj;
     if (!PyArg_ParseTuple(args, "OOO", &pobj, &tobj, &iobj)) return NULL;
     Py_buffer pb, tb, ib;
-    if (get_buf(pobj, &pb, 8, "points") < 0) return NULL;
+    if (get_buf(pobj, &pb, 8, 'f', "points") < 0) return NULL;
     if (PyObject_GetBuffer(tobj, &tb, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
         PyBuffer_Release(&pb);
         return NULL;
@@ -708,7 +719,8 @@ static PyObject *py_closest_distances(PyObject *self, PyObject *args) {
     }
     PyObject *result = NULL;
     i64 np_ = pb.len / 24, nt = tb.len / 72, ni = ib.len / 8;
-    if (tb.itemsize != 8 || tb.len % 72 != 0 || ib.itemsize != 8 || np_ == 0 || ni % np_ != 0) {
+    if (tb.itemsize != 8 || tb.len % 72 != 0 || ib.itemsize != 8 || np_ == 0 || ni % np_ != 0 ||
+        !format_is(&tb, 'f') || !format_is(&ib, 'i')) {
         PyErr_SetString(PyExc_TypeError,
                         "points (N, 3) float64, triangles (T, 3, 3) float64, index (N, k) int64");
         goto done;

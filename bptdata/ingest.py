@@ -32,6 +32,7 @@ import os
 import shutil
 import stat
 import time
+import uuid
 from collections import Counter
 from pathlib import Path
 
@@ -59,7 +60,7 @@ from .metrics import METRIC_FIELDS, METRIC_NAMES, measure
 from .pipeline import DiscoverConfig, Pipeline, load_pipeline
 from .quantize import preprocess
 from .record import MeshRecord, Reject
-from .sandbox import borrowed_sandbox, close_sandboxes, stop_sandboxes
+from .sandbox import close_pool, memory_budget, sandbox_pool
 from .schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
 
 #: provenance columns after the metrics
@@ -309,7 +310,31 @@ def _preload(cfg: Pipeline) -> tuple[str, ...]:
     return ("fast_simplification",) + (("pymeshlab",) if cfg.metrics.topology else ())
 
 
-def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work=process_file) -> dict:
+def _pool(cfg: Pipeline, run: str = "ingest", create: bool = True):
+    """The sandbox pool of ``run`` in this process, with ``cfg``'s memory limit and modules.
+
+    ``create=False``: None when this process has no such pool (a Ray worker, a direct call).
+    """
+    return sandbox_pool(run, cfg.load.max_memory_mb, _preload(cfg), create)
+
+
+def write_timeout(cfg: Pipeline) -> float:
+    """Seconds a unit's write or a rewrite may take: bptdata's own work, not a file's.
+
+    ``load.timeout_s`` is a budget per file; writing a unit of big meshes can take longer, so it
+    gets ten times that and at least 10 minutes, which only a stuck disk should reach.
+    """
+    return max(600.0, 10.0 * cfg.load.timeout_s)
+
+
+def ingest_unit(
+    unit: Unit,
+    stage: str,
+    roots: list[str],
+    cfg: Pipeline,
+    work=process_file,
+    run: str = "ingest",
+) -> dict:
     """Process one unit's files and write them to the staging dataset ``stage`` (engine fn).
 
     The whole unit runs in this thread's sandbox child (:func:`_unit_in_child`): ``work(path,
@@ -317,7 +342,8 @@ def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work=pr
     mesh crosses a pipe. The child reports each file before starting it; a crash or hang costs
     that file (``crashed``, ``timeout``): the unit runs again in a fresh child with the file
     marked, the others giving the same results. Returns the done marker, plus the kept rows'
-    ``(uid, source)`` pairs for the commit.
+    ``(uid, source)`` pairs for the commit. The child comes from this process's sandbox pool
+    ``run`` (:func:`bptdata.sandbox.sandbox_pool`).
 
     Raises
     ------
@@ -325,10 +351,17 @@ def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work=pr
         When the unit's own code (not a file's) fails or dies, e.g. writing the shard.
     """
     failed: dict[int, tuple[str, str]] = {}  # unit item -> (crashed or timeout, detail)
+    n = len(unit.items)
+
+    def timeout(step: int | None) -> float:  # files get their budget, the write its own
+        return write_timeout(cfg) if step == n else cfg.load.timeout_s
+
     while True:
         args = (unit, stage, roots, cfg, work, failed)
-        with borrowed_sandbox(cfg.load.max_memory_mb, _preload(cfg)) as box:
-            out, step = box.supervise(_unit_in_child, args, cfg.load.timeout_s)
+        # the run's pool where ingest() made one here; else (a Ray worker) the process's own
+        pool = _pool(cfg, run, create=False) or _pool(cfg)
+        with pool.borrow() as box:
+            out, step = box.supervise(_unit_in_child, args, timeout)
         if out.status == "ok":
             return out.value
         writing = step == len(unit.items)
@@ -343,8 +376,11 @@ def ingest_unit(unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work=pr
 def _unit_in_child(
     unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work, failed: dict, progress
 ) -> dict:
-    """The body of :func:`ingest_unit`, in the sandbox child; ``failed`` files are not run."""
-    arrow_without_pandas()
+    """The body of :func:`ingest_unit`, in the sandbox child; ``failed`` files are not run.
+
+    Each file gets ``load.max_memory_mb`` beyond what the child holds when it starts; the
+    unit's write, bptdata's own work, runs without that limit.
+    """
     records: list[MeshRecord] = []
     rejects: list[dict] = []
     t: Counter = Counter()
@@ -360,6 +396,7 @@ def _unit_in_child(
             rejects.append(Reject(rel, "load", status, detail).as_row())
             continue
         t["files"] += 1
+        memory_budget(cfg.load.max_memory_mb)
         try:
             res = work(os.path.join(roots[root_i], rel), cfg)
         except MemoryError:  # escaped the per-step handlers
@@ -380,6 +417,8 @@ def _unit_in_child(
                 Reject(rel, res["stage"], res["reason"], res["detail"], res["metrics"]).as_row()
             )
     progress(len(unit.items))  # writing
+    memory_budget(0)
+    arrow_without_pandas()
     start = time.process_time()
     if cfg.dedup.enabled:  # repeats inside the unit; those of earlier units are found at commit
         first: dict[str, str] = {}
@@ -446,6 +485,7 @@ def commit_units(
     staged: dict | None = None,
     cfg: Pipeline | None = None,
     workers: int = 1,
+    run: str = "ingest",
 ) -> dict[int, dict]:
     """Move staged units into ``out`` in unit order, rejecting later copies of a uid.
 
@@ -455,8 +495,8 @@ def commit_units(
     returns them); other staged units are read from their shard. ``final`` and ``staged``: the
     done markers of ``out`` and ``stage`` when the caller has them (else they are read).
     The rewrites run side by side, ``workers`` at a time, each in a sandbox child of this
-    process's pool (one that has written shards already: its allocator is warm; with ``cfg``'s
-    memory limit and modules). Returns the done markers of ``out``, by unit index.
+    process's pool ``run`` (one that has written shards already: its allocator is warm).
+    Returns the done markers of ``out``, by unit index.
     """
     rows = rows or {}
     final = dict(done_units(out) if final is None else final)
@@ -493,14 +533,13 @@ def commit_units(
         rewrites.append(Unit(i, [(marker, dup_rows, _kept_sources(marker, seen))]))
     if rewrites:
         cfg = cfg or load_pipeline("default")
-        args = (str(out), str(stage), cfg.load.max_memory_mb, _preload(cfg), cfg.load.timeout_s)
         for m in run_units(
             _rewrite_job,
             rewrites,
-            args,
+            (str(out), str(stage), cfg, run),
             workers=workers,
             threads=True,
-            on_abort=stop_sandboxes,
+            on_abort=_pool(cfg, run).stop,
             desc="dedup",
             unit="unit",
         ):
@@ -514,14 +553,12 @@ def _kept_sources(marker: dict, seen: dict[str, str]) -> dict[str, str]:
     return {u: seen[u] for u in uids if u in seen}
 
 
-def _rewrite_job(
-    job: Unit, out: str, stage: str, max_memory_mb: int, preload: tuple, timeout: float
-) -> dict:
+def _rewrite_job(job: Unit, out: str, stage: str, cfg: Pipeline, run: str) -> dict:
     """Run :func:`_rewrite_unit` for ``job`` = Unit(i, [(marker, dup_rows, kept)]) in a child."""
     ((marker, dup_rows, kept),) = job.items
     args = (Path(out), Path(stage), job.index, marker, [tuple(d) for d in dup_rows], kept)
-    with borrowed_sandbox(max_memory_mb, preload) as box:
-        res, _ = box.supervise(_rewrite_in_child, args, timeout)
+    with _pool(cfg, run).borrow() as box:
+        res, _ = box.supervise(_rewrite_in_child, args, write_timeout(cfg))
     if res.status != "ok":
         raise RuntimeError(f"rewriting unit {job.index}: {res.status}: {res.detail}")
     return res.value
@@ -529,6 +566,8 @@ def _rewrite_job(
 
 def _rewrite_in_child(*args) -> dict:
     *args, _progress = args
+    memory_budget(0)  # bptdata's own work: no per-file limit
+    arrow_without_pandas()
     return _rewrite_unit(*args)
 
 
@@ -644,12 +683,15 @@ def ingest(
     todo.sort(key=lambda u: -_unit_bytes(u, roots))
     for name in _preload(cfg):  # once here, so every forked worker and child has them
         importlib.import_module(name)
+    run = f"ingest-{uuid.uuid4().hex}"  # this call's sandbox pool: other runs keep theirs
+    pool = _pool(cfg, run)
+    folders = [r if os.path.isdir(r) else os.path.dirname(r) for r in roots]
     start, cpu = time.perf_counter(), time.process_time()
     try:
         markers = run_units(
             ingest_unit,
             todo,
-            (str(stage), [r if os.path.isdir(r) else os.path.dirname(r) for r in roots], cfg),
+            (str(stage), folders, cfg, process_file, run),
             workers=workers,
             engine=engine,
             address=address,
@@ -657,7 +699,7 @@ def ingest(
             unit="file",
             total_items=sum(len(u.items) for u in todo),
             threads=True,  # a unit's work is in its sandbox child; a thread only supervises
-            on_abort=stop_sandboxes,  # Ctrl-C or a failed unit: the children in flight die now
+            on_abort=pool.stop,  # Ctrl-C or a failed unit: the children in flight die now
         )
         process_wall = time.perf_counter() - start
         supervise = time.process_time() - cpu  # this process while the children worked
@@ -665,12 +707,12 @@ def ingest(
         rows = {m["unit"]: m.pop("rows") for m in markers}
         staged.update((m["unit"], m) for m in markers)
         dedup = cfg.dedup.enabled
-        final = commit_units(out, stage, units, dedup, rows, final, staged, cfg, workers)
+        final = commit_units(out, stage, units, dedup, rows, final, staged, cfg, workers, run)
     except BaseException:  # Ctrl-C or an error: the children at work die now
-        stop_sandboxes()
-        close_sandboxes()
+        pool.stop()
+        close_pool(pool)
         raise
-    close_sandboxes(wait=False)  # idle: they exit on their own
+    close_pool(pool, wait=False)  # idle: they exit on their own
     manifest = {
         "kind": "meshes",
         "bptdata_version": __version__,

@@ -1,8 +1,8 @@
 """A supervised child process for work that may crash or hang (native mesh libraries).
 
 :class:`Sandbox` keeps one forked child and sends it ``fn(*args)`` calls over a pipe
-(:func:`get_sandbox` gives each thread its own; :func:`borrowed_sandbox` lends them from a
-per-process pool, so that later work reuses warm children). A call that runs past its timeout gets the child killed (``timeout``); a child that
+(:func:`get_sandbox` gives each thread its own; a :class:`SandboxPool` lends them to threads,
+so that later work reuses warm children). A call that runs past its timeout gets the child killed (``timeout``); a child that
 dies (a segfault or abort in native code, the memory limit) gives ``crashed``. Either way the
 next call starts a fresh child, so one bad file costs one file. Forking once per worker, not per
 file, keeps the cost per call small: :meth:`Sandbox.map` streams a batch of calls whose results
@@ -16,8 +16,10 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import sys
 import threading
 import time
+import weakref
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -25,7 +27,7 @@ from typing import Any
 
 
 class SandboxStopped(RuntimeError):
-    """A sandbox was asked to start while :func:`stop_sandboxes` is in effect."""
+    """A sandbox was asked to start while its pool is stopping (:meth:`SandboxPool.stop`)."""
 
 
 @dataclass
@@ -46,29 +48,72 @@ def _address_space() -> int:
         return 0
 
 
+def memory_budget(max_memory_mb: int) -> None:
+    """Limit this process to ``max_memory_mb`` MiB of address space beyond what it maps now.
+
+    For a sandbox child, before each piece of untrusted work (a file): the work's own budget,
+    whatever the process already holds (the parent's imports, torch maps gigabytes; the results
+    of earlier files). 0 lifts the limit (bptdata's own work: writing a shard). Only the soft
+    limit moves, so it can be raised again; where RLIMIT_AS is not available nothing happens.
+    """
+    try:
+        import resource
+
+        _, hard = resource.getrlimit(resource.RLIMIT_AS)
+        soft = hard
+        if max_memory_mb > 0:
+            soft = _address_space() + max_memory_mb * 1024 * 1024
+            if hard != resource.RLIM_INFINITY:
+                soft = min(soft, hard)
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+    except (ImportError, ValueError, OSError):
+        pass
+
+
+def _fresh_stdio() -> None:
+    """New sys.stdout / sys.stderr objects (and logging handlers on them) in a forked child.
+
+    Another thread of the parent may hold the lock of a stream's buffer at the moment of the
+    fork (a write blocked on a full pipe); the child would wait on it forever.
+    """
+    import logging
+
+    old = {id(sys.stdout): "stdout", id(sys.stderr): "stderr"}
+    try:
+        sys.stdout = open(1, "w", buffering=1, closefd=False)  # noqa: SIM115
+        sys.stderr = open(2, "w", buffering=1, closefd=False)  # noqa: SIM115
+    except OSError:  # no such descriptors (a daemon): nothing to write to anyway
+        return
+    loggers = [logging.getLogger()] + [
+        lg for lg in logging.Logger.manager.loggerDict.values() if isinstance(lg, logging.Logger)
+    ]
+    for lg in loggers:
+        for h in lg.handlers:
+            name = old.get(id(getattr(h, "stream", None)))
+            if name and isinstance(h, logging.StreamHandler):
+                try:
+                    h.setStream(getattr(sys, name))
+                except (AttributeError, ValueError):  # logging.lastResort reads sys.stderr
+                    pass
+
+
 def _serve(conn, parent_end, max_memory_mb: int, preload: tuple[str, ...], shared) -> None:
     import importlib
 
     parent_end.close()  # else the pipe never reports EOF when the parent closes or dies
-    for box in list(_SANDBOXES.values()):  # nor those of this process's other children
+    for box in list(_ALL_BOXES):  # nor those of this process's other children
         if box._conn is not None:
             box._conn.close()
-
+    try:
+        _fresh_stdio()
+    except Exception:  # best effort: the old streams still work unless a lock was caught
+        pass
     for name in preload:  # native modules map their code before the memory limit applies
         try:
             importlib.import_module(name)
         except ImportError:
             pass
-    if max_memory_mb > 0:
-        try:
-            import resource
-
-            # on top of what the fork inherited: the parent's imports (torch maps gigabytes
-            # of address space) must not eat the budget of the file being loaded
-            limit = _address_space() + max_memory_mb * 1024 * 1024
-            resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
-        except (ImportError, ValueError, OSError):
-            pass
+    memory_budget(max_memory_mb)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
     import faulthandler
 
@@ -119,18 +164,27 @@ class Sandbox:
     ----------
     max_memory_mb : int
         Address space (``RLIMIT_AS``) the child may map beyond what it inherits at fork; 0 for
-        no limit.
+        no limit. The work can move it with :func:`memory_budget`.
     preload : tuple of str
         Modules the child imports before the limit applies (native extensions need room to map).
+    stopping : threading.Event, optional
+        While set, no child starts (:class:`SandboxStopped`); a pool's, for an interrupted run.
     """
 
-    def __init__(self, max_memory_mb: int = 0, preload: tuple[str, ...] = ()):
+    def __init__(
+        self,
+        max_memory_mb: int = 0,
+        preload: tuple[str, ...] = (),
+        stopping: threading.Event | None = None,
+    ):
         self.max_memory_mb = max_memory_mb
         self.preload = tuple(preload)
+        self.stopping = stopping
         self._proc = None
         self._conn = None
         self._shared = None
         self.restarts = 0
+        _ALL_BOXES.add(self)
 
     def _start(self) -> None:
         ctx = mp.get_context("fork")
@@ -138,7 +192,7 @@ class Sandbox:
         # closing the child's ends here would leak them into that child, and then neither
         # EOF (a crash) nor the process sentinel (join) would be seen
         with _START_LOCK:
-            if _STOPPING.is_set():
+            if self.stopping is not None and self.stopping.is_set():
                 raise SandboxStopped("sandboxes are stopping (the run was interrupted)")
             parent, child = ctx.Pipe(duplex=True)
             shared = ctx.RawArray("d", 2)  # progress: the last step and when it was reached
@@ -229,14 +283,16 @@ class Sandbox:
                 else:
                     yield Outcome("error", detail=value)
 
-    def supervise(self, fn, args: tuple, timeout: float) -> tuple[Outcome, int | None]:
+    def supervise(self, fn, args: tuple, timeout) -> tuple[Outcome, int | None]:
         """Run ``fn(*args, progress)`` in the child; return its Outcome and the last progress.
 
         ``progress(step)`` (an int >= 0) tells the parent the call reached ``step``, through
         shared memory (no message, no wake-up); the call times out when ``timeout`` seconds
-        pass without a report or a result. The second value returned is the last step reported
-        (None before any): where a call that timed out or crashed was.
+        pass without a report or a result (``timeout`` may be a function of the last step, None
+        before any). The second value returned is the last step reported (None before any):
+        where a call that timed out or crashed was.
         """
+        limit = timeout if callable(timeout) else (lambda _step: timeout)
         if self._proc is None or not self._proc.is_alive():
             if self._proc is not None:
                 self._kill()
@@ -253,14 +309,15 @@ class Sandbox:
             code = self._proc.exitcode
             self._kill()
             return Outcome("crashed", detail=f"child gone ({exc}; {_signal_name(code)})"), step()
-        deadline = shared[1] + timeout
+        deadline = shared[1] + limit(None)
         while True:
             if not self._conn.poll(max(deadline - time.monotonic(), 0.0)):
-                deadline = shared[1] + timeout  # the last report restarts the clock
+                seconds = limit(step())
+                deadline = shared[1] + seconds  # the last report restarts the clock
                 if deadline > time.monotonic():
                     continue
                 self._kill()
-                detail = f"no progress within {timeout:g} s; child killed"
+                detail = f"no progress within {seconds:g} s; child killed"
                 return Outcome("timeout", detail=detail), step()
             try:
                 status, value = self._conn.recv()
@@ -274,11 +331,11 @@ class Sandbox:
             return Outcome("error", detail=value), step()
 
 
-_SANDBOXES: dict[tuple, Sandbox] = {}  # every sandbox of this process (and its forks' copies)
-_IDLE: dict[tuple, list[Sandbox]] = {}  # the pool of borrowed_sandbox: boxes not in use
+_SANDBOXES: dict[tuple, Sandbox] = {}  # get_sandbox's, by (pid, thread, settings)
+_ALL_BOXES: weakref.WeakSet = weakref.WeakSet()  # every Sandbox of this process
+_POOLS: dict[tuple, SandboxPool] = {}  # sandbox_pool's, by (pid, name, settings)
 _START_LOCK = threading.Lock()
-_POOL_LOCK = threading.Lock()
-_STOPPING = threading.Event()  # set by stop_sandboxes, cleared by close_sandboxes
+_POOLS_LOCK = threading.Lock()
 
 
 def get_sandbox(max_memory_mb: int = 0, preload: tuple[str, ...] = ()) -> Sandbox:
@@ -290,54 +347,84 @@ def get_sandbox(max_memory_mb: int = 0, preload: tuple[str, ...] = ()) -> Sandbo
     return box
 
 
-@contextmanager
-def borrowed_sandbox(max_memory_mb: int = 0, preload: tuple[str, ...] = ()) -> Iterator[Sandbox]:
-    """A sandbox of this process's pool for the ``with`` block (thread-safe).
+def close_sandboxes() -> None:
+    """Stop the children of this process's :func:`get_sandbox` sandboxes."""
+    for key in [k for k in _SANDBOXES if k[0] == os.getpid()]:
+        _SANDBOXES.pop(key).close()
 
-    Threads that run units side by side each borrow one; a later task reuses a child that has
-    done work already (its imports, caches and allocator warm) instead of forking a new one.
+
+class SandboxPool:
+    """Sandboxes that threads borrow for a while; later work reuses warm children.
+
+    One pool per run (:func:`sandbox_pool`), so that two runs in one process never stop or
+    close each other's children.
     """
-    key = (os.getpid(), max_memory_mb, tuple(preload))
-    with _POOL_LOCK:
-        idle = _IDLE.setdefault(key, [])
-        box = idle.pop() if idle else None
-        if box is None:
-            box = Sandbox(max_memory_mb, preload)
-            _SANDBOXES[(os.getpid(), "pool", id(box))] = box
-    try:
-        yield box
-    finally:
-        with _POOL_LOCK:
-            _IDLE.setdefault(key, []).append(box)
+
+    def __init__(self, max_memory_mb: int = 0, preload: tuple[str, ...] = ()):
+        self.max_memory_mb = max_memory_mb
+        self.preload = tuple(preload)
+        self._idle: list[Sandbox] = []
+        self._all: list[Sandbox] = []
+        self._lock = threading.Lock()
+        self._stopping = threading.Event()
+
+    @contextmanager
+    def borrow(self) -> Iterator[Sandbox]:
+        """A sandbox of the pool for the ``with`` block (thread-safe)."""
+        with self._lock:
+            box = self._idle.pop() if self._idle else None
+            if box is None:
+                box = Sandbox(self.max_memory_mb, self.preload, self._stopping)
+                self._all.append(box)
+        try:
+            yield box
+        finally:
+            with self._lock:
+                self._idle.append(box)
+
+    def stop(self) -> None:
+        """Kill the pool's children now; no new one starts until :meth:`close`.
+
+        For an interrupted run: the threads supervising children see them die, and what they
+        would retry fails with :class:`SandboxStopped` instead of starting another child.
+        """
+        self._stopping.set()
+        with _START_LOCK:  # a child being forked now is killed too
+            for box in list(self._all):
+                proc = box._proc
+                if proc is not None and proc.is_alive():
+                    proc.kill()
+
+    def close(self, wait: bool = True) -> None:
+        """Stop the pool's children; ``wait=False`` for idle ones (see :meth:`Sandbox.close`)."""
+        with self._lock:
+            boxes, self._all, self._idle = self._all, [], []
+        for box in boxes:  # every child sees EOF first, so that they exit side by side
+            if box._conn is not None:
+                box._conn.close()
+        for box in boxes:
+            box.close(wait)
+        self._stopping.clear()
 
 
-def stop_sandboxes() -> None:
-    """Kill this process's sandbox children now; no new one starts until close_sandboxes().
+def sandbox_pool(
+    name: str, max_memory_mb: int = 0, preload: tuple[str, ...] = (), create: bool = True
+) -> SandboxPool | None:
+    """This process's pool ``name`` with these settings (made on first use; a fork gets its own).
 
-    For an interrupted run: the threads supervising children see them die, and what they would
-    retry fails with :class:`SandboxStopped` instead of starting another child.
+    ``create=False``: None when there is none.
     """
-    _STOPPING.set()
-    for key, box in list(_SANDBOXES.items()):
-        proc = box._proc
-        if key[0] == os.getpid() and proc is not None and proc.is_alive():
-            proc.kill()
+    key = (os.getpid(), name, max_memory_mb, tuple(preload))
+    with _POOLS_LOCK:
+        pool = _POOLS.get(key)
+        if pool is None and create:
+            pool = _POOLS[key] = SandboxPool(max_memory_mb, preload)
+        return pool
 
 
-def close_sandboxes(wait: bool = True) -> None:
-    """Stop this process's sandbox children (the next call starts fresh ones).
-
-    ``wait=False``: for idle children (their work done): close their pipes and go on, as
-    :meth:`Sandbox.close` does.
-    """
-    pid = os.getpid()
-    with _POOL_LOCK:
-        for key in [k for k in _IDLE if k[0] == pid]:
-            del _IDLE[key]
-        boxes = [_SANDBOXES.pop(k) for k in [k for k in _SANDBOXES if k[0] == pid]]
-    for box in boxes:  # every child sees EOF first, so that they exit side by side
-        if box._conn is not None:
-            box._conn.close()
-    for box in boxes:
-        box.close(wait)
-    _STOPPING.clear()
+def close_pool(pool: SandboxPool, wait: bool = True) -> None:
+    """Close ``pool`` and forget it (the next :func:`sandbox_pool` of its name makes a new one)."""
+    with _POOLS_LOCK:
+        for key in [k for k, v in _POOLS.items() if v is pool]:
+            del _POOLS[key]
+    pool.close(wait)

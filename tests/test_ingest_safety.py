@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -327,20 +328,21 @@ def test_ctrl_c_stops_units_in_flight(tmp_path):
         from bptdata.dataset import Unit
         from bptdata.engine import run_units
         from bptdata.pipeline import load_pipeline
-        from bptdata.sandbox import _SANDBOXES, close_sandboxes, stop_sandboxes
+        from bptdata.sandbox import close_pool
         from tests.test_ingest_safety import _sleep_then_process
 
+        cfg = load_pipeline()
+        pool = I._pool(cfg, "ctrl-c")
         units = [Unit(k, [[0, f"m{{k}}.obj", "", ""]]) for k in range(4)]
-        args = ({str(tmp_path / "stage")!r}, [{str(root)!r}], load_pipeline(),
-                _sleep_then_process)
+        args = ({str(tmp_path / "stage")!r}, [{str(root)!r}], cfg, _sleep_then_process,
+                "ctrl-c")
         print("started", flush=True)
         pids = []
         try:
-            run_units(I.ingest_unit, units, args, workers=2, threads=True,
-                      on_abort=stop_sandboxes)
+            run_units(I.ingest_unit, units, args, workers=2, threads=True, on_abort=pool.stop)
         except KeyboardInterrupt:
-            pids = [b._proc.pid for b in _SANDBOXES.values() if b._proc is not None]
-            close_sandboxes()
+            pids = [b._proc.pid for b in pool._all if b._proc is not None]
+            close_pool(pool)
             print("interrupted", flush=True)
         for pid in pids:  # every child is gone
             try:
@@ -369,3 +371,87 @@ def _sleep_then_process(path, cfg):
 
     time.sleep(60)
     return process_file(path, cfg)
+
+
+def test_memory_limit_costs_files_not_the_run(tmp_path):
+    """A small load.max_memory_mb limits each file, not the unit's own write or the commit.
+
+    The limit is per file (beyond what the child holds when the file starts), so the outcome is
+    the same for any worker count; with it applied to the whole child the write of a unit and
+    pyarrow itself ran out of memory and failed the run.
+    """
+    need_shared()
+    src = tmp_path / "in"
+    shutil.copytree(CORPUS / "artist" / "kenney-platformer-kit", src / "kit")
+    pipe = tmp_path / "tight.toml"
+    pipe.write_text("[load]\nmax_memory_mb = 128\n[discover]\nfiles_per_unit = 8\n")
+    outs = {}
+    for w in (1, 2):
+        m = ingest([src], tmp_path / f"out{w}", pipe, workers=w)
+        assert m["counts"]["kept"] + m["counts"]["rejected"] == m["counts"]["discovered"]
+        outs[w] = {p.name: p.read_bytes() for p in sorted((tmp_path / f"out{w}").glob("*.*"))}
+    assert outs[1] == outs[2]
+
+
+def test_a_slow_unit_write_is_not_a_timeout(tmp_path, monkeypatch):
+    """load.timeout_s is a budget per file; writing the unit may take longer (up to
+    bptdata.ingest.write_timeout)."""
+    from bptdata import ingest as I
+    from bptdata.dataset import Unit
+    from bptdata.sandbox import close_pool
+
+    root = tmp_path / "in"
+    root.mkdir()
+    for k in range(2):
+        trimesh.creation.box(extents=[1, 2 + k, 2]).export(root / f"m{k}.obj")
+    slow_write = I.write_unit
+
+    def write_unit(*args, **kwargs):  # the child is forked after this patch: it has it
+        time.sleep(1.5)
+        return slow_write(*args, **kwargs)
+
+    monkeypatch.setattr(I, "write_unit", write_unit)
+    pipe = tmp_path / "fast.toml"
+    pipe.write_text("[load]\ntimeout_s = 0.5\n")
+    cfg = load_pipeline(pipe)
+    pool = I._pool(cfg, "slow-write")
+    try:
+        unit = Unit(0, [[0, f"m{k}.obj", "", ""] for k in range(2)])
+        marker = I.ingest_unit(unit, str(tmp_path / "stage"), [str(root)], cfg, run="slow-write")
+        assert marker["kept"] == 2
+    finally:
+        close_pool(pool)
+
+
+def test_two_ingests_at_once_in_one_process(tmp_path):
+    """Each ingest() has its own sandbox pool: one finishing does not close the other's."""
+    import threading
+
+    roots = []
+    for r in range(2):
+        root = tmp_path / f"in{r}"
+        root.mkdir()
+        for k in range(12):
+            trimesh.creation.box(extents=[1, 2 + k, 2 + r]).export(root / f"m{k}.obj")
+        roots.append(root)
+    pipe = tmp_path / "small.toml"
+    pipe.write_text("[discover]\nfiles_per_unit = 2\n")
+    errors = []
+
+    def run(r, out):
+        try:
+            ingest([roots[r]], out, pipe, workers=2)
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(repr(exc))
+
+    threads = [threading.Thread(target=run, args=(r, tmp_path / f"both{r}")) for r in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not errors
+    for r in range(2):  # the same bytes as a run alone
+        ingest([roots[r]], tmp_path / f"alone{r}", pipe, workers=1)
+        for name in ["rejects.parquet", "manifest.json", "shard-00000.parquet"]:
+            both = (tmp_path / f"both{r}" / name).read_bytes()
+            assert both == (tmp_path / f"alone{r}" / name).read_bytes(), name
