@@ -7,8 +7,9 @@ per-file cost outside the load (trimesh's parse) at most the load itself; 2 work
 one. Stage figures are CPU ms per discovered file, in the process that does the stage: ``load``
 (reading the file once, trimesh's parse, the scene flattening; ``(parse)`` is trimesh's
 ``load_scene`` alone), ``precheck``, ``quantize``, ``metrics``, ``filter``, ``hash`` and
-``write`` in the sandbox children, ``supervise`` the main process while they work (forking
-them, sending units, receiving markers), ``commit`` the dedup, links, rewrites and manifest.
+``write`` in the sandbox children, ``sandbox`` their own cost per file (setting the file's
+memory budget), ``supervise`` the main process while they work (forking them, sending units,
+receiving markers), ``commit`` the dedup, links, rewrites and manifest.
 The wall time of the unit phase and of the serial dedup/commit/manifest phase are printed apart.
 
 ``--copies K`` ingests K copies of SRC as K separate roots in one run, for K times the work
@@ -44,6 +45,7 @@ STAGES = [
     "filter",
     "hash",
     "write",
+    "sandbox",
     "supervise",
     "commit",
 ]

@@ -69,7 +69,7 @@ SOURCE_FIELDS = [pa.field("file_sha256", pa.string())]  # sha256 of the input fi
 MESHES_SCHEMA = pa.schema(MESH_FIELDS + METRIC_FIELDS + SOURCE_FIELDS)
 STAGE_DIR = "_stage"
 #: per-file timing counters (seconds), summed over a unit; ``parse`` is a part of ``load``
-STAGES = ("precheck", "load", "parse", "quantize", "metrics", "filter", "hash", "write")
+STAGES = ("precheck", "load", "parse", "quantize", "metrics", "filter", "hash", "write", "sandbox")
 
 
 def mesh_uid(vertices: np.ndarray, faces: np.ndarray) -> str:
@@ -396,7 +396,9 @@ def _unit_in_child(
             rejects.append(Reject(rel, "load", status, detail).as_row())
             continue
         t["files"] += 1
+        start = time.process_time()
         memory_budget(cfg.load.max_memory_mb)
+        t["sandbox"] += time.process_time() - start  # the child's own cost per file
         try:
             res = work(os.path.join(roots[root_i], rel), cfg)
         except MemoryError:  # escaped the per-step handlers

@@ -39,11 +39,16 @@ class Outcome:
     detail: str = ""
 
 
+_STATM: tuple[int, int] | None = None  # (pid, fd of /proc/<pid>/statm), opened once per process
+
+
 def _address_space() -> int:
     """Bytes of address space this process maps now (Linux; 0 where unknown)."""
+    global _STATM
     try:
-        with open("/proc/self/statm") as fh:
-            return int(fh.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+        if _STATM is None or _STATM[0] != os.getpid():  # /proc/self is bound when opened
+            _STATM = (os.getpid(), os.open("/proc/self/statm", os.O_RDONLY))
+        return int(os.pread(_STATM[1], 64, 0).split()[0]) * os.sysconf("SC_PAGE_SIZE")
     except (OSError, ValueError, IndexError):
         return 0
 
