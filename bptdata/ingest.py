@@ -353,8 +353,8 @@ def ingest_unit(
     failed: dict[int, tuple[str, str]] = {}  # unit item -> (crashed or timeout, detail)
     n = len(unit.items)
 
-    def timeout(step: int | None) -> float:  # files get their budget, the write its own
-        return write_timeout(cfg) if step == n else cfg.load.timeout_s
+    def timeout(step: int | None) -> float:  # files get their budget; starting and writing
+        return cfg.load.timeout_s if step is not None and step < n else write_timeout(cfg)
 
     while True:
         args = (unit, stage, roots, cfg, work, failed)

@@ -39,18 +39,25 @@ class Outcome:
     detail: str = ""
 
 
-_STATM: tuple[int, int] | None = None  # (pid, fd of /proc/<pid>/statm), opened once per process
+_STATM: tuple | None = None  # (pid, fd, (st_dev, st_ino)) of /proc/self/statm, once per process
 
 
 def _address_space() -> int:
     """Bytes of address space this process maps now (Linux; 0 where unknown)."""
     global _STATM
-    try:
-        if _STATM is None or _STATM[0] != os.getpid():  # /proc/self is bound when opened
-            _STATM = (os.getpid(), os.open("/proc/self/statm", os.O_RDONLY))
-        return int(os.pread(_STATM[1], 64, 0).split()[0]) * os.sysconf("SC_PAGE_SIZE")
-    except (OSError, ValueError, IndexError):
-        return 0
+    for _ in range(2):
+        try:
+            if _STATM is None or _STATM[0] != os.getpid():  # /proc/self is bound when opened
+                fd = os.open("/proc/self/statm", os.O_RDONLY)
+                st = os.fstat(fd)
+                _STATM = (os.getpid(), fd, (st.st_dev, st.st_ino))
+            st = os.fstat(_STATM[1])
+            if (st.st_dev, st.st_ino) != _STATM[2]:  # closed and its number reused elsewhere
+                raise OSError("stale descriptor")
+            return int(os.pread(_STATM[1], 64, 0).split()[0]) * os.sysconf("SC_PAGE_SIZE")
+        except (OSError, ValueError, IndexError):
+            _STATM = None  # open it again, once
+    return 0
 
 
 def memory_budget(max_memory_mb: int) -> None:
@@ -79,25 +86,36 @@ def _fresh_stdio() -> None:
     """New sys.stdout / sys.stderr objects (and logging handlers on them) in a forked child.
 
     Another thread of the parent may hold the lock of a stream's buffer at the moment of the
-    fork (a write blocked on a full pipe); the child would wait on it forever.
+    fork (a write blocked on a full pipe); the child would wait on it forever. Only the
+    process's own streams (on descriptors 1 and 2) are remade, with their encoding and error
+    handler; a stream the parent redirected in Python is left as it is.
     """
     import logging
 
-    old = {id(sys.stdout): "stdout", id(sys.stderr): "stderr"}
-    try:
-        sys.stdout = open(1, "w", buffering=1, closefd=False)  # noqa: SIM115
-        sys.stderr = open(2, "w", buffering=1, closefd=False)  # noqa: SIM115
-    except OSError:  # no such descriptors (a daemon): nothing to write to anyway
+    replaced = {}
+    for name, fd in (("stdout", 1), ("stderr", 2)):
+        old = getattr(sys, name)
+        try:
+            if old is None or old.fileno() != fd:
+                continue
+            new = open(  # noqa: SIM115
+                fd, "w", encoding=old.encoding, errors=old.errors, closefd=False, buffering=1
+            )
+        except (OSError, ValueError, AttributeError):  # closed, or not a real stream
+            continue
+        setattr(sys, name, new)
+        replaced[id(old)] = new
+    if not replaced:
         return
     loggers = [logging.getLogger()] + [
         lg for lg in logging.Logger.manager.loggerDict.values() if isinstance(lg, logging.Logger)
     ]
     for lg in loggers:
         for h in lg.handlers:
-            name = old.get(id(getattr(h, "stream", None)))
-            if name and isinstance(h, logging.StreamHandler):
+            new = replaced.get(id(getattr(h, "stream", None)))
+            if new is not None and isinstance(h, logging.StreamHandler):
                 try:
-                    h.setStream(getattr(sys, name))
+                    h.setStream(new)
                 except (AttributeError, ValueError):  # logging.lastResort reads sys.stderr
                     pass
 

@@ -455,3 +455,98 @@ def test_two_ingests_at_once_in_one_process(tmp_path):
         for name in ["rejects.parquet", "manifest.json", "shard-00000.parquet"]:
             both = (tmp_path / f"both{r}" / name).read_bytes()
             assert both == (tmp_path / f"alone{r}" / name).read_bytes(), name
+
+
+def _run_py(code: str, **env) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, **env},
+    )
+
+
+def test_child_output_follows_the_parents_streams(tmp_path):
+    """A child remakes only the process's own stdout/stderr (for the fork-lock hazard):
+    Python-level redirection, a closed descriptor and the encoding are the parent's."""
+    log = tmp_path / "log.txt"
+    redirected = _run_py(
+        f"""
+        import sys
+        from bptdata.sandbox import Sandbox
+        sys.stdout = open({str(log)!r}, "w")
+        Sandbox().call(print, ("from the child",), 30)
+        """
+    )
+    assert redirected.returncode == 0, redirected.stderr
+    assert redirected.stdout == "" and log.read_text() == "from the child\n"
+    other = tmp_path / "other.txt"
+    closed = subprocess.run(  # fd 1 closed: the next file opened takes its number
+        [
+            sys.executable,
+            "-c",
+            f"f = open({str(other)!r}, 'w')\n"
+            "from bptdata.sandbox import Sandbox\n"
+            "Sandbox().call(print, ('from the child',), 30)\n"
+            "f.write('parent\\n'); f.close()\n",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        timeout=60,
+        pass_fds=(),
+        preexec_fn=lambda: os.close(1),
+    )
+    assert closed.returncode == 0, closed.stderr
+    assert other.read_text() == "parent\n"
+    encoded = _run_py(
+        """
+        from bptdata.sandbox import Sandbox
+        out = Sandbox().call(print, ("caf\\u00e9",), 30)
+        assert out.status == "ok", out
+        """,
+        PYTHONIOENCODING="utf-8",
+        LC_ALL="C",
+        PYTHONUTF8="0",
+        PYTHONCOERCECLOCALE="0",
+    )
+    assert encoded.returncode == 0, encoded.stderr
+    assert encoded.stdout == "caf\u00e9\n"
+
+
+def test_address_space_survives_a_stale_descriptor():
+    from bptdata import sandbox as S
+
+    assert S._address_space() > 10 << 20
+    os.close(S._STATM[1])
+    with open(__file__, "rb") as fh:  # likely takes the closed descriptor's number
+        assert S._address_space() > 10 << 20, fh.fileno()
+
+
+def test_a_childs_start_is_not_a_files_timeout(tmp_path, monkeypatch):
+    """The child's start-up (forking, importing its native modules) happens before the first
+    file's clock starts: a child whose imports take 1 s still processes a file under a 0.5 s
+    timeout_s."""
+    from bptdata import ingest as I
+    from bptdata.dataset import Unit
+    from bptdata.sandbox import close_pool
+
+    (tmp_path / "slow_native_module.py").write_text("import time\ntime.sleep(1.0)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(I, "_preload", lambda cfg: ("slow_native_module",))
+    root = tmp_path / "in"
+    root.mkdir()
+    trimesh.creation.box().export(root / "box.obj")
+    pipe = tmp_path / "tight.toml"
+    pipe.write_text("[load]\ntimeout_s = 0.5\n")
+    cfg = load_pipeline(pipe)
+    pool = I._pool(cfg, "tight-start")
+    try:
+        unit = Unit(0, [[0, "box.obj", "", ""]])
+        marker = I.ingest_unit(unit, str(tmp_path / "stage"), [str(root)], cfg, run="tight-start")
+        assert marker["kept"] == 1
+    finally:
+        close_pool(pool)
