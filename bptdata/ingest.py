@@ -361,7 +361,7 @@ def ingest_unit(
         # the run's pool where ingest() made one here; else (a Ray worker) the process's own
         pool = _pool(cfg, run, create=False) or _pool(cfg)
         with pool.borrow() as box:
-            out, step = box.supervise(_unit_in_child, args, timeout)
+            out, step = box.supervise(_unit_in_child, args, timeout, cfg.load.timeout_s)
         if out.status == "ok":
             return out.value
         writing = step == len(unit.items)

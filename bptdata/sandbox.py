@@ -143,8 +143,10 @@ def _serve(conn, parent_end, max_memory_mb: int, preload: tuple[str, ...], share
     faulthandler.disable()  # a native crash is reported by the parent as `crashed`, once
 
     def progress(step: int) -> None:  # shared memory, not the pipe: no syscall, no wake-up
-        shared[0] = step
+        # the time first: a parent reading between the two stores sees the new time with the
+        # old step, never a new step (maybe of a shorter timeout) with an old time
         shared[1] = time.monotonic()
+        shared[0] = step
 
     while True:
         try:
@@ -306,16 +308,22 @@ class Sandbox:
                 else:
                     yield Outcome("error", detail=value)
 
-    def supervise(self, fn, args: tuple, timeout) -> tuple[Outcome, int | None]:
+    def supervise(
+        self, fn, args: tuple, timeout, check_every: float | None = None
+    ) -> tuple[Outcome, int | None]:
         """Run ``fn(*args, progress)`` in the child; return its Outcome and the last progress.
 
         ``progress(step)`` (an int >= 0) tells the parent the call reached ``step``, through
         shared memory (no message, no wake-up); the call times out when ``timeout`` seconds
         pass without a report or a result (``timeout`` may be a function of the last step, None
-        before any). The second value returned is the last step reported (None before any):
-        where a call that timed out or crashed was.
+        before any). The parent looks at the progress at least every ``check_every`` seconds
+        (default: ``timeout``, or its value before any step): with a step-dependent timeout,
+        pass the shortest. The second value returned is the last step reported (None before
+        any): where a call that timed out or crashed was.
         """
         limit = timeout if callable(timeout) else (lambda _step: timeout)
+        if check_every is None:
+            check_every = limit(None)
         if self._proc is None or not self._proc.is_alive():
             if self._proc is not None:
                 self._kill()
@@ -332,16 +340,16 @@ class Sandbox:
             code = self._proc.exitcode
             self._kill()
             return Outcome("crashed", detail=f"child gone ({exc}; {_signal_name(code)})"), step()
-        deadline = shared[1] + limit(None)
         while True:
-            if not self._conn.poll(max(deadline - time.monotonic(), 0.0)):
-                seconds = limit(step())
-                deadline = shared[1] + seconds  # the last report restarts the clock
-                if deadline > time.monotonic():
-                    continue
+            seconds = limit(step())
+            deadline = shared[1] + seconds  # the last report restarts the clock
+            wait = deadline - time.monotonic()
+            if wait <= 0:
                 self._kill()
                 detail = f"no progress within {seconds:g} s; child killed"
                 return Outcome("timeout", detail=detail), step()
+            if not self._conn.poll(min(wait, check_every)):
+                continue
             try:
                 status, value = self._conn.recv()
             except (EOFError, OSError):
