@@ -52,12 +52,12 @@ STAGES = [
 OUTSIDE = [s for s in STAGES if s != "load"]  # the work outside the load
 
 
-def run(srcs: list[Path], workers: int) -> dict:
+def run(srcs: list[Path], workers: int, pipeline: str = "default") -> dict:
     out = Path(tempfile.mkdtemp(prefix=f"bench-ingest-w{workers}-"))
     try:
         cpu0 = _cpu()
         start = time.perf_counter()
-        m = ingest(srcs, out / "meshes", "default", workers=workers)
+        m = ingest(srcs, out / "meshes", pipeline, workers=workers)
         wall = time.perf_counter() - start
         for child in multiprocessing.active_children():  # ingest leaves idle children to exit
             child.join()  # on their own; their CPU counts once they are reaped
@@ -96,6 +96,7 @@ def main() -> None:
     ap.add_argument("src", nargs="?", default=str(DEFAULT_SRC))
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--copies", type=int, default=1, help="K copies of SRC as K roots")
+    ap.add_argument("--pipeline", default="default", help="preset name or TOML file")
     args = ap.parse_args()
     logging.disable(logging.WARNING)
     src = Path(args.src)
@@ -106,11 +107,11 @@ def main() -> None:
         srcs = [src]
         if args.copies > 1:  # copies, not links: safe loading refuses links out of a root
             srcs = [shutil.copytree(src, copies / f"copy-{k}") for k in range(args.copies)]
-        run(srcs, 1)  # warm the page cache and the imports
+        run(srcs, 1, args.pipeline)  # warm the page cache and the imports
         best, walls = {}, {1: [], 2: []}
         for _ in range(args.repeat):
             for w in (1, 2):  # alternated, so both see the same load from other jobs
-                r = run(srcs, w)
+                r = run(srcs, w, args.pipeline)
                 walls[w].append(r["wall"])
                 if w not in best or r["wall"] < best[w]["wall"]:
                     best[w] = r
@@ -118,7 +119,7 @@ def main() -> None:
         shutil.rmtree(copies, ignore_errors=True)
     n = best[1]["files"]
     what = f"{src}" + (f" x {args.copies} copies as separate roots" if args.copies > 1 else "")
-    print(f"bptdata ingest, default preset, {what} ({n} files, {best[1]['kept']} kept)")
+    print(f"bptdata ingest, pipeline {args.pipeline}, {what} ({n} files, {best[1]['kept']} kept)")
     head = f"{'workers':>8} {'wall s':>8} {'files/s':>8} {'cores':>6}  "
     print(head + " ".join(f"{s:>9}" for s in STAGES) + f" {'(parse)':>9}")
     for w, r in best.items():

@@ -40,19 +40,27 @@ class RawMesh:
     faces: np.ndarray
 
 
-def scene_to_arrays(scene: trimesh.Scene) -> RawMesh:
+def scene_to_arrays(scene: trimesh.Scene, max_faces: int | None = None) -> RawMesh:
     """Concatenate every triangle-mesh instance of ``scene`` with its world transform.
 
     Matches ``Scene.to_mesh()`` of trimesh 5.2 vertex for vertex, without copying
-    visuals or building intermediate Trimesh objects.
+    visuals or building intermediate Trimesh objects. ``max_faces``: the instances are counted
+    first, and more faces than this raise ``too_many_faces`` (:class:`LoadError`, path empty)
+    before any copy is made (a small file can place one mesh many times).
     """
-    verts, faces = [], []
-    offset = 0
+    instances = []
     for node in scene.graph.nodes_geometry:
         transform, name = scene.graph[node]
         geom = scene.geometry.get(name)
-        if not isinstance(geom, trimesh.Trimesh):
-            continue
+        if isinstance(geom, trimesh.Trimesh):
+            instances.append((transform, geom))
+    if max_faces is not None:
+        total = sum(len(geom.faces) for _, geom in instances)
+        if total > max_faces:
+            raise LoadError("", "too_many_faces", f"the scene places {total} faces > {max_faces}")
+    verts, faces = [], []
+    offset = 0
+    for transform, geom in instances:
         v = np.asarray(geom.vertices, dtype=np.float64)
         f = np.asarray(geom.faces, dtype=np.int64).reshape(-1, 3)
         matrix = np.asarray(transform, dtype=np.float64)
@@ -75,7 +83,11 @@ def file_type(path: str | os.PathLike) -> str:
 
 
 def load_mesh(
-    path: str | os.PathLike, resolver=None, times: dict | None = None, data: bytes | None = None
+    path: str | os.PathLike,
+    resolver=None,
+    times: dict | None = None,
+    data: bytes | None = None,
+    max_faces: int | None = None,
 ) -> RawMesh:
     """Load ``path`` as one triangle mesh (scene flattened, no processing).
 
@@ -92,11 +104,15 @@ def load_mesh(
         The file's bytes, when the caller has read them already: trimesh parses them instead
         of reading the file again (its format still comes from the name; archives, whose
         members are typed by the archive's name, are read from the path).
+    max_faces : int, optional
+        More faces than this, counted over the scene's instances before they are copied,
+        raise ``too_many_faces``.
 
     Raises
     ------
     LoadError
-        ``load_error`` when trimesh fails; ``no_faces`` when nothing triangular is in it.
+        ``load_error`` when trimesh fails; ``no_faces`` when nothing triangular is in it;
+        ``too_many_faces``.
     """
     path = os.fspath(path)
     start = time.process_time()
@@ -112,7 +128,10 @@ def load_mesh(
     finally:
         if times is not None:
             times["parse"] = times.get("parse", 0.0) + time.process_time() - start
-    raw = scene_to_arrays(scene)
+    try:
+        raw = scene_to_arrays(scene, max_faces)
+    except LoadError as exc:
+        raise LoadError(path, exc.reason, exc.detail) from None
     if len(raw.faces) == 0:
         raise LoadError(path, "no_faces", "the file holds no triangle faces")
     return raw
@@ -235,12 +254,16 @@ def _open(path: str, data: bytes | None):
     return open(path, "rb") if data is None else io.BytesIO(data)
 
 
-def precheck_faces(path: str | os.PathLike, data: bytes | None = None) -> int | None:
+def precheck_faces(
+    path: str | os.PathLike, data: bytes | None = None, min_glb_bytes: int = 0
+) -> int | None:
     """Triangles a file declares, read from its header without parsing the geometry.
 
     Covers binary STL, PLY, OFF, OBJ (``f`` lines; polygons count once), GLB and glTF. Returns
     None when the format is not covered or the header cannot be read (the loader decides).
     ``data``: the file's bytes when the caller has read them already (the file is not opened).
+    ``min_glb_bytes``: a GLB smaller than this is not read (None): decoding its JSON would
+    cost a tenth of parsing the whole file, which :func:`load_mesh` counts exactly anyway.
     """
     import json
     import struct
@@ -271,7 +294,7 @@ def precheck_faces(path: str | os.PathLike, data: bytes | None = None) -> int | 
                 fh.seek(0)
                 return _gltf_faces(json.loads(fh.read()))
             if name.endswith(".glb"):
-                if len(head) < 20 or head[:4] != b"glTF":
+                if size < min_glb_bytes or len(head) < 20 or head[:4] != b"glTF":
                     return None
                 length = struct.unpack("<I", head[12:16])[0]
                 fh.seek(20)
@@ -307,17 +330,23 @@ def _check_truncated(path: str, data: bytes | None = None) -> None:
             )
 
 
+#: GLB files from this size on have their declared faces counted before parsing; smaller ones
+#: parse in milliseconds and are counted exactly after (before the scene is flattened)
+PRECHECK_GLB_BYTES = 1 << 20
+
+
 def precheck(
     path: str | os.PathLike, max_faces: int | None = None, data: bytes | None = None
 ) -> None:
     """Header checks before any parsing: ``truncated_file``, ``too_many_faces`` (LoadError).
 
     ``data``: the file's bytes when the caller has read them already (the file is not opened).
+    GLB files under :data:`PRECHECK_GLB_BYTES` are only checked for truncation here.
     """
     path = os.fspath(path)
     _check_truncated(path, data)
     if max_faces is not None:
-        declared = precheck_faces(path, data)
+        declared = precheck_faces(path, data, PRECHECK_GLB_BYTES)
         if declared is not None and declared > max_faces:
             raise LoadError(path, "too_many_faces", f"header declares {declared} > {max_faces}")
 
@@ -347,9 +376,9 @@ def load_mesh_safe(
         precheck(path, max_faces, data)
     resolver = SafeResolver(path)
     try:
-        raw = load_mesh(path, resolver=resolver, times=times, data=data)
+        raw = load_mesh(path, resolver=resolver, times=times, data=data, max_faces=max_faces)
     except LoadError as exc:
-        if resolver.refused:
+        if resolver.refused and exc.reason == "load_error":
             raise LoadError(path, "unsafe_reference", "; ".join(resolver.refused)) from exc
         cause = exc.__cause__
         if isinstance(cause, IndexError) and "out of bounds" in str(cause):

@@ -9,12 +9,14 @@ import numpy as np
 import pytest
 import trimesh
 
+from bptdata import load as load_mod
 from bptdata.load import (
     LoadError,
     SafeResolver,
     UnsafeReference,
     load_mesh,
     load_mesh_safe,
+    precheck,
     precheck_faces,
 )
 
@@ -113,3 +115,42 @@ def test_safe_load_equals_plain_load_on_golden_files():
         assert refused == []
         np.testing.assert_array_equal(a.vertices, b.vertices)
         np.testing.assert_array_equal(a.faces, b.faces)
+
+
+def _instanced_glb(path, copies: int) -> None:
+    """A GLB that places one 80-face sphere ``copies`` times (one mesh, many nodes)."""
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    scene = trimesh.Scene()
+    for k in range(copies):
+        tf = trimesh.transformations.translation_matrix([3.0 * k, 0, 0])
+        scene.add_geometry(sphere, geom_name="ball", node_name=f"n{k}", transform=tf)
+    scene.export(path)
+
+
+def test_instances_are_counted_before_the_scene_is_copied(tmp_path, monkeypatch):
+    p = tmp_path / "many.glb"
+    _instanced_glb(p, 50)  # 4,000 faces placed, 80 stored
+    assert load_mesh(p).faces.shape[0] == 50 * 80
+    copies = []
+    monkeypatch.setattr(load_mod.np, "concatenate", lambda *a, **k: copies.append(1))
+    with pytest.raises(LoadError) as exc:
+        load_mesh_safe(p, max_faces=1000)
+    assert exc.value.reason == "too_many_faces" and "4000 faces > 1000" in exc.value.detail
+    assert str(p) in str(exc.value) and copies == []  # refused before any concatenation
+
+
+def test_small_glb_counted_after_parse_big_one_before(tmp_path, monkeypatch):
+    p = tmp_path / "s.glb"
+    _instanced_glb(p, 20)  # 1,600 faces
+    assert p.stat().st_size < load_mod.PRECHECK_GLB_BYTES
+    precheck(p, max_faces=1000)  # a small GLB's JSON is not decoded before the parse
+    with pytest.raises(LoadError) as exc:
+        load_mesh_safe(p, max_faces=1000)
+    assert exc.value.reason == "too_many_faces"
+    monkeypatch.setattr(load_mod, "PRECHECK_GLB_BYTES", 0)  # as if it were big
+    parsed = []
+    monkeypatch.setattr(load_mod.trimesh, "load_scene", lambda *a, **k: parsed.append(1))
+    with pytest.raises(LoadError) as exc:
+        load_mesh_safe(p, max_faces=1000)
+    assert exc.value.reason == "too_many_faces" and "header declares 1600" in exc.value.detail
+    assert parsed == []  # refused from the header, never parsed
