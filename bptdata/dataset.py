@@ -273,6 +273,13 @@ def write_unit(
     return marker
 
 
+def write_marker(out: str | os.PathLike, marker: dict) -> None:
+    """Write a unit's done marker (as :func:`write_unit` does) for a shard already in place."""
+    out = Path(out)
+    (out / UNITS_DIR).mkdir(parents=True, exist_ok=True)
+    write_json_atomic(_jsonable(marker), _done_path(out, marker["unit"]))
+
+
 def done_units(out: str | os.PathLike) -> dict[int, dict]:
     """Done markers of the units a previous run finished, by unit index."""
     d = Path(out) / UNITS_DIR

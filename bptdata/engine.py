@@ -35,6 +35,7 @@ def run_units(
     unit: str = "file",
     threads: bool = False,
     on_abort: Callable[[], None] | None = None,
+    on_result: Callable[[Unit, dict], None] | None = None,
 ) -> list[dict]:
     """Run ``fn(unit, *args)`` for every unit and return the markers it returned, in unit order.
 
@@ -43,7 +44,9 @@ def run_units(
     an ``fn`` that only supervises its own child process (ingest's sandbox) and so holds the GIL
     for little: no worker processes to start, and nothing pickled to them. ``on_abort``: called
     when the run stops early (a unit failed, Ctrl-C) before waiting for the units in flight,
-    to make them end now (ingest kills its sandbox children).
+    to make them end now (ingest kills its sandbox children). ``on_result(unit, marker)``:
+    called in this thread as each unit finishes, in the order they finish (ingest starts its
+    cross-unit dedup while the others run).
     """
     if engine not in ENGINES:
         raise EngineError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
@@ -57,10 +60,14 @@ def run_units(
             for u, marker in run_units_ray(fn, units, args, workers=workers, address=address):
                 results[u.index] = marker
                 bar.update(len(u.items))
+                if on_result is not None:
+                    on_result(u, marker)
         elif workers <= 1:
             for u in units:
                 results[u.index] = fn(u, *args)
                 bar.update(len(u.items))
+                if on_result is not None:
+                    on_result(u, results[u.index])
         else:
             if threads:
                 pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="bptdata-unit")
@@ -78,6 +85,8 @@ def run_units(
                             u = futures[fut]
                             results[u.index] = fut.result()
                             bar.update(len(u.items))
+                            if on_result is not None:
+                                on_result(u, results[u.index])
                 except BaseException:
                     for fut in pending:
                         fut.cancel()  # the queued units never start

@@ -12,7 +12,9 @@ Two passes keep the output deterministic for any worker count and across a kill 
    supervises a child (the local engine) or a Ray task does (the Ray engine);
 2. the main process walks the units in order, keeps the first row of each uid and rejects later
    ones as ``duplicate``; a unit without such rows is hard-linked into ``OUT`` as it is, the
-   others are rewritten (side by side, in the sandbox children). Then
+   others are rewritten. Most rewrites are done before this pass, while other units still run
+   (:class:`EarlyDedup`: a copy in a unit of lower index makes a row a duplicate whatever the
+   rest holds); the pass rewrites the others (side by side, in the sandbox children). Then
    :func:`bptdata.dataset.finalize` writes the manifest and ``_stage`` is removed.
 
 Example
@@ -51,6 +53,7 @@ from .dataset import (
     merged_counters,
     prepare_output,
     shard_name,
+    write_marker,
     write_unit,
 )
 from .engine import run_units
@@ -477,6 +480,97 @@ def _link(src: Path, dst: Path) -> None:
     os.replace(tmp, dst)
 
 
+class EarlyDedup:
+    """Cross-unit duplicates found while units still run, and rewritten ahead of the commit.
+
+    :meth:`add` takes each unit's kept ``(uid, source)`` rows as it finishes (in any order). A
+    row whose uid a unit of lower index also holds is a duplicate whatever the units still
+    running hold, so a unit's rows to drop only grow; each time they do, the unit is rewritten
+    without them in one background thread (into ``stage/early/K``), side by side with the
+    units still running, instead of at the end. The
+    commit takes such a rewrite when its rows to drop are the final ones (:meth:`take`); the
+    bytes are those it would write itself (the same function of the same shard and rows), and
+    only the reject details, which name the first copy in discovery order, are set then.
+    The rewrites run in a thread of this process (bptdata reading its own shards: nothing to
+    sandbox, no child to start while the workers' children are busy); ``cpu`` sums their CPU
+    seconds.
+    """
+
+    def __init__(self, stage: Path):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.root = stage / "early"
+        shutil.rmtree(self.root, ignore_errors=True)  # a killed run's, never read
+        self.stage = stage
+        self.first: dict[str, tuple[int, int, str]] = {}  # uid -> earliest (unit, row, source)
+        self.drops: dict[int, dict[int, str]] = {}  # unit -> {row: source of an earlier copy}
+        self.markers: dict[int, dict] = {}
+        self.jobs: dict[int, tuple[frozenset, object, Path]] = {}  # unit -> the latest rewrite
+        self.cpu = 0.0
+        self.executor = ThreadPoolExecutor(1, thread_name_prefix="bptdata-dedup")
+
+    def add(self, marker: dict) -> None:
+        """A unit this run staged: its marker, with the kept rows under ``"rows"``."""
+        i = marker["unit"]
+        self.markers[i] = {k: v for k, v in marker.items() if k != "rows"}
+        grown = set()
+        for j, (uid, src) in enumerate(marker["rows"]):
+            prev = self.first.get(uid)
+            if prev is None:
+                self.first[uid] = (i, j, src)
+            elif prev[0] < i:
+                self.drops.setdefault(i, {})[j] = prev[2]
+                grown.add(i)
+            else:  # this unit holds the earlier copy
+                self.drops.setdefault(prev[0], {})[prev[1]] = src
+                grown.add(prev[0])
+                self.first[uid] = (i, j, src)
+        for u in sorted(grown):
+            self._submit(u)
+
+    def _submit(self, i: int) -> None:
+        drop = self.drops[i]
+        dup_rows = [(j, f"same quantized mesh as {src} (kept)") for j, src in sorted(drop.items())]
+        where = self.root / f"{i:05d}-{len(drop)}"
+        fut = self.executor.submit(self._rewrite, where, i, self.markers[i], dup_rows)
+        self.jobs[i] = (frozenset(drop), fut, where)
+
+    def _rewrite(self, where: Path, i: int, marker: dict, dup_rows: list) -> dict:
+        start = time.process_time()  # this process's: the supervising threads use next to none
+        try:
+            done = _rewrite_unit(where, self.stage, i, marker, dup_rows, {})
+        finally:
+            self.cpu += time.process_time() - start
+        return {**done, "counters": marker["counters"]}  # its CPU: in ``cpu``
+
+    def take(self, i: int, drop: set[int]) -> tuple[dict, Path] | None:
+        """The marker and folder of unit ``i`` rewritten without rows ``drop``, if it was."""
+        got = self.jobs.get(i)
+        if got is None or got[0] != drop:
+            return None
+        _, fut, where = got
+        try:
+            return fut.result(), where
+        except Exception:  # the commit rewrites it itself, and reports a failure then
+            return None
+
+    def close(self) -> None:
+        """Wait for the rewrite in flight (if any) and drop the queued ones."""
+        self.executor.shutdown(wait=True, cancel_futures=True)
+
+
+def _with_details(marker: dict, seen: dict[str, str]) -> dict:
+    """``marker`` with each duplicate reject naming the source ``seen`` keeps for its uid."""
+    rejects = []
+    for r in marker["rejects"]:
+        if r["stage"] == "dedup":
+            uid = json.loads(r["metrics"]).get("uid")
+            if uid in seen:
+                r = {**r, "detail": f"same quantized mesh as {seen[uid]} (kept)"}
+        rejects.append(r)
+    return {**marker, "rejects": rejects}
+
+
 def commit_units(
     out: Path,
     stage: Path,
@@ -488,6 +582,7 @@ def commit_units(
     cfg: Pipeline | None = None,
     workers: int = 1,
     run: str = "ingest",
+    early: EarlyDedup | None = None,
 ) -> dict[int, dict]:
     """Move staged units into ``out`` in unit order, rejecting later copies of a uid.
 
@@ -497,7 +592,8 @@ def commit_units(
     returns them); other staged units are read from their shard. ``final`` and ``staged``: the
     done markers of ``out`` and ``stage`` when the caller has them (else they are read).
     The rewrites run side by side, ``workers`` at a time, each in a sandbox child of this
-    process's pool ``run`` (one that has written shards already: its allocator is warm).
+    process's pool ``run`` (one that has written shards already: its allocator is warm),
+    except those ``early`` did already with the same rows to drop.
     Returns the done markers of ``out``, by unit index.
     """
     rows = rows or {}
@@ -531,6 +627,14 @@ def commit_units(
                 _link(stage / shard_name(i), out / shard_name(i))
             _link(stage / UNITS_DIR / f"{i:05d}.json", out / UNITS_DIR / f"{i:05d}.json")
             final[i] = marker
+            continue
+        got = early.take(i, {j for j, _ in dup_rows}) if early is not None else None
+        if got is not None:  # rewritten while the units ran: the same bytes
+            done, where = got
+            if done["shard"]:
+                _link(where / shard_name(i), out / shard_name(i))
+            final[i] = _with_details(done, seen)
+            write_marker(out, final[i])
             continue
         rewrites.append(Unit(i, [(marker, dup_rows, _kept_sources(marker, seen))]))
     if rewrites:
@@ -688,6 +792,8 @@ def ingest(
     run = f"ingest-{uuid.uuid4().hex}"  # this call's sandbox pool: other runs keep theirs
     pool = _pool(cfg, run)
     folders = [r if os.path.isdir(r) else os.path.dirname(r) for r in roots]
+    dedup = cfg.dedup.enabled
+    early = EarlyDedup(stage) if dedup else None
     start, cpu = time.perf_counter(), time.process_time()
     try:
         markers = run_units(
@@ -702,18 +808,24 @@ def ingest(
             total_items=sum(len(u.items) for u in todo),
             threads=True,  # a unit's work is in its sandbox child; a thread only supervises
             on_abort=pool.stop,  # Ctrl-C or a failed unit: the children in flight die now
+            on_result=(lambda u, m: early.add(m)) if early else None,
         )
         process_wall = time.perf_counter() - start
         supervise = time.process_time() - cpu  # this process while the children worked
         start, cpu = time.perf_counter(), time.process_time()
         rows = {m["unit"]: m.pop("rows") for m in markers}
         staged.update((m["unit"], m) for m in markers)
-        dedup = cfg.dedup.enabled
-        final = commit_units(out, stage, units, dedup, rows, final, staged, cfg, workers, run)
+        final = commit_units(
+            out, stage, units, dedup, rows, final, staged, cfg, workers, run, early
+        )
     except BaseException:  # Ctrl-C or an error: the children at work die now
         pool.stop()
+        if early is not None:
+            early.close()
         close_pool(pool)
         raise
+    if early is not None:
+        early.close()
     close_pool(pool, wait=False)  # idle: they exit on their own
     manifest = {
         "kind": "meshes",
@@ -727,10 +839,11 @@ def ingest(
     shutil.rmtree(stage, ignore_errors=True)
     timings = merged_counters(out, final)
     timings["wall_process"] = process_wall
-    timings["supervise"] = supervise
+    early_cpu = early.cpu if early is not None else 0.0  # rewrites ahead, during the units
+    timings["supervise"] = supervise - early_cpu
     timings["wall_commit"] = time.perf_counter() - start
     # dedup, links, manifest (this process) and the rewrites (in children, from their markers)
-    timings["commit"] = timings.get("commit", 0.0) + time.process_time() - cpu
+    timings["commit"] = timings.get("commit", 0.0) + time.process_time() - cpu + early_cpu
     manifest["timings"] = timings
     return manifest
 

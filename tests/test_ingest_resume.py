@@ -145,3 +145,64 @@ def test_duplicates_inside_and_across_units(tmp_path):
         assert kept == ["a.obj", "b.obj"]
         runs[w] = dataset_bytes(tmp_path / f"out{w}")
     assert runs[1] == runs[2]
+
+
+def test_rewrites_ahead_of_the_commit_give_the_same_bytes(tmp_path, monkeypatch):
+    """Units of 2: u0a u0b | u1a u1b | u2a u2b with u0a = u1a = u2a, u0b = u2b; sizes make one
+    worker run them u2, u1, u0.
+
+    When u1 finishes, u2a is a duplicate (unit 2 rewritten ahead, naming u1a); when u0 does,
+    u2b is one too and u1a (units 2 and 1 rewritten again). The commit must take those
+    rewrites, do none of its own, write what it writes without them, and have u2a name u0a,
+    the first copy in discovery order.
+    """
+    import trimesh
+
+    import bptdata.ingest as I
+
+    src = tmp_path / "in"
+    src.mkdir()
+    x, y = trimesh.creation.box(extents=[1, 2, 3]), trimesh.creation.icosphere(1)
+    z = trimesh.creation.cylinder(radius=1, height=2)
+    for unit, pad, (m0, m1) in [(0, 0, (x, y)), (1, 20_000, (x, z)), (2, 40_000, (x, y))]:
+        for part, mesh in zip("ab", (m0, m1)):  # an OBJ comment pads the file, not the mesh
+            text = "#" * pad + "\n" + mesh.export(file_type="obj")
+            (src / f"u{unit}{part}.obj").write_text(text)
+    pipe = tmp_path / "p.toml"
+    pipe.write_text(PIPELINE)
+
+    commit_rewrites, taken = [], []
+    real_job, real_take = I._rewrite_job, I.EarlyDedup.take
+
+    def take(self, i, drop):
+        got = real_take(self, i, drop)
+        taken.append((i, sorted(drop), got is not None))
+        return got
+
+    monkeypatch.setattr(I, "_rewrite_job", lambda *a: commit_rewrites.append(a) or real_job(*a))
+    monkeypatch.setattr(I.EarlyDedup, "take", take)
+    ingest([src], tmp_path / "ahead", pipe, workers=1)
+    assert taken == [(1, [0], True), (2, [0, 1], True)] and commit_rewrites == []
+    ahead = dataset_bytes(tmp_path / "ahead")
+    assert sorted(ahead) == [
+        "manifest.json",
+        "rejects.parquet",
+        "shard-00000.parquet",
+        "shard-00001.parquet",
+    ]  # unit 2 kept nothing
+    rej = {r["source"]: r["detail"] for r in read_rejects(tmp_path / "ahead").to_pylist()}
+    assert rej == {
+        "u1a.obj": "same quantized mesh as u0a.obj (kept)",
+        "u2a.obj": "same quantized mesh as u0a.obj (kept)",
+        "u2b.obj": "same quantized mesh as u0b.obj (kept)",
+    }
+    kept = [r["source"] for r in iter_records(tmp_path / "ahead", ["source"])]
+    assert kept == ["u0a.obj", "u0b.obj", "u1b.obj"]
+
+    monkeypatch.setattr(I.EarlyDedup, "take", lambda self, i, drop: None)  # all at the commit
+    ingest([src], tmp_path / "commit", pipe, workers=1)
+    assert len(commit_rewrites) == 2
+    assert dataset_bytes(tmp_path / "commit") == ahead
+    monkeypatch.setattr(I.EarlyDedup, "take", real_take)
+    ingest([src], tmp_path / "two", pipe, workers=2)
+    assert dataset_bytes(tmp_path / "two") == ahead
