@@ -17,7 +17,11 @@ The wall time of the unit phase and of the serial dedup/commit/manifest phase ar
 rejected as ``duplicate`` at commit, so the commit figure then is that of a corpus of duplicates,
 not of SRC.
 
-Usage: python bench/bench_ingest.py [SRC] [--repeat N] [--copies K]
+Each repeat also runs the same per-file work (``process_file`` on every file) in 1 and in 2
+bare forked processes sharing the files one by one: the host's own ceiling for 2 workers / 1,
+measured in the same minutes (this machine's cores are shared with other jobs).
+
+Usage: python bench/bench_ingest.py [SRC] [--repeat N] [--copies K] [--pipeline NAME|FILE]
 """
 
 from __future__ import annotations
@@ -84,6 +88,39 @@ def reference_load(srcs: list[Path]) -> float:
     return time.process_time() - start
 
 
+def _work(files: list[str], pipeline: str, taken) -> None:
+    from bptdata.ingest import process_file
+    from bptdata.pipeline import load_pipeline
+
+    cfg = load_pipeline(pipeline)
+    while True:
+        with taken.get_lock():  # the next file, largest first: balanced to the last file
+            k = taken.value
+            taken.value += 1
+        if k >= len(files):
+            return
+        process_file(files[k], cfg)
+
+
+def bare_split(files: list[str], parts: int, pipeline: str) -> float:
+    """Wall seconds of ``process_file`` over ``files`` shared by ``parts`` bare forked processes.
+
+    No sandbox, no shard, no commit, and balanced file by file (each process takes the next
+    file, largest first): how well this host runs the same per-file work on two cores at once,
+    the ceiling for ingest's 2 workers / 1.
+    """
+    ctx = multiprocessing.get_context("fork")
+    files = sorted(files, key=lambda p: -os.path.getsize(p))
+    taken = ctx.Value("i", 0)
+    start = time.perf_counter()
+    procs = [ctx.Process(target=_work, args=(files, pipeline, taken)) for _ in range(parts)]
+    for pr in procs:
+        pr.start()
+    for pr in procs:
+        pr.join()
+    return time.perf_counter() - start
+
+
 def _cpu() -> float:
     """CPU seconds of this process and every finished descendant (workers, sandbox children)."""
     own = resource.getrusage(resource.RUSAGE_SELF)
@@ -108,13 +145,16 @@ def main() -> None:
         if args.copies > 1:  # copies, not links: safe loading refuses links out of a root
             srcs = [shutil.copytree(src, copies / f"copy-{k}") for k in range(args.copies)]
         run(srcs, 1, args.pipeline)  # warm the page cache and the imports
-        best, walls = {}, {1: [], 2: []}
+        files = [str(p) for src in srcs for p in sorted(Path(src).rglob("*")) if p.is_file()]
+        best, walls, bare = {}, {1: [], 2: []}, {1: [], 2: []}
         for _ in range(args.repeat):
             for w in (1, 2):  # alternated, so both see the same load from other jobs
                 r = run(srcs, w, args.pipeline)
                 walls[w].append(r["wall"])
                 if w not in best or r["wall"] < best[w]["wall"]:
                     best[w] = r
+            for w in (1, 2):  # and the host's ceiling, in the same minutes
+                bare[w].append(bare_split(files, w, args.pipeline))
     finally:
         shutil.rmtree(copies, ignore_errors=True)
     n = best[1]["files"]
@@ -158,6 +198,17 @@ def main() -> None:
         f"{med[1] / med[2]:.2f}x over {args.repeat} alternated runs (target >= 1.8); "
         f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
     )
+    print(
+        f"the host's ceiling, in the same runs: the same per-file work (process_file) dealt to 1 "
+        f"and 2 bare forked processes, no sandbox, shard or commit: best {min(bare[1]) / min(bare[2]):.2f}x, "
+        f"median {statistics.median(bare[1]) / statistics.median(bare[2]):.2f}x"
+    )
+    spread = ", ".join(
+        f"{what} {w}: {min(v):.3f} to {max(v):.3f} s"
+        for what, d in (("ingest", walls), ("bare", bare))
+        for w, v in d.items()
+    )
+    print(f"wall over the runs (this host's noise): {spread}")
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     print(f"peak memory (max RSS): main process {own:.0f} MiB, largest child {kids:.0f} MiB")
