@@ -486,14 +486,13 @@ class EarlyDedup:
     :meth:`add` takes each unit's kept ``(uid, source)`` rows as it finishes (in any order). A
     row whose uid a unit of lower index also holds is a duplicate whatever the units still
     running hold, so a unit's rows to drop only grow; each time they do, the unit is rewritten
-    without them in one background thread (into ``stage/early/K``), side by side with the
-    units still running, instead of at the end. The
-    commit takes such a rewrite when its rows to drop are the final ones (:meth:`take`); the
-    bytes are those it would write itself (the same function of the same shard and rows), and
-    only the reject details, which name the first copy in discovery order, are set then.
-    The rewrites run in a thread of this process (bptdata reading its own shards: nothing to
-    sandbox, no child to start while the workers' children are busy); ``cpu`` sums their CPU
-    seconds.
+    without them (into ``stage/early/K``) while the other units run, instead of at the end.
+    The commit takes such a rewrite when its rows to drop are the final ones (:meth:`take`):
+    the bytes are those it would write itself (the same function of the same shard and rows),
+    and only the reject details, which name the first copy in discovery order, are set then.
+    The rewrites run one at a time in a thread of this process (bptdata reading its own
+    shards: nothing to sandbox, and no child to start while the workers' children are busy);
+    ``cpu`` sums their CPU seconds.
     """
 
     def __init__(self, stage: Path):
