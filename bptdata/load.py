@@ -132,6 +132,10 @@ def load_mesh(
         raw = scene_to_arrays(scene, max_faces)
     except LoadError as exc:
         raise LoadError(path, exc.reason, exc.detail) from None
+    except MemoryError:
+        raise
+    except Exception as exc:  # trimesh's scene graph on a broken node tree (a cycle, ...)
+        raise LoadError(path, "load_error", f"{type(exc).__name__}: {exc}") from exc
     if len(raw.faces) == 0:
         raise LoadError(path, "no_faces", "the file holds no triangle faces")
     return raw
@@ -254,16 +258,15 @@ def _open(path: str, data: bytes | None):
     return open(path, "rb") if data is None else io.BytesIO(data)
 
 
-def precheck_faces(
-    path: str | os.PathLike, data: bytes | None = None, min_glb_bytes: int = 0
-) -> int | None:
+def precheck_faces(path: str | os.PathLike, data: bytes | None = None) -> int | None:
     """Triangles a file declares, read from its header without parsing the geometry.
 
     Covers binary STL, PLY, OFF, OBJ (``f`` lines; polygons count once), GLB and glTF. Returns
     None when the format is not covered or the header cannot be read (the loader decides).
     ``data``: the file's bytes when the caller has read them already (the file is not opened).
-    ``min_glb_bytes``: a GLB smaller than this is not read (None): decoding its JSON would
-    cost a tenth of parsing the whole file, which :func:`load_mesh` counts exactly anyway.
+    A glTF node graph is walked path by path, so a cycle or a DAG of many paths counts as
+    huge: refused before trimesh sees it (its loader would stop at an iteration limit, or
+    spend a long time on it).
     """
     import json
     import struct
@@ -294,7 +297,7 @@ def precheck_faces(
                 fh.seek(0)
                 return _gltf_faces(json.loads(fh.read()))
             if name.endswith(".glb"):
-                if size < min_glb_bytes or len(head) < 20 or head[:4] != b"glTF":
+                if len(head) < 20 or head[:4] != b"glTF":
                     return None
                 length = struct.unpack("<I", head[12:16])[0]
                 fh.seek(20)
@@ -330,23 +333,17 @@ def _check_truncated(path: str, data: bytes | None = None) -> None:
             )
 
 
-#: GLB files from this size on have their declared faces counted before parsing; smaller ones
-#: parse in milliseconds and are counted exactly after (before the scene is flattened)
-PRECHECK_GLB_BYTES = 1 << 20
-
-
 def precheck(
     path: str | os.PathLike, max_faces: int | None = None, data: bytes | None = None
 ) -> None:
     """Header checks before any parsing: ``truncated_file``, ``too_many_faces`` (LoadError).
 
     ``data``: the file's bytes when the caller has read them already (the file is not opened).
-    GLB files under :data:`PRECHECK_GLB_BYTES` are only checked for truncation here.
     """
     path = os.fspath(path)
     _check_truncated(path, data)
     if max_faces is not None:
-        declared = precheck_faces(path, data, PRECHECK_GLB_BYTES)
+        declared = precheck_faces(path, data)
         if declared is not None and declared > max_faces:
             raise LoadError(path, "too_many_faces", f"header declares {declared} > {max_faces}")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import struct
 
@@ -16,7 +17,6 @@ from bptdata.load import (
     UnsafeReference,
     load_mesh,
     load_mesh_safe,
-    precheck,
     precheck_faces,
 )
 
@@ -131,26 +131,102 @@ def test_instances_are_counted_before_the_scene_is_copied(tmp_path, monkeypatch)
     p = tmp_path / "many.glb"
     _instanced_glb(p, 50)  # 4,000 faces placed, 80 stored
     assert load_mesh(p).faces.shape[0] == 50 * 80
+    with pytest.raises(LoadError) as exc:
+        load_mesh_safe(p, max_faces=1000)  # from the header, before parsing
+    assert exc.value.reason == "too_many_faces" and "header declares 4000" in exc.value.detail
     copies = []
     monkeypatch.setattr(load_mod.np, "concatenate", lambda *a, **k: copies.append(1))
-    with pytest.raises(LoadError) as exc:
-        load_mesh_safe(p, max_faces=1000)
+    with pytest.raises(LoadError) as exc:  # the loader's own count, without the header's
+        load_mesh_safe(p, max_faces=1000, check_header=False)
     assert exc.value.reason == "too_many_faces" and "4000 faces > 1000" in exc.value.detail
     assert str(p) in str(exc.value) and copies == []  # refused before any concatenation
 
 
-def test_small_glb_counted_after_parse_big_one_before(tmp_path, monkeypatch):
-    p = tmp_path / "s.glb"
-    _instanced_glb(p, 20)  # 1,600 faces
-    assert p.stat().st_size < load_mod.PRECHECK_GLB_BYTES
-    precheck(p, max_faces=1000)  # a small GLB's JSON is not decoded before the parse
-    with pytest.raises(LoadError) as exc:
-        load_mesh_safe(p, max_faces=1000)
-    assert exc.value.reason == "too_many_faces"
-    monkeypatch.setattr(load_mod, "PRECHECK_GLB_BYTES", 0)  # as if it were big
-    parsed = []
-    monkeypatch.setattr(load_mod.trimesh, "load_scene", lambda *a, **k: parsed.append(1))
-    with pytest.raises(LoadError) as exc:
-        load_mesh_safe(p, max_faces=1000)
-    assert exc.value.reason == "too_many_faces" and "header declares 1600" in exc.value.detail
-    assert parsed == []  # refused from the header, never parsed
+def _glb(path, doc: dict, binary: bytes = b"") -> None:
+    """A GLB file of a glTF document and a binary chunk, both padded to 4 bytes."""
+    if binary:
+        binary += b"\0" * (-len(binary) % 4)
+        doc.setdefault("buffers", [{"byteLength": len(binary)}])
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    body = struct.pack("<II", len(js), 0x4E4F534A) + js
+    if binary:
+        body += struct.pack("<II", len(binary), 0x004E4942) + binary
+    path.write_bytes(b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body)
+
+
+def _triangle_doc() -> tuple[dict, bytes]:
+    pos = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32).tobytes()
+    binary = pos + np.array([0, 1, 2], np.uint16).tobytes()
+    doc = {
+        "asset": {"version": "2.0"},
+        "bufferViews": [
+            {"buffer": 0, "byteOffset": 0, "byteLength": 36},
+            {"buffer": 0, "byteOffset": 36, "byteLength": 6},
+        ],
+        "accessors": [
+            {
+                "bufferView": 0,
+                "componentType": 5126,
+                "count": 3,
+                "type": "VEC3",
+                "min": [0, 0, 0],
+                "max": [1, 1, 0],
+            },
+            {"bufferView": 1, "componentType": 5123, "count": 3, "type": "SCALAR"},
+        ],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1}]}],
+    }
+    return doc, binary
+
+
+def _hostile_graphs(tmp_path) -> dict:
+    """Small GLBs (a few KB) whose node graphs or accessors ask for far more than they hold."""
+    out = {}
+    doc, b = _triangle_doc()  # a cycle through two nodes
+    doc["nodes"] = [{"children": [1], "mesh": 0}, {"children": [0], "mesh": 0}]
+    doc["scenes"] = [{"nodes": [0]}]
+    out["cycle"] = doc, b
+    doc, b = _triangle_doc()  # 2^40 paths through 41 nodes
+    doc["nodes"] = [{"children": [k + 1, k + 1], "mesh": 0} for k in range(40)] + [{"mesh": 0}]
+    doc["scenes"] = [{"nodes": [0]}]
+    out["dag"] = doc, b
+    doc, b = _triangle_doc()  # a 300M-vertex accessor with no buffer (trimesh fills zeros)
+    doc["accessors"].append(
+        {
+            "componentType": 5126,
+            "count": 300_000_000,
+            "type": "VEC3",
+            "min": [0, 0, 0],
+            "max": [0, 0, 0],
+        }
+    )
+    doc["meshes"] = [{"primitives": [{"attributes": {"POSITION": 2}}]}]
+    doc["nodes"], doc["scenes"] = [{"mesh": 0}], [{"nodes": [0]}]
+    out["bufferless"] = doc, b
+    doc, b = _triangle_doc()  # 1000 primitives placed by 1000 nodes
+    doc["meshes"] = [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1}] * 1000}]
+    doc["nodes"] = [{"mesh": 0} for _ in range(1000)]
+    doc["scenes"] = [{"nodes": list(range(1000))}]
+    out["primitives"] = doc, b
+    paths = {}
+    for name, (doc, b) in out.items():
+        paths[name] = tmp_path / f"{name}.glb"
+        _glb(paths[name], doc, b)
+        assert paths[name].stat().st_size < 100_000
+    return paths
+
+
+def test_hostile_node_graphs_refused_from_the_header(tmp_path):
+    for name, p in _hostile_graphs(tmp_path).items():
+        with pytest.raises(LoadError) as exc:
+            load_mesh_safe(p, max_faces=500_000)
+        assert exc.value.reason == "too_many_faces", name
+        assert "header declares" in exc.value.detail, name
+
+
+def test_broken_node_graph_is_a_load_error_past_the_header(tmp_path):
+    p = _hostile_graphs(tmp_path)["cycle"]
+    with pytest.raises(LoadError) as exc:  # trimesh's graph gives up: a reason, not a crash
+        load_mesh_safe(p, max_faces=500_000, check_header=False)
+    assert exc.value.reason in ("load_error", "too_many_faces") and str(p) in str(exc.value)
