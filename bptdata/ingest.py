@@ -30,9 +30,11 @@ import errno
 import hashlib
 import importlib
 import json
+import math
 import os
 import shutil
 import stat
+import threading
 import time
 import uuid
 from collections import Counter
@@ -464,9 +466,9 @@ def _duplicate_rejects(picked: pa.Table, details: list[str]) -> list[dict]:
 # ---------------------------------------------------------------------------- dedup + commit
 
 
-def _read(path: Path, columns: list[str] | None = None) -> pa.Table:
+def _read(path: Path, columns: list[str] | None = None, threads: bool = True) -> pa.Table:
     """One Parquet file as a table (without the dataset layer: 2-3x cheaper on small files)."""
-    return pq.ParquetFile(path).read(columns=columns)
+    return pq.ParquetFile(path).read(columns=columns, use_threads=threads)
 
 
 def _link(src: Path, dst: Path) -> None:
@@ -485,17 +487,22 @@ class EarlyDedup:
 
     :meth:`add` takes each unit's kept ``(uid, source)`` rows as it finishes (in any order). A
     row whose uid a unit of lower index also holds is a duplicate whatever the units still
-    running hold, so a unit's rows to drop only grow; each time they do, the unit is rewritten
-    without them (into ``stage/early/K``) while the other units run, instead of at the end.
-    The commit takes such a rewrite when its rows to drop are the final ones (:meth:`take`):
-    the bytes are those it would write itself (the same function of the same shard and rows),
-    and only the reject details, which name the first copy in discovery order, are set then.
-    The rewrites run one at a time in a thread of this process (bptdata reading its own
-    shards: nothing to sandbox, and no child to start while the workers' children are busy);
-    ``cpu`` sums their CPU seconds.
+    running hold, so a unit's rows to drop only grow; when they do, the unit is rewritten
+    without them (into ``stage/early/UNIT-ROWS``) while the other units run, instead of at the
+    end. The commit takes such a rewrite when its rows to drop are the final ones
+    (:meth:`take`): the bytes are those it would write itself (the same function of the same
+    shard and rows), and only the reject details, which name the first copy in discovery
+    order, are set then. The rewrites run one at a time in a thread of this process (bptdata
+    reading its own shards: nothing to sandbox, and no child to start while the workers'
+    children are busy); a queued rewrite takes the rows to drop when it starts, so a unit whose
+    rows grow several times before then is rewritten once. While units below it still run, a
+    unit is rewritten at most :attr:`AHEAD` times; once they are all done (``todo``: the unit
+    indices this run stages; others count as done), once more if its rows grew since.
     """
 
-    def __init__(self, stage: Path):
+    AHEAD = 2
+
+    def __init__(self, stage: Path, todo=()):
         from concurrent.futures import ThreadPoolExecutor
 
         self.root = stage / "early"
@@ -504,54 +511,82 @@ class EarlyDedup:
         self.first: dict[str, tuple[int, int, str]] = {}  # uid -> earliest (unit, row, source)
         self.drops: dict[int, dict[int, str]] = {}  # unit -> {row: source of an earlier copy}
         self.markers: dict[int, dict] = {}
-        self.jobs: dict[int, tuple[frozenset, object, Path]] = {}  # unit -> the latest rewrite
-        self.cpu = 0.0
-        self.executor = ThreadPoolExecutor(1, thread_name_prefix="bptdata-dedup")
+        self.jobs: dict = {}  # unit -> the future of its latest rewrite
+        self.queued: set[int] = set()  # units whose latest rewrite has not started
+        self.latest: dict[int, Path] = {}  # unit -> the folder of its latest rewrite
+        self.running = set(todo)  # units not finished yet
+        self.started: dict[int, int] = {}  # unit -> rows its latest started rewrite drops
+        self.count: dict[int, int] = {}  # unit -> rewrites while units below it ran
+        self.lock = threading.Lock()
+        self._clock = None
+        self.executor = ThreadPoolExecutor(
+            1, thread_name_prefix="bptdata-dedup", initializer=self._note_clock
+        )
+
+    def _note_clock(self) -> None:
+        self._clock = time.pthread_getcpuclockid(threading.get_ident())
+
+    def cpu(self) -> float:
+        """CPU seconds the rewrite thread has used so far (read before :meth:`close`)."""
+        return time.clock_gettime(self._clock) if self._clock is not None else 0.0
 
     def add(self, marker: dict) -> None:
         """A unit this run staged: its marker, with the kept rows under ``"rows"``."""
         i = marker["unit"]
-        self.markers[i] = {k: v for k, v in marker.items() if k != "rows"}
         grown = set()
-        for j, (uid, src) in enumerate(marker["rows"]):
-            prev = self.first.get(uid)
-            if prev is None:
-                self.first[uid] = (i, j, src)
-            elif prev[0] < i:
-                self.drops.setdefault(i, {})[j] = prev[2]
-                grown.add(i)
-            else:  # this unit holds the earlier copy
-                self.drops.setdefault(prev[0], {})[prev[1]] = src
-                grown.add(prev[0])
-                self.first[uid] = (i, j, src)
-        for u in sorted(grown):
-            self._submit(u)
+        with self.lock:
+            self.markers[i] = {k: v for k, v in marker.items() if k != "rows"}
+            for j, (uid, src) in enumerate(marker["rows"]):
+                prev = self.first.get(uid)
+                if prev is None:
+                    self.first[uid] = (i, j, src)
+                elif prev[0] < i:
+                    self.drops.setdefault(i, {})[j] = prev[2]
+                    grown.add(i)
+                else:  # this unit holds the earlier copy
+                    self.drops.setdefault(prev[0], {})[prev[1]] = src
+                    grown.add(prev[0])
+                    self.first[uid] = (i, j, src)
+            self.running.discard(i)
+            lowest = min(self.running, default=math.inf)
+            submit = []
+            for u, drop in self.drops.items():
+                if u in self.queued or self.started.get(u) == len(drop):
+                    continue  # a queued rewrite will see the new rows when it starts
+                if u < lowest:  # its rows are final
+                    submit.append(u)
+                elif u in grown and self.count.get(u, 0) < self.AHEAD:
+                    self.count[u] = self.count.get(u, 0) + 1
+                    submit.append(u)
+            self.queued.update(submit)
+        for u in sorted(submit):
+            self.jobs[u] = self.executor.submit(self._rewrite, u)
 
-    def _submit(self, i: int) -> None:
-        drop = self.drops[i]
+    def _rewrite(self, i: int) -> tuple[frozenset, dict, Path]:
+        with self.lock:
+            self.queued.discard(i)
+            drop = dict(self.drops[i])
+            marker = self.markers[i]
+            self.started[i] = len(drop)
         dup_rows = [(j, f"same quantized mesh as {src} (kept)") for j, src in sorted(drop.items())]
         where = self.root / f"{i:05d}-{len(drop)}"
-        fut = self.executor.submit(self._rewrite, where, i, self.markers[i], dup_rows)
-        self.jobs[i] = (frozenset(drop), fut, where)
-
-    def _rewrite(self, where: Path, i: int, marker: dict, dup_rows: list) -> dict:
-        start = time.process_time()  # this process's: the supervising threads use next to none
-        try:
-            done = _rewrite_unit(where, self.stage, i, marker, dup_rows, {})
-        finally:
-            self.cpu += time.process_time() - start
-        return {**done, "counters": marker["counters"]}  # its CPU: in ``cpu``
+        done = _rewrite_unit(where, self.stage, i, marker, dup_rows, {})
+        old, self.latest[i] = self.latest.get(i), where
+        if old is not None:  # superseded: only the latest can be taken
+            shutil.rmtree(old, ignore_errors=True)
+        # its CPU is the thread's (cpu()), not the marker's
+        return frozenset(drop), {**done, "counters": marker["counters"]}, where
 
     def take(self, i: int, drop: set[int]) -> tuple[dict, Path] | None:
         """The marker and folder of unit ``i`` rewritten without rows ``drop``, if it was."""
-        got = self.jobs.get(i)
-        if got is None or got[0] != drop:
+        fut = self.jobs.get(i)
+        if fut is None:
             return None
-        _, fut, where = got
         try:
-            return fut.result(), where
+            got, done, where = fut.result()
         except Exception:  # the commit rewrites it itself, and reports a failure then
             return None
+        return (done, where) if got == drop else None
 
     def close(self) -> None:
         """Wait for the rewrite in flight (if any) and drop the queued ones."""
@@ -690,7 +725,8 @@ def _rewrite_unit(
     n = marker["shard"]["rows"]
     # a unit left with no rows (a folder that repeats another) needs no meshes read back
     columns = None if len(drop) < n else ["source", *DUPLICATE_METRICS]
-    table = _read(stage / shard_name(i), columns)
+    table = _read(stage / shard_name(i), columns, threads=False)  # a unit's: small; its CPU
+    # then is all in the calling thread (see EarlyDedup)
     rejects = []
     for r in marker["rejects"]:
         if r["stage"] == "dedup":
@@ -792,7 +828,7 @@ def ingest(
     pool = _pool(cfg, run)
     folders = [r if os.path.isdir(r) else os.path.dirname(r) for r in roots]
     dedup = cfg.dedup.enabled
-    early = EarlyDedup(stage) if dedup else None
+    early = EarlyDedup(stage, [u.index for u in todo]) if dedup else None
     start, cpu = time.perf_counter(), time.process_time()
     try:
         markers = run_units(
@@ -811,6 +847,7 @@ def ingest(
         )
         process_wall = time.perf_counter() - start
         supervise = time.process_time() - cpu  # this process while the children worked
+        early_cpu = early.cpu() if early is not None else 0.0  # rewrites ahead, so far
         start, cpu = time.perf_counter(), time.process_time()
         rows = {m["unit"]: m.pop("rows") for m in markers}
         staged.update((m["unit"], m) for m in markers)
@@ -838,10 +875,10 @@ def ingest(
     shutil.rmtree(stage, ignore_errors=True)
     timings = merged_counters(out, final)
     timings["wall_process"] = process_wall
-    early_cpu = early.cpu if early is not None else 0.0  # rewrites ahead, during the units
     timings["supervise"] = supervise - early_cpu
     timings["wall_commit"] = time.perf_counter() - start
-    # dedup, links, manifest (this process) and the rewrites (in children, from their markers)
+    # dedup, links, manifest (this process), the rewrites (in children, from their markers)
+    # and those done ahead (this process: after the units, in the time measured here)
     timings["commit"] = timings.get("commit", 0.0) + time.process_time() - cpu + early_cpu
     manifest["timings"] = timings
     return manifest

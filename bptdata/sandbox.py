@@ -120,13 +120,30 @@ def _fresh_stdio() -> None:
                     pass
 
 
+def _flush_stdio() -> None:
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            if stream is not None:
+                stream.flush()
+        except Exception:  # a closed or broken stream is not the call's failure
+            pass
+
+
 def _serve(conn, parent_end, max_memory_mb: int, preload: tuple[str, ...], shared) -> None:
     import importlib
 
     parent_end.close()  # else the pipe never reports EOF when the parent closes or dies
+    own = conn.fileno()
     for box in list(_ALL_BOXES):  # nor those of this process's other children
-        if box._conn is not None:
-            box._conn.close()
+        other = box._conn
+        if other is None or other.closed:
+            continue
+        if other.fileno() == own:  # a number the parent had closed, reused by this pipe
+            continue  # (cannot happen while the parent closes under _START_LOCK; kept safe)
+        try:
+            other.close()
+        except OSError:
+            pass
     try:
         _fresh_stdio()
     except Exception:  # best effort: the old streams still work unless a lock was caught
@@ -162,7 +179,8 @@ def _serve(conn, parent_end, max_memory_mb: int, preload: tuple[str, ...], share
                 msg = ("error", "MemoryError: over the memory limit")
             except BaseException as exc:  # report everything, keep serving
                 msg = ("error", f"{type(exc).__name__}: {exc}")
-            try:
+            _flush_stdio()  # what the call printed is out before its result (and the child's
+            try:  # end, which the parent's exit may cut short: daemons are terminated)
                 conn.send(msg)
             except Exception as exc:  # an unpicklable result
                 try:
@@ -232,7 +250,7 @@ class Sandbox:
             if self._proc.is_alive():
                 self._proc.kill()
             self._proc.join(5)
-            self._conn.close()
+            _close_conn(self._conn)
             self._proc = self._conn = None
             self.restarts += 1
 
@@ -243,7 +261,7 @@ class Sandbox:
         child is gone within milliseconds; multiprocessing reaps it at the next start or exit).
         """
         if self._proc is not None:
-            self._conn.close()  # closing twice is harmless
+            _close_conn(self._conn)  # closing twice is harmless
             if wait:
                 self._proc.join(1)
                 if self._proc.is_alive():
@@ -362,6 +380,18 @@ class Sandbox:
             return Outcome("error", detail=value), step()
 
 
+def _close_conn(conn) -> None:
+    """Close a parent-side pipe end with no fork in between (forks hold ``_START_LOCK``).
+
+    ``Connection.close`` closes the descriptor and then forgets its number; a child forked
+    between the two (from another thread) would close that number again, which by then may be
+    its own new pipe: it died at start-up and the unit failed (about one run in ten with 3
+    workers and files that crash their child).
+    """
+    with _START_LOCK:
+        conn.close()
+
+
 _SANDBOXES: dict[tuple, Sandbox] = {}  # get_sandbox's, by (pid, thread, settings)
 _ALL_BOXES: weakref.WeakSet = weakref.WeakSet()  # every Sandbox of this process
 _POOLS: dict[tuple, SandboxPool] = {}  # sandbox_pool's, by (pid, name, settings)
@@ -432,7 +462,7 @@ class SandboxPool:
             boxes, self._all, self._idle = self._all, [], []
         for box in boxes:  # every child sees EOF first, so that they exit side by side
             if box._conn is not None:
-                box._conn.close()
+                _close_conn(box._conn)
         for box in boxes:
             box.close(wait)
         self._stopping.clear()

@@ -206,3 +206,98 @@ def test_rewrites_ahead_of_the_commit_give_the_same_bytes(tmp_path, monkeypatch)
     monkeypatch.setattr(I.EarlyDedup, "take", real_take)
     ingest([src], tmp_path / "two", pipe, workers=2)
     assert dataset_bytes(tmp_path / "two") == ahead
+
+
+def test_rows_that_grow_before_a_rewrite_starts_are_rewritten_once(tmp_path, monkeypatch):
+    """Unit 9 holds copies of units 1-4's meshes; while its first rewrite runs, three more
+    units finish: the queued rewrite takes all their rows at once (two rewrites, not four)."""
+    import threading
+
+    import bptdata.ingest as I
+
+    calls, gate = [], threading.Event()
+
+    def rewrite(where, stage, i, marker, dup_rows, seen):
+        calls.append((i, [j for j, _ in dup_rows]))
+        gate.wait(10)
+        return {"unit": i, "shard": None, "rejects": [], "counters": {}}
+
+    monkeypatch.setattr(I, "_rewrite_unit", rewrite)
+    early = I.EarlyDedup(tmp_path)
+    try:
+
+        def add(unit, uids):
+            rows = [(u, f"{unit}/{u}.obj") for u in uids]
+            early.add({"unit": unit, "rows": rows, "counters": {}, "shard": None})
+
+        add(9, ["a", "b", "c", "d"])
+        add(1, ["a"])  # unit 9 loses row 0: its first rewrite starts, and waits
+        deadline = time.monotonic() + 10
+        while not calls and time.monotonic() < deadline:
+            time.sleep(0.01)
+        for unit, uid in [(2, "b"), (3, "c"), (4, "d")]:
+            add(unit, [uid])
+        gate.set()
+        assert early.take(9, {0, 1, 2, 3}) is not None
+        assert early.take(9, {0}) is None  # superseded
+        assert calls == [(9, [0]), (9, [0, 1, 2, 3])]
+    finally:
+        gate.set()
+        early.close()
+
+
+def test_timings_of_a_slow_rewrite_ahead_add_up(tmp_path, monkeypatch):
+    """A rewrite ahead that runs past the units: its CPU counted once, in ``commit``."""
+    import bptdata.ingest as I
+
+    src = tmp_path / "in"
+    src.mkdir()
+    import trimesh
+
+    x = trimesh.creation.box(extents=[1, 2, 3])
+    for unit, pad in [(0, 0), (1, 20_000)]:  # unit 1 runs first; unit 0 then makes its dup
+        for part, mesh in zip("ab", (x, trimesh.creation.icosphere(unit + 1))):
+            (src / f"u{unit}{part}.obj").write_text("#" * pad + "\n" + mesh.export(file_type="obj"))
+    pipe = tmp_path / "p.toml"
+    pipe.write_text(PIPELINE)
+    real = I._rewrite_unit
+
+    def slow(*args):
+        end = time.thread_time() + 0.5  # CPU, in the rewrite's thread
+        while time.thread_time() < end:
+            pass
+        return real(*args)
+
+    monkeypatch.setattr(I, "_rewrite_unit", slow)
+    cpu = time.process_time()
+    m = ingest([src], tmp_path / "out", pipe, workers=1)
+    cpu = time.process_time() - cpu
+    t = m["timings"]
+    assert m["counts"]["reasons"] == {"duplicate": 1}
+    assert t["supervise"] >= 0 and t["commit"] >= 0.5
+    assert t["supervise"] + t["commit"] <= cpu + 0.05  # nothing counted twice
+
+
+def test_rewrites_ahead_are_capped_while_lower_units_run(tmp_path, monkeypatch):
+    """Unit 9's rows grow four times while unit 1 (below it) still runs: two rewrites ahead,
+    then one when unit 1 is done, with all four rows."""
+    import bptdata.ingest as I
+
+    calls = []
+
+    def rewrite(where, stage, i, marker, dup_rows, seen):
+        calls.append((i, [j for j, _ in dup_rows]))
+        return {"unit": i, "shard": None, "rejects": [], "counters": {}}
+
+    monkeypatch.setattr(I, "_rewrite_unit", rewrite)
+    early = I.EarlyDedup(tmp_path, todo=[1, 2, 3, 4, 5, 9])
+    try:
+        for unit, uids in [(9, "abcd"), (2, "a"), (3, "b"), (4, "c"), (5, "d"), (1, "")]:
+            rows = [(u, f"{unit}/{u}.obj") for u in uids]
+            early.add({"unit": unit, "rows": rows, "counters": {}, "shard": None})
+            if 9 in early.jobs:
+                early.jobs[9].result(10)  # each rewrite done before the next unit finishes
+        assert early.take(9, {0, 1, 2, 3}) is not None
+        assert calls == [(9, [0]), (9, [0, 1]), (9, [0, 1, 2, 3])]
+    finally:
+        early.close()

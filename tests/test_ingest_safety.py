@@ -215,6 +215,45 @@ def test_sandbox_survives_crash_hang_and_error():
         box.close()
 
 
+def test_a_child_starts_beside_a_siblings_stale_pipe_number():
+    """A sibling's pipe end whose number was closed and then reused by the new child's own pipe
+    (the state a fork from another thread could see): the child must not close it again."""
+    a, b = Sandbox(), Sandbox()
+    try:
+        assert a.call(_add, (1, 1), 10).value == 2
+        stale = a._conn.fileno()
+        os.close(stale)  # behind the Connection's back: it still holds the number
+        assert b.call(_add, (2, 3), 10).value == 5  # its pipe likely took that number
+        assert b.call(_add, (3, 4), 10).value == 7
+    finally:
+        a._conn._handle = None  # it is b's descriptor now: not a's to close
+        a._proc.kill()
+        a._proc.join(5)
+        a._proc = a._conn = None
+        b.close()
+
+
+def test_pipe_ends_close_under_the_fork_lock(monkeypatch):
+    """No fork can come between closing a child's pipe end and forgetting its number."""
+    from multiprocessing.connection import Connection
+
+    from bptdata import sandbox as S
+
+    held = []
+    real_close = Connection.close
+
+    def close(self):
+        held.append(S._START_LOCK.locked())
+        real_close(self)
+
+    box = Sandbox()
+    assert box.call(_add, (1, 1), 10).value == 2
+    monkeypatch.setattr(Connection, "close", close)
+    assert box.call(_abort, (), 10).status == "crashed"  # the crash closes the old pipe
+    box.close()
+    assert held and all(held)
+
+
 def test_sandbox_memory_limit():
     box = Sandbox(max_memory_mb=1024)
     try:
@@ -478,6 +517,9 @@ def test_child_output_follows_the_parents_streams(tmp_path):
         from bptdata.sandbox import Sandbox
         sys.stdout = open({str(log)!r}, "w")
         Sandbox().call(print, ("from the child",), 30)
+        # there when the call returns, not when the child exits (which the parent's exit
+        # may cut short)
+        assert open({str(log)!r}).read() == "from the child\\n"
         """
     )
     assert redirected.returncode == 0, redirected.stderr
