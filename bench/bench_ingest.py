@@ -73,12 +73,11 @@ def run(srcs: list[Path], workers: int, pipeline: str = "default") -> dict:
     return {**t, "wall": wall, "cpu": cpu, "files": files, "kept": m["counts"]["kept"]}
 
 
-def reference_load(srcs: list[Path]) -> float:
+def reference_load(files: list[str]) -> float:
     """CPU seconds of the reference's load call, ``trimesh.load(path, force="mesh",
-    process=False)`` (the authors' ``load_process_mesh``), over the artist files of ``srcs``."""
+    process=False)`` (the authors' ``load_process_mesh``), over ``files``."""
     import trimesh
 
-    files = [p for src in srcs for p in sorted(Path(src).rglob("*")) if p.is_file()]
     start = time.process_time()
     for p in files:
         try:
@@ -100,6 +99,17 @@ def _work(files: list[str], pipeline: str, taken) -> None:
         if k >= len(files):
             return
         process_file(files[k], cfg)
+
+
+def loaded_files(srcs: list[Path], pipeline: str) -> list[str]:
+    """The files ingest hands to ``process_file`` (discovered, not rejected on discovery)."""
+    from bptdata.ingest import discover
+    from bptdata.pipeline import load_pipeline
+
+    cfg = load_pipeline(pipeline)
+    roots = [os.path.abspath(s) for s in srcs]
+    items, _ = discover(roots, cfg.discover, cfg.load.max_file_bytes)
+    return [os.path.join(roots[ri], rel) for ri, rel, reason, _ in items if not reason]
 
 
 def bare_split(files: list[str], parts: int, pipeline: str) -> float:
@@ -145,14 +155,17 @@ def main() -> None:
         if args.copies > 1:  # copies, not links: safe loading refuses links out of a root
             srcs = [shutil.copytree(src, copies / f"copy-{k}") for k in range(args.copies)]
         run(srcs, 1, args.pipeline)  # warm the page cache and the imports
-        files = [str(p) for src in srcs for p in sorted(Path(src).rglob("*")) if p.is_file()]
+        files = loaded_files(srcs, args.pipeline)
         best, walls, bare = {}, {1: [], 2: []}, {1: [], 2: []}
+        kids_rss = None
         for _ in range(args.repeat):
             for w in (1, 2):  # alternated, so both see the same load from other jobs
                 r = run(srcs, w, args.pipeline)
                 walls[w].append(r["wall"])
                 if w not in best or r["wall"] < best[w]["wall"]:
                     best[w] = r
+            if kids_rss is None:  # the sandbox children's, before any bare process ran
+                kids_rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
             for w in (1, 2):  # and the host's ceiling, in the same minutes
                 bare[w].append(bare_split(files, w, args.pipeline))
     finally:
@@ -185,7 +198,7 @@ def main() -> None:
         f"scene flattening included, {1000 * (outside + flatten) / n:.2f} ms "
         f"= {(outside + flatten) / r['parse']:.2f}x"
     )
-    ref = min(reference_load(srcs) for _ in range(2))
+    ref = min(reference_load(files) for _ in range(2))
     total = outside + r["load"]
     print(
         f"  for comparison: the reference's trimesh.load(force='mesh') {1000 * ref / n:.2f} ms a "
@@ -210,8 +223,10 @@ def main() -> None:
     )
     print(f"wall over the runs (this host's noise): {spread}")
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    print(f"peak memory (max RSS): main process {own:.0f} MiB, largest child {kids:.0f} MiB")
+    print(
+        f"peak memory (max RSS): main process {own:.0f} MiB, largest sandbox child "
+        f"{kids_rss:.0f} MiB (of the first runs)"
+    )
 
 
 if __name__ == "__main__":
