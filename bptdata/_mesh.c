@@ -1,4 +1,5 @@
-/* Fast paths of bptdata.quantize.preprocess and of bptdata.metrics' per-mesh measures, in C.
+/* Fast paths of bptdata.quantize.preprocess and of bptdata.metrics' per-mesh measures, in C
+ * (and the glTF header index of bptdata.load's face-count precheck, at the end).
  *
  * Same results as the numpy reference, bit for bit: the same IEEE-754 double operations in the
  * same order (build with -ffp-contract=off, no fast-math), numpy's pairwise summation reproduced
@@ -749,6 +750,343 @@ done:
     return result;
 }
 
+/* ---------------------------------------------------------------- glTF header index */
+
+/* The parts of a glTF JSON document that bptdata.load._gltf_faces reads (accessor counts,
+ * mesh primitives' indices and POSITION, node meshes and children, scene nodes), without
+ * building the rest: json.loads makes a Python object of every number and string of the
+ * header, which costs more than the count itself on small files. The whole text is checked
+ * against the JSON grammar. Anything the Python path would read differently is declined
+ * (None, and the caller runs json.loads): non-ASCII or control bytes in strings, NaN and
+ * Infinity, escapes in the keys of the objects read, a read key given twice, a read field of
+ * another type than an integer (or null for indices, POSITION and mesh), integers of more
+ * than 18 digits, nesting deeper than 200. */
+
+typedef struct {
+    const unsigned char *p, *end;
+    int depth;
+} Json;
+
+static void j_ws(Json *j) {
+    while (j->p < j->end && (*j->p == ' ' || *j->p == '\t' || *j->p == '\n' || *j->p == '\r'))
+        j->p++;
+}
+
+static int j_hex(unsigned char c) {
+    return (c >= '0' && c <= '9') || (c >= 'a' && c <= 'f') || (c >= 'A' && c <= 'F');
+}
+
+/* a string at '"': its body (without quotes) in s, n; esc set when it holds an escape */
+static int j_string(Json *j, const unsigned char **s, Py_ssize_t *n, int *esc) {
+    if (j->p >= j->end || *j->p != '"') return 0;
+    const unsigned char *start = ++j->p;
+    *esc = 0;
+    while (j->p < j->end) {
+        unsigned char c = *j->p;
+        if (c == '"') {
+            *s = start;
+            *n = j->p - start;
+            j->p++;
+            return 1;
+        }
+        if (c < 0x20 || c >= 0x80) return 0;
+        if (c == '\\') {
+            *esc = 1;
+            if (++j->p >= j->end) return 0;
+            c = *j->p;
+            if (c == 'u') {
+                for (int k = 0; k < 4; k++)
+                    if (++j->p >= j->end || !j_hex(*j->p)) return 0;
+            } else if (!(c == '"' || c == '\\' || c == '/' || c == 'b' || c == 'f' || c == 'n' ||
+                         c == 'r' || c == 't')) {
+                return 0;
+            }
+        }
+        j->p++;
+    }
+    return 0;
+}
+
+/* a number; *kind 1: an integer (value in *v), 2: an integer of more than 18 digits, 0: not */
+static int j_number(Json *j, int *kind, i64 *v) {
+    const unsigned char *p = j->p, *e = j->end;
+    int neg = 0, digits = 0;
+    i64 val = 0;
+    if (p < e && *p == '-') neg = 1, p++;
+    if (p >= e) return 0;
+    if (*p == '0') {
+        p++, digits = 1;
+    } else if (*p >= '1' && *p <= '9') {
+        while (p < e && *p >= '0' && *p <= '9') {
+            if (digits < 18) val = 10 * val + (*p - '0');
+            digits++, p++;
+        }
+    } else {
+        return 0;
+    }
+    *kind = digits > 18 ? 2 : 1;
+    if (p < e && *p == '.') {
+        if (++p >= e || !(*p >= '0' && *p <= '9')) return 0;
+        while (p < e && *p >= '0' && *p <= '9') p++;
+        *kind = 0;
+    }
+    if (p < e && (*p == 'e' || *p == 'E')) {
+        p++;
+        if (p < e && (*p == '+' || *p == '-')) p++;
+        if (p >= e || !(*p >= '0' && *p <= '9')) return 0;
+        while (p < e && *p >= '0' && *p <= '9') p++;
+        *kind = 0;
+    }
+    *v = neg ? -val : val;
+    j->p = p;
+    return 1;
+}
+
+static int j_literal(Json *j, const char *lit) {
+    size_t n = strlen(lit);
+    if ((size_t)(j->end - j->p) < n || memcmp(j->p, lit, n) != 0) return 0;
+    j->p += n;
+    return 1;
+}
+
+/* any value, checked and passed over */
+static int j_skip(Json *j) {
+    j_ws(j);
+    if (j->p >= j->end) return 0;
+    unsigned char c = *j->p;
+    if (c == '"') {
+        const unsigned char *s;
+        Py_ssize_t n;
+        int esc;
+        return j_string(j, &s, &n, &esc);
+    }
+    if (c == '{' || c == '[') {
+        unsigned char close = c == '{' ? '}' : ']';
+        if (++j->depth > 200) return 0;
+        j->p++;
+        j_ws(j);
+        if (j->p < j->end && *j->p == close) {
+            j->p++, j->depth--;
+            return 1;
+        }
+        for (;;) {
+            if (c == '{') {
+                const unsigned char *s;
+                Py_ssize_t n;
+                int esc;
+                j_ws(j);
+                if (!j_string(j, &s, &n, &esc)) return 0;
+                j_ws(j);
+                if (j->p >= j->end || *j->p != ':') return 0;
+                j->p++;
+            }
+            if (!j_skip(j)) return 0;
+            j_ws(j);
+            if (j->p >= j->end) return 0;
+            if (*j->p == ',') {
+                j->p++;
+                continue;
+            }
+            if (*j->p != close) return 0;
+            j->p++, j->depth--;
+            return 1;
+        }
+    }
+    if (c == 't') return j_literal(j, "true");
+    if (c == 'f') return j_literal(j, "false");
+    if (c == 'n') return j_literal(j, "null");
+    int kind;
+    i64 v;
+    return j_number(j, &kind, &v);
+}
+
+/* the reader of one key's value inside an object: returns 1 (read), 0 (declined, or bad JSON),
+ * -1 (a Python error is set) */
+typedef int (*j_field)(Json *j, const unsigned char *key, Py_ssize_t n, PyObject *out);
+
+static int key_is(const unsigned char *key, Py_ssize_t n, const char *name) {
+    return (Py_ssize_t)strlen(name) == n && memcmp(key, name, n) == 0;
+}
+
+/* an object at '{', each key given to field (which passes over keys it does not read); a key
+ * read twice is declined (json.loads keeps the last, the readers here the first) */
+static int j_object(Json *j, j_field field, PyObject *out) {
+    j_ws(j);
+    if (j->p >= j->end || *j->p != '{') return 0;
+    if (++j->depth > 200) return 0;
+    j->p++;
+    j_ws(j);
+    if (j->p < j->end && *j->p == '}') {
+        j->p++, j->depth--;
+        return 1;
+    }
+    for (;;) {
+        const unsigned char *key;
+        Py_ssize_t n;
+        int esc, r;
+        j_ws(j);
+        if (!j_string(j, &key, &n, &esc) || esc) return 0;
+        j_ws(j);
+        if (j->p >= j->end || *j->p != ':') return 0;
+        j->p++;
+        j_ws(j);
+        r = field(j, key, n, out);
+        if (r <= 0) return r;
+        j_ws(j);
+        if (j->p >= j->end) return 0;
+        if (*j->p == ',') {
+            j->p++;
+            continue;
+        }
+        if (*j->p != '}') return 0;
+        j->p++, j->depth--;
+        return 1;
+    }
+}
+
+/* an integer (or null, where allow_null) into out[name]; a key given twice is declined */
+static int j_int_into(Json *j, PyObject *out, const char *name, int allow_null) {
+    if (PyDict_GetItemString(out, name) != NULL) return 0;
+    PyObject *val;
+    if (allow_null && j->p < j->end && *j->p == 'n') {
+        if (!j_literal(j, "null")) return 0;
+        val = Py_NewRef(Py_None);
+    } else {
+        int kind;
+        i64 v;
+        if (j->p >= j->end || !(*j->p == '-' || (*j->p >= '0' && *j->p <= '9'))) return 0;
+        if (!j_number(j, &kind, &v) || kind != 1) return 0;
+        val = PyLong_FromLongLong(v);
+        if (!val) return -1;
+    }
+    int r = PyDict_SetItemString(out, name, val);
+    Py_DECREF(val);
+    return r < 0 ? -1 : 1;
+}
+
+/* an array at '[' of elements read by element(j, list) */
+typedef int (*j_element)(Json *j, PyObject *list);
+
+static int j_array_into(Json *j, PyObject *out, const char *name, j_element element) {
+    if (PyDict_GetItemString(out, name) != NULL) return 0;
+    if (j->p >= j->end || *j->p != '[') return 0;
+    if (++j->depth > 200) return 0;
+    PyObject *list = PyList_New(0);
+    if (!list) return -1;
+    int r = PyDict_SetItemString(out, name, list);
+    Py_DECREF(list);
+    if (r < 0) return -1;
+    j->p++;
+    j_ws(j);
+    if (j->p < j->end && *j->p == ']') {
+        j->p++, j->depth--;
+        return 1;
+    }
+    for (;;) {
+        j_ws(j);
+        r = element(j, list);
+        if (r <= 0) return r;
+        j_ws(j);
+        if (j->p >= j->end) return 0;
+        if (*j->p == ',') {
+            j->p++;
+            continue;
+        }
+        if (*j->p != ']') return 0;
+        j->p++, j->depth--;
+        return 1;
+    }
+}
+
+static int el_int(Json *j, PyObject *list) {
+    int kind;
+    i64 v;
+    if (j->p >= j->end || !(*j->p == '-' || (*j->p >= '0' && *j->p <= '9'))) return 0;
+    if (!j_number(j, &kind, &v) || kind != 1) return 0;
+    PyObject *val = PyLong_FromLongLong(v);
+    if (!val) return -1;
+    int r = PyList_Append(list, val);
+    Py_DECREF(val);
+    return r < 0 ? -1 : 1;
+}
+
+/* an object element read by field, appended as a dict */
+static int el_object(Json *j, PyObject *list, j_field field) {
+    PyObject *d = PyDict_New();
+    if (!d) return -1;
+    int r = PyList_Append(list, d);
+    Py_DECREF(d);
+    if (r < 0) return -1;
+    return j_object(j, field, d);
+}
+
+static int f_accessor(Json *j, const unsigned char *k, Py_ssize_t n, PyObject *out) {
+    if (key_is(k, n, "count")) return j_int_into(j, out, "count", 0);
+    return j_skip(j);
+}
+static int f_attributes(Json *j, const unsigned char *k, Py_ssize_t n, PyObject *out) {
+    if (key_is(k, n, "POSITION")) return j_int_into(j, out, "POSITION", 1);
+    return j_skip(j);
+}
+static int f_primitive(Json *j, const unsigned char *k, Py_ssize_t n, PyObject *out) {
+    if (key_is(k, n, "indices")) return j_int_into(j, out, "indices", 1);
+    if (key_is(k, n, "attributes")) {
+        if (PyDict_GetItemString(out, "attributes") != NULL) return 0;
+        PyObject *d = PyDict_New();
+        if (!d) return -1;
+        int r = PyDict_SetItemString(out, "attributes", d);
+        Py_DECREF(d);
+        return r < 0 ? -1 : j_object(j, f_attributes, d);
+    }
+    return j_skip(j);
+}
+static int el_primitive(Json *j, PyObject *list) { return el_object(j, list, f_primitive); }
+static int f_mesh(Json *j, const unsigned char *k, Py_ssize_t n, PyObject *out) {
+    if (key_is(k, n, "primitives")) return j_array_into(j, out, "primitives", el_primitive);
+    return j_skip(j);
+}
+static int f_node(Json *j, const unsigned char *k, Py_ssize_t n, PyObject *out) {
+    if (key_is(k, n, "mesh")) return j_int_into(j, out, "mesh", 1);
+    if (key_is(k, n, "children")) return j_array_into(j, out, "children", el_int);
+    return j_skip(j);
+}
+static int f_scene(Json *j, const unsigned char *k, Py_ssize_t n, PyObject *out) {
+    if (key_is(k, n, "nodes")) return j_array_into(j, out, "nodes", el_int);
+    return j_skip(j);
+}
+static int el_accessor(Json *j, PyObject *list) { return el_object(j, list, f_accessor); }
+static int el_mesh(Json *j, PyObject *list) { return el_object(j, list, f_mesh); }
+static int el_node(Json *j, PyObject *list) { return el_object(j, list, f_node); }
+static int el_scene(Json *j, PyObject *list) { return el_object(j, list, f_scene); }
+
+static int f_top(Json *j, const unsigned char *k, Py_ssize_t n, PyObject *out) {
+    if (key_is(k, n, "accessors")) return j_array_into(j, out, "accessors", el_accessor);
+    if (key_is(k, n, "meshes")) return j_array_into(j, out, "meshes", el_mesh);
+    if (key_is(k, n, "nodes")) return j_array_into(j, out, "nodes", el_node);
+    if (key_is(k, n, "scenes")) return j_array_into(j, out, "scenes", el_scene);
+    return j_skip(j);
+}
+
+static PyObject *py_gltf_index(PyObject *self, PyObject *arg) {
+    Py_buffer b;
+    if (PyObject_GetBuffer(arg, &b, PyBUF_SIMPLE) < 0) return NULL;
+    Json j = {(const unsigned char *)b.buf, (const unsigned char *)b.buf + b.len, 0};
+    PyObject *doc = PyDict_New();
+    int r = doc ? 1 : -1;
+    if (r > 0) {
+        r = j_object(&j, f_top, doc);
+        if (r > 0) {
+            j_ws(&j);
+            if (j.p != j.end) r = 0;  /* anything after the document */
+        }
+    }
+    PyBuffer_Release(&b);
+    if (r > 0) return doc;
+    Py_XDECREF(doc);
+    if (r < 0) return NULL;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"preprocess", py_preprocess, METH_VARARGS,
      "preprocess(vertices, faces, bits, sort_cell, drop_duplicate_faces, scale2, eps)\n"
@@ -758,6 +1096,9 @@ static PyMethodDef methods[] = {
      "metrics(vertices, faces, raw_vertices, 1 - flat_tol, lattice_tol, min_levels)\n"
      "-> dict of the core measures or None (input not taken); vertices (V, 3) int16, faces\n"
      "(F, 3) int32, raw_vertices (V0, 3) float64, C-contiguous."},
+    {"gltf_index", py_gltf_index, METH_O,
+     "gltf_index(json_bytes) -> a dict of the parts of a glTF document that\n"
+     "bptdata.load._gltf_faces reads, or None (declined: use json.loads)."},
     {"closest_distances", py_closest_distances, METH_VARARGS,
      "closest_distances(points, triangles, index) -> float64 bytes (N * k): the distance of\n"
      "points[i] to triangles[index[i, j]]; points (N, 3), triangles (T, 3, 3) float64,\n"

@@ -8,6 +8,7 @@ geometry's vertices, and a transform that mirrors flips the winding of its faces
 from __future__ import annotations
 
 import io
+import json
 import os
 import time
 from dataclasses import dataclass
@@ -15,6 +16,11 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 from trimesh import transformations
+
+try:
+    from . import _mesh  # the C fast path of the glTF header's face count
+except ImportError:  # built without a C compiler: json.loads does it
+    _mesh = None
 
 _IDENTITY4 = np.eye(4)
 #: formats trimesh unpacks (zip, bz2, tar.gz, tar.bz2): read from the path, not from bytes
@@ -253,6 +259,20 @@ def _gltf_faces(doc: dict) -> int:
     return total
 
 
+def _gltf_doc(text: bytes) -> dict:
+    """The parts of a glTF JSON header :func:`_gltf_faces` reads.
+
+    In C where built (``bptdata._mesh.gltf_index``: it builds only those parts, a tenth of
+    ``json.loads``'s cost on the artist corpus, and declines what the two could read
+    differently), else, or when declined, the whole document with ``json.loads``.
+    """
+    if _mesh is not None:
+        doc = _mesh.gltf_index(text)
+        if doc is not None:
+            return doc
+    return json.loads(text)
+
+
 def _open(path: str, data: bytes | None):
     """The file, or its bytes already read, as a binary file object."""
     return open(path, "rb") if data is None else io.BytesIO(data)
@@ -268,7 +288,6 @@ def precheck_faces(path: str | os.PathLike, data: bytes | None = None) -> int | 
     huge: refused before trimesh sees it (its loader would stop at an iteration limit, or
     spend a long time on it).
     """
-    import json
     import struct
 
     path = os.fspath(path)
@@ -295,13 +314,13 @@ def precheck_faces(path: str | os.PathLike, data: bytes | None = None) -> int | 
                 return _off_faces(head)
             if name.endswith(".gltf"):
                 fh.seek(0)
-                return _gltf_faces(json.loads(fh.read()))
+                return _gltf_faces(_gltf_doc(fh.read()))
             if name.endswith(".glb"):
                 if len(head) < 20 or head[:4] != b"glTF":
                     return None
                 length = struct.unpack("<I", head[12:16])[0]
                 fh.seek(20)
-                return _gltf_faces(json.loads(fh.read(length)))
+                return _gltf_faces(_gltf_doc(fh.read(length)))
     except (OSError, ValueError, struct.error, AttributeError, TypeError):
         return None
     return None

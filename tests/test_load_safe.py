@@ -66,7 +66,10 @@ def test_resolver_reads_inside(folder):
     assert r.refused == ["../../secret.txt"]  # namespaced resolvers share the record
 
 
-def test_precheck_faces(tmp_path):
+@pytest.mark.parametrize("native", [True, False])
+def test_precheck_faces(tmp_path, monkeypatch, native):
+    if not native:
+        monkeypatch.setattr(load_mod, "_mesh", None)
     sphere = trimesh.creation.icosphere(subdivisions=2)  # 320 faces
     for ext in ["stl", "ply", "off", "obj", "glb"]:
         p = tmp_path / f"s.{ext}"
@@ -217,7 +220,12 @@ def _hostile_graphs(tmp_path) -> dict:
     return paths
 
 
-def test_hostile_node_graphs_refused_from_the_header(tmp_path):
+@pytest.mark.parametrize("native", [True, False])
+def test_hostile_node_graphs_refused_from_the_header(tmp_path, monkeypatch, native):
+    if not native:  # the header read by json.loads, as without the C extension
+        monkeypatch.setattr(load_mod, "_mesh", None)
+    elif load_mod._mesh is None:
+        pytest.skip("C fast path (bptdata._mesh) not built")
     for name, p in _hostile_graphs(tmp_path).items():
         with pytest.raises(LoadError) as exc:
             load_mesh_safe(p, max_faces=500_000)

@@ -6,6 +6,7 @@ not depend on whether the extension was built.
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -179,3 +180,187 @@ def test_whole_corpus_matches():
             assert same_float(a, decimation_residual(q.vertices, q.faces)), p
         n += 1
     assert n > 250
+
+
+# ---------------------------------------------------------------- the glTF header index
+
+READ = {  # the fields bptdata.load._gltf_faces reads, by object kind
+    "top": {"accessors": "accessor", "meshes": "mesh", "nodes": "node", "scenes": "scene"},
+    "accessor": {"count": "int"},
+    "mesh": {"primitives": "primitive"},
+    "primitive": {"indices": "int|null", "attributes": "attributes"},
+    "attributes": {"POSITION": "int|null"},
+    "node": {"mesh": "int|null", "children": "ints"},
+    "scene": {"nodes": "ints"},
+}
+
+
+def project(doc, kind="top"):
+    """What gltf_index keeps of a json.loads document (the same shapes, read fields only)."""
+    out = {}
+    for key, what in READ[kind].items():
+        if key not in doc:
+            continue
+        val = doc[key]
+        if what in READ:
+            out[key] = (
+                [project(v, what) for v in val]
+                if kind == "top" or what in ("primitive",)
+                else project(val, what)
+            )
+        else:
+            out[key] = val
+    return out
+
+
+def _index():
+    from bptdata import _mesh
+
+    return _mesh.gltf_index
+
+
+scalars = st.one_of(
+    st.integers(-(10**20), 10**20),
+    st.floats(allow_nan=False, allow_infinity=False),
+    st.booleans(),
+    st.none(),
+    st.text(max_size=6),
+)
+json_values = st.recursive(
+    scalars,
+    lambda kids: (
+        st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=6), kids, max_size=4)
+    ),
+    max_leaves=12,
+)
+ints = st.integers(-3, 1 << 40)
+
+
+def fields(read: dict, canonical: bool):
+    """A dict with some of ``read``'s keys (canonical values, or anything) and other keys."""
+
+    def value(what):
+        if what == "int":
+            return ints
+        if what == "int|null":
+            return ints | st.none()
+        if what == "ints":
+            return st.lists(ints, max_size=5)
+        if what == "attributes":
+            return fields(READ["attributes"], canonical)
+        return st.lists(fields(READ[what], canonical), max_size=4)
+
+    known = st.fixed_dictionaries(
+        {},
+        optional={k: (value(w) if canonical else value(w) | json_values) for k, w in read.items()},
+    )
+    # other keys: printable ASCII that JSON writes as it is (an escaped key is declined)
+    plain = st.characters(min_codepoint=0x20, max_codepoint=0x7E, exclude_characters='"\\')
+    names = st.text(plain, max_size=8).filter(lambda k: k not in read)
+    other = st.dictionaries(names, json_values, max_size=3)
+    return st.tuples(known, other).map(lambda ko: {**ko[1], **ko[0]})
+
+
+def dumps(doc, style):
+    indent, ascii_only = style
+    return json.dumps(doc, indent=indent, ensure_ascii=ascii_only).encode()
+
+
+styles = st.tuples(st.sampled_from([None, 0, 2]), st.booleans())
+
+
+@needs_c
+@settings(max_examples=400, deadline=None)
+@given(fields(READ["top"], canonical=True), styles)
+def test_gltf_index_reads_canonical_headers_as_json_does(doc, style):
+    text = dumps(doc, style)
+    got = _index()(text)
+    ascii_text = all(b < 0x80 for b in text)
+    if ascii_text:  # every canonical ASCII header is taken, not declined
+        assert got is not None, text
+    if got is not None:
+        assert got == project(json.loads(text))
+
+
+@needs_c
+@settings(max_examples=400, deadline=None)
+@given(fields(READ["top"], canonical=False), styles)
+def test_gltf_index_declines_what_it_would_read_otherwise(doc, style):
+    text = dumps(doc, style)
+    got = _index()(text)
+    if got is not None:
+        assert got == project(json.loads(text))
+
+
+@needs_c
+@settings(max_examples=400, deadline=None)
+@given(fields(READ["top"], canonical=True), st.data())
+def test_gltf_index_never_takes_broken_json(doc, data):
+    text = bytearray(dumps(doc, (None, True)))
+    for _ in range(data.draw(st.integers(1, 3))):
+        k = data.draw(st.integers(0, len(text)))
+        op = data.draw(st.sampled_from(["drop", "insert", "replace"]))
+        byte = data.draw(st.sampled_from(b'{}[],:"\\ 0-1e.tnfx\x00\xff'))
+        if op == "drop" and k < len(text):
+            del text[k]
+        elif op == "insert":
+            text.insert(k, byte)
+        elif k < len(text):
+            text[k] = byte
+    text = bytes(text)
+    got = _index()(text)
+    try:
+        ref = json.loads(text)
+    except ValueError:  # JSONDecodeError, UnicodeDecodeError
+        assert got is None, text
+        return
+    if got is not None:
+        assert isinstance(ref, dict) and got == project(ref)
+
+
+@needs_c
+def test_gltf_index_edge_cases():
+    index = _index()
+    assert index(
+        b'{"nodes": [{"mesh": 0, "children": [1, 2]}], "x": {"y": [1.5, "\\u00e9"]}} '
+    ) == {"nodes": [{"mesh": 0, "children": [1, 2]}]}
+    declined = [
+        b'{"accessors": [{"count": 3.0}]}',  # a float where an integer is read
+        b'{"accessors": [{"count": 3, "count": 4}]}',  # json.loads keeps the last
+        b'{"accessors": [{"co\\u0075nt": 3}]}',  # an escaped key may be a read one
+        b'{"nodes": [{"children": [true]}]}',  # True is an int to Python
+        b'{"x": NaN}',  # Python's json takes it; JSON does not
+        b'{"name": "W\xc3\xbcrfel"}',  # non-ASCII: left to json.loads
+        b'{"accessors": [{"count": 1234567890123456789}]}',  # 19 digits
+        b"[1, 2]",  # not an object
+        b'{"a": 1} {"b": 2}',  # extra data
+        b'{"a": 01}',
+        b'{"a": [1,]}',
+        b"{" * 300 + b"}" * 300,  # deeper than 200
+    ]
+    for text in declined:
+        assert index(text) is None, text
+    assert index(b'{"meshes": []}') == {"meshes": []}
+    with pytest.raises(TypeError):
+        index("a str is not bytes")
+
+
+@needs_c
+def test_gltf_index_on_the_corpus():
+    """Every glTF/GLB header of the corpus is taken and reads as json.loads reads it."""
+    import struct
+
+    need_shared()
+    seen = 0
+    for p in sorted(CORPUS.rglob("*")):
+        if p.suffix.lower() not in (".glb", ".gltf") or not p.is_file():
+            continue
+        data = p.read_bytes()
+        if p.suffix.lower() == ".glb":
+            if data[:4] != b"glTF" or len(data) < 20:
+                continue
+            data = data[20 : 20 + struct.unpack("<I", data[12:16])[0]]
+        got = _index()(data)
+        assert got is not None and got == project(json.loads(data)), p
+        seen += 1
+    assert seen >= 230
