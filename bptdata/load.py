@@ -262,7 +262,7 @@ def _gltf_faces(doc: dict) -> int:
 def _gltf_doc(text: bytes) -> dict:
     """The parts of a glTF JSON header :func:`_gltf_faces` reads.
 
-    In C where built (``bptdata._mesh.gltf_index``: it builds only those parts, a tenth of
+    In C where built (``bptdata._mesh.gltf_index``: it builds only those parts, a quarter of
     ``json.loads``'s cost on the artist corpus, and declines what the two could read
     differently), else, or when declined, the whole document with ``json.loads``.
     """
