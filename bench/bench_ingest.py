@@ -198,6 +198,7 @@ def main() -> None:
         f"scene flattening included, {1000 * (outside + flatten) / n:.2f} ms "
         f"= {(outside + flatten) / r['parse']:.2f}x"
     )
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before trimesh runs here
     ref = min(reference_load(files) for _ in range(2))
     total = outside + r["load"]
     print(
@@ -222,10 +223,9 @@ def main() -> None:
         for w, v in d.items()
     )
     print(f"wall over the runs (this host's noise): {spread}")
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(
-        f"peak memory (max RSS): main process {own:.0f} MiB, largest sandbox child "
-        f"{kids_rss:.0f} MiB (of the first runs)"
+        f"peak memory (max RSS): this benchmark's main process after its ingest runs "
+        f"{own:.0f} MiB, largest sandbox child {kids_rss:.0f} MiB (of the first runs)"
     )
 
 

@@ -65,7 +65,7 @@ from .metrics import METRIC_FIELDS, METRIC_NAMES, measure
 from .pipeline import DiscoverConfig, Pipeline, load_pipeline
 from .quantize import preprocess
 from .record import MeshRecord, Reject
-from .sandbox import close_pool, memory_budget, sandbox_pool
+from .sandbox import close_pool, memory_budget, no_forks, sandbox_pool
 from .schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
 
 #: provenance columns after the metrics
@@ -493,8 +493,10 @@ class EarlyDedup:
     (:meth:`take`): the bytes are those it would write itself (the same function of the same
     shard and rows), and only the reject details, which name the first copy in discovery
     order, are set then. The rewrites run one at a time in a thread of this process (bptdata
-    reading its own shards: nothing to sandbox, and no child to start while the workers'
-    children are busy); a queued rewrite takes the rows to drop when it starts, so a unit whose
+    reading its own shards: nothing to sandbox, and no extra child to start while the workers'
+    children are busy), each under :func:`bptdata.sandbox.no_forks`: a child the workers start
+    meanwhile (after a crash) waits, rather than inherit pyarrow's allocator locks taken; a
+    queued rewrite takes the rows to drop when it starts, so a unit whose
     rows grow several times before then is rewritten once. While units below it still run, a
     unit is rewritten at most :attr:`AHEAD` times; once they are all done (``todo``: the unit
     indices this run stages; others count as done), once more if its rows grew since.
@@ -519,16 +521,25 @@ class EarlyDedup:
         self.count: dict[int, int] = {}  # unit -> rewrites while units below it ran
         self.lock = threading.Lock()
         self._clock = None
+        self._done_cpu = 0.0  # of the rewrites finished, by their thread's clock
         self.executor = ThreadPoolExecutor(
             1, thread_name_prefix="bptdata-dedup", initializer=self._note_clock
         )
 
     def _note_clock(self) -> None:
-        self._clock = time.pthread_getcpuclockid(threading.get_ident())
+        try:  # Linux; elsewhere cpu() counts the finished rewrites only
+            self._clock = time.pthread_getcpuclockid(threading.get_ident())
+        except (AttributeError, OSError):
+            self._clock = None
 
     def cpu(self) -> float:
-        """CPU seconds the rewrite thread has used so far (read before :meth:`close`)."""
-        return time.clock_gettime(self._clock) if self._clock is not None else 0.0
+        """CPU seconds the rewrite thread has used so far, a rewrite in flight included."""
+        if self._clock is not None:
+            try:
+                return time.clock_gettime(self._clock)
+            except OSError:  # the thread is gone (after close)
+                pass
+        return self._done_cpu
 
     def add(self, marker: dict) -> None:
         """A unit this run staged: its marker, with the kept rows under ``"rows"``."""
@@ -570,7 +581,10 @@ class EarlyDedup:
             self.started[i] = len(drop)
         dup_rows = [(j, f"same quantized mesh as {src} (kept)") for j, src in sorted(drop.items())]
         where = self.root / f"{i:05d}-{len(drop)}"
-        done = _rewrite_unit(where, self.stage, i, marker, dup_rows, {})
+        start = time.thread_time()
+        with no_forks():
+            done = _rewrite_unit(where, self.stage, i, marker, dup_rows, {})
+        self._done_cpu += time.thread_time() - start
         old, self.latest[i] = self.latest.get(i), where
         if old is not None:  # superseded: only the latest can be taken
             shutil.rmtree(old, ignore_errors=True)

@@ -395,7 +395,23 @@ def _close_conn(conn) -> None:
 _SANDBOXES: dict[tuple, Sandbox] = {}  # get_sandbox's, by (pid, thread, settings)
 _ALL_BOXES: weakref.WeakSet = weakref.WeakSet()  # every Sandbox of this process
 _POOLS: dict[tuple, SandboxPool] = {}  # sandbox_pool's, by (pid, name, settings)
-_START_LOCK = threading.Lock()
+#: held while a child is forked; reentrant, since a garbage-collected generator of ``map`` may
+#: close its pipe (``_kill``) inside ``_start``'s own fork, in the same thread
+_START_LOCK = threading.RLock()
+
+
+@contextmanager
+def no_forks() -> Iterator[None]:
+    """No sandbox child of this process is forked while the block runs.
+
+    For work in another thread of the parent that takes locks a forked child would inherit
+    taken (pyarrow's allocator, mimalloc, has no at-fork handler: a child forked while such a
+    thread allocated hung on its first allocation). A child to start waits for the block.
+    """
+    with _START_LOCK:
+        yield
+
+
 _POOLS_LOCK = threading.Lock()
 
 

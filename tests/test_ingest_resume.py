@@ -301,3 +301,39 @@ def test_rewrites_ahead_are_capped_while_lower_units_run(tmp_path, monkeypatch):
         assert calls == [(9, [0]), (9, [0, 1]), (9, [0, 1, 2, 3])]
     finally:
         early.close()
+
+
+def test_rewrites_ahead_hold_off_forks_and_count_their_cpu(tmp_path, monkeypatch):
+    import threading
+
+    import bptdata.ingest as I
+    from bptdata import sandbox as S
+
+    held = []
+
+    def rewrite(where, stage, i, marker, dup_rows, seen):
+        got = []
+
+        def probe():  # can another thread (one that would fork a child) take the lock?
+            if S._START_LOCK.acquire(blocking=False):
+                S._START_LOCK.release()
+                got.append(True)
+
+        t = threading.Thread(target=probe)
+        t.start()
+        t.join()
+        held.append(not got)
+        end = time.thread_time() + 0.05
+        while time.thread_time() < end:
+            pass
+        return {"unit": i, "shard": None, "rejects": [], "counters": {}}
+
+    monkeypatch.setattr(I, "_rewrite_unit", rewrite)
+    monkeypatch.delattr(time, "pthread_getcpuclockid")  # as on a platform without it
+    early = I.EarlyDedup(tmp_path)
+    early.add({"unit": 2, "rows": [("a", "2/a.obj")], "counters": {}, "shard": None})
+    early.add({"unit": 1, "rows": [("a", "1/a.obj")], "counters": {}, "shard": None})
+    assert early.take(2, {0}) is not None
+    early.close()
+    assert held == [True]
+    assert 0.04 < early.cpu() < 1.0  # counted without the thread's clock, and after close

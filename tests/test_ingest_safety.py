@@ -235,6 +235,7 @@ def test_a_child_starts_beside_a_siblings_stale_pipe_number():
 
 def test_pipe_ends_close_under_the_fork_lock(monkeypatch):
     """No fork can come between closing a child's pipe end and forgetting its number."""
+    import threading
     from multiprocessing.connection import Connection
 
     from bptdata import sandbox as S
@@ -242,8 +243,21 @@ def test_pipe_ends_close_under_the_fork_lock(monkeypatch):
     held = []
     real_close = Connection.close
 
+    def free_elsewhere() -> bool:  # can another thread take the fork lock now?
+        got = []
+
+        def probe():
+            if S._START_LOCK.acquire(blocking=False):
+                S._START_LOCK.release()
+                got.append(True)
+
+        t = threading.Thread(target=probe)
+        t.start()
+        t.join()
+        return bool(got)
+
     def close(self):
-        held.append(S._START_LOCK.locked())
+        held.append(not free_elsewhere())
         real_close(self)
 
     box = Sandbox()
@@ -592,3 +606,55 @@ def test_a_childs_start_is_not_a_files_timeout(tmp_path, monkeypatch):
         assert marker["kept"] == 1
     finally:
         close_pool(pool)
+
+
+def test_a_child_start_waits_for_a_no_forks_block():
+    """pyarrow work in another thread of the parent runs under no_forks: a child forked in it
+    could inherit the allocator's locks taken, and hang."""
+    import threading
+
+    from bptdata import sandbox as S
+
+    inside, release = threading.Event(), threading.Event()
+
+    def work():
+        with S.no_forks():
+            inside.set()
+            release.wait(10)
+
+    t = threading.Thread(target=work)
+    t.start()
+    inside.wait(10)
+    box = Sandbox()
+    try:
+        threading.Timer(0.5, release.set).start()
+        start = time.monotonic()
+        assert box.call(_add, (1, 2), 10).value == 3
+        assert time.monotonic() - start >= 0.45  # forked only once the block ended
+    finally:
+        release.set()
+        t.join()
+        box.close()
+
+
+def test_the_fork_lock_is_reentrant():
+    """A pipe closed inside a child's start, in the same thread (a collected generator of
+    Sandbox.map closing its child), must not deadlock on the fork lock."""
+    import multiprocessing as mp
+    import threading
+
+    from bptdata import sandbox as S
+
+    a, b = mp.Pipe()
+    done = threading.Event()
+
+    def nested():
+        with S._START_LOCK:
+            S._close_conn(a)
+        done.set()
+
+    t = threading.Thread(target=nested, daemon=True)
+    t.start()
+    t.join(5)
+    b.close()
+    assert done.is_set()
