@@ -849,6 +849,32 @@ static int j_literal(Json *j, const char *lit) {
     return 1;
 }
 
+/* at an opening bracket: 1 when a member follows, 2 when the container is empty (and passed),
+ * 0 when nested too deep */
+static int j_enter(Json *j, unsigned char close) {
+    if (++j->depth > 200) return 0;
+    j->p++;
+    j_ws(j);
+    if (j->p < j->end && *j->p == close) {
+        j->p++, j->depth--;
+        return 2;
+    }
+    return 1;
+}
+
+/* after a member: 1 at ',' (another follows), 2 at close (the container ends), 0 otherwise */
+static int j_after(Json *j, unsigned char close) {
+    j_ws(j);
+    if (j->p >= j->end) return 0;
+    if (*j->p == ',') {
+        j->p++;
+        return 1;
+    }
+    if (*j->p != close) return 0;
+    j->p++, j->depth--;
+    return 2;
+}
+
 /* any value, checked and passed over */
 static int j_skip(Json *j) {
     j_ws(j);
@@ -862,14 +888,8 @@ static int j_skip(Json *j) {
     }
     if (c == '{' || c == '[') {
         unsigned char close = c == '{' ? '}' : ']';
-        if (++j->depth > 200) return 0;
-        j->p++;
-        j_ws(j);
-        if (j->p < j->end && *j->p == close) {
-            j->p++, j->depth--;
-            return 1;
-        }
-        for (;;) {
+        int state = j_enter(j, close);
+        while (state == 1) {
             if (c == '{') {
                 const unsigned char *s;
                 Py_ssize_t n;
@@ -881,16 +901,9 @@ static int j_skip(Json *j) {
                 j->p++;
             }
             if (!j_skip(j)) return 0;
-            j_ws(j);
-            if (j->p >= j->end) return 0;
-            if (*j->p == ',') {
-                j->p++;
-                continue;
-            }
-            if (*j->p != close) return 0;
-            j->p++, j->depth--;
-            return 1;
+            state = j_after(j, close);
         }
+        return state == 2;
     }
     if (c == 't') return j_literal(j, "true");
     if (c == 'f') return j_literal(j, "false");
@@ -913,14 +926,8 @@ static int key_is(const unsigned char *key, Py_ssize_t n, const char *name) {
 static int j_object(Json *j, j_field field, PyObject *out) {
     j_ws(j);
     if (j->p >= j->end || *j->p != '{') return 0;
-    if (++j->depth > 200) return 0;
-    j->p++;
-    j_ws(j);
-    if (j->p < j->end && *j->p == '}') {
-        j->p++, j->depth--;
-        return 1;
-    }
-    for (;;) {
+    int state = j_enter(j, '}');
+    while (state == 1) {
         const unsigned char *key;
         Py_ssize_t n;
         int esc, r;
@@ -932,16 +939,9 @@ static int j_object(Json *j, j_field field, PyObject *out) {
         j_ws(j);
         r = field(j, key, n, out);
         if (r <= 0) return r;
-        j_ws(j);
-        if (j->p >= j->end) return 0;
-        if (*j->p == ',') {
-            j->p++;
-            continue;
-        }
-        if (*j->p != '}') return 0;
-        j->p++, j->depth--;
-        return 1;
+        state = j_after(j, '}');
     }
+    return state == 2;
 }
 
 /* an integer (or null, where allow_null) into out[name]; a key given twice is declined */
@@ -970,32 +970,19 @@ typedef int (*j_element)(Json *j, PyObject *list);
 static int j_array_into(Json *j, PyObject *out, const char *name, j_element element) {
     if (PyDict_GetItemString(out, name) != NULL) return 0;
     if (j->p >= j->end || *j->p != '[') return 0;
-    if (++j->depth > 200) return 0;
     PyObject *list = PyList_New(0);
     if (!list) return -1;
     int r = PyDict_SetItemString(out, name, list);
     Py_DECREF(list);
     if (r < 0) return -1;
-    j->p++;
-    j_ws(j);
-    if (j->p < j->end && *j->p == ']') {
-        j->p++, j->depth--;
-        return 1;
-    }
-    for (;;) {
+    int state = j_enter(j, ']');
+    while (state == 1) {
         j_ws(j);
         r = element(j, list);
         if (r <= 0) return r;
-        j_ws(j);
-        if (j->p >= j->end) return 0;
-        if (*j->p == ',') {
-            j->p++;
-            continue;
-        }
-        if (*j->p != ']') return 0;
-        j->p++, j->depth--;
-        return 1;
+        state = j_after(j, ']');
     }
+    return state == 2;
 }
 
 static int el_int(Json *j, PyObject *list) {
