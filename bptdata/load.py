@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import threading
 import time
 from dataclasses import dataclass
 
@@ -21,6 +22,28 @@ try:
     from . import _mesh  # the C fast path of the glTF header's face count
 except ImportError:  # built without a C compiler: json.loads does it
     _mesh = None
+
+# trimesh names the frames of a glTF mesh's extra primitives with a random 6-hex-digit id
+# (``util.unique_id``, 24 bits of ``random``) and never checks it: when two ids of one file
+# repeat, one primitive's frame replaces the other's and its geometry is lost from the scene
+# (seen once in a test run, on a 14-primitive corpus file). Within bptdata's loads, ids are
+# drawn again until new; elsewhere trimesh's function behaves as it did.
+_LOADING = threading.local()
+_trimesh_unique_id = trimesh.util.unique_id
+
+
+def _unique_id(length: int = 12) -> str:
+    """``trimesh.util.unique_id``, never repeating within one :func:`load_mesh` call."""
+    uid = _trimesh_unique_id(length)
+    seen = getattr(_LOADING, "ids", None)
+    if seen is not None:
+        while uid in seen:
+            uid = _trimesh_unique_id(length)
+        seen.add(uid)
+    return uid
+
+
+trimesh.util.unique_id = _unique_id
 
 _IDENTITY4 = np.eye(4)
 #: formats trimesh unpacks (zip, bz2, tar.gz, tar.bz2): read from the path, not from bytes
@@ -122,6 +145,7 @@ def load_mesh(
     """
     path = os.fspath(path)
     start = time.process_time()
+    _LOADING.ids = set()
     try:
         kind = file_type(path)
         if data is None or kind in _ARCHIVES:  # an archive's members are typed by its name
@@ -132,6 +156,7 @@ def load_mesh(
     except Exception as exc:  # trimesh raises many types on bad input
         raise LoadError(path, "load_error", f"{type(exc).__name__}: {exc}") from exc
     finally:
+        _LOADING.ids = None
         if times is not None:
             times["parse"] = times.get("parse", 0.0) + time.process_time() - start
     try:

@@ -238,3 +238,27 @@ def test_broken_node_graph_is_a_load_error_past_the_header(tmp_path):
     with pytest.raises(LoadError) as exc:  # trimesh's graph gives up: a reason, not a crash
         load_mesh_safe(p, max_faces=500_000, check_header=False)
     assert exc.value.reason in ("load_error", "too_many_faces") and str(p) in str(exc.value)
+
+
+def test_primitive_frames_never_share_a_name(tmp_path, monkeypatch):
+    """trimesh names a mesh's extra primitives with a random 24-bit id and does not check it;
+    a repeat lost a primitive (once in a test run). Here every id trimesh draws repeats at
+    first: all primitives must still be there."""
+    import random
+
+    doc, b = _triangle_doc()
+    doc["meshes"] = [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1}] * 3}]
+    doc["nodes"], doc["scenes"] = [{"mesh": 0}], [{"nodes": [0]}]
+    p = tmp_path / "prims.glb"
+    _glb(p, doc, b)
+    assert load_mesh(p).faces.shape == (3, 3)
+    real = random.getrandbits
+    draws = []
+
+    def repeating(k):  # the same id twice in a row, then a new one: pairs collide
+        draws.append(1)
+        return (12345 + len(draws) // 2) << 100 if k == 128 else real(k)  # the id's bits
+
+    monkeypatch.setattr(random, "getrandbits", repeating)
+    assert load_mesh(p).faces.shape == (3, 3)
+    assert len(draws) > 2  # ids were drawn again
