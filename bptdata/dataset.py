@@ -189,10 +189,12 @@ def write_json_atomic(obj, path: Path) -> None:
 
 
 def rejects_table(rows: list[dict]) -> pa.Table:
-    """Reject rows (source, stage, reason, detail, metrics dict) as a table of REJECT_SCHEMA."""
+    """Reject rows (source, root, stage, reason, detail, metrics dict) as a table of
+    REJECT_SCHEMA (``root`` 0 where a row has none)."""
     cols = {name: [] for name in REJECT_SCHEMA.names}
     for r in rows:
         cols["source"].append(str(r["source"]))
+        cols["root"].append(int(r.get("root", 0)))
         cols["stage"].append(str(r["stage"]))
         cols["reason"].append(str(r["reason"]))
         cols["detail"].append(str(r.get("detail", "")))
@@ -223,6 +225,7 @@ def reject_rows(rows: list[dict]) -> list[dict]:
         out.append(
             {
                 "source": str(r["source"]),
+                "root": int(r.get("root", 0)),
                 "stage": str(r["stage"]),
                 "reason": str(r["reason"]),
                 "detail": str(r.get("detail", "")),

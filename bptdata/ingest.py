@@ -300,6 +300,7 @@ def records_table(records: list[MeshRecord]) -> pa.Table | None:
     cols = {
         "uid": pa.array([r.uid for r in records], pa.string()),
         "source": pa.array([r.source for r in records], pa.string()),
+        "root": pa.array([r.root for r in records], pa.int32()),
         "vertices": triples_column([r.vertices for r in records], TRIPLE_I16),
         "faces": triples_column([r.faces for r in records], TRIPLE_I32),
         "num_vertices": pa.array([len(r.vertices) for r in records], pa.int32()),
@@ -347,8 +348,8 @@ def ingest_unit(
     mesh crosses a pipe. The child reports each file before starting it; a crash or hang costs
     that file (``crashed``, ``timeout``): the unit runs again in a fresh child with the file
     marked, the others giving the same results. Returns the done marker, plus the kept rows'
-    ``(uid, source)`` pairs for the commit. The child comes from this process's sandbox pool
-    ``run`` (:func:`bptdata.sandbox.sandbox_pool`).
+    ``(uid, label)`` pairs (:func:`source_label`) for the commit. The child comes from this
+    process's sandbox pool ``run`` (:func:`bptdata.sandbox.sandbox_pool`).
 
     Raises
     ------
@@ -389,16 +390,16 @@ def _unit_in_child(
     records: list[MeshRecord] = []
     rejects: list[dict] = []
     t: Counter = Counter()
-    for _, rel, reason, detail in unit.items:
+    for root_i, rel, reason, detail in unit.items:
         if reason:
-            rejects.append(Reject(rel, "discover", reason, detail).as_row())
+            rejects.append(Reject(rel, "discover", reason, detail, root=root_i).as_row())
     for k, (root_i, rel, reason, _) in enumerate(unit.items):
         if reason:
             continue
         progress(k)
         if k in failed:
             status, detail = failed[k]
-            rejects.append(Reject(rel, "load", status, detail).as_row())
+            rejects.append(Reject(rel, "load", status, detail, root=root_i).as_row())
             continue
         t["files"] += 1
         start = time.process_time()
@@ -408,21 +409,22 @@ def _unit_in_child(
             res = work(os.path.join(roots[root_i], rel), cfg)
         except MemoryError:  # escaped the per-step handlers
             detail = "MemoryError: over the memory limit"
-            rejects.append(Reject(rel, "load", "out_of_memory", detail).as_row())
+            rejects.append(Reject(rel, "load", "out_of_memory", detail, root=root_i).as_row())
             continue
         except Exception as exc:
             detail = f"{type(exc).__name__}: {exc}"
-            rejects.append(Reject(rel, "load", "internal_error", detail).as_row())
+            rejects.append(Reject(rel, "load", "internal_error", detail, root=root_i).as_row())
             continue
         t.update(res["t"])
         if res["status"] == "keep":
             records.append(
-                MeshRecord(res["uid"], rel, res["vertices"], res["faces"], res["metrics"])
+                MeshRecord(
+                    res["uid"], rel, res["vertices"], res["faces"], res["metrics"], root=root_i
+                )
             )
         else:
-            rejects.append(
-                Reject(rel, res["stage"], res["reason"], res["detail"], res["metrics"]).as_row()
-            )
+            reject = Reject(rel, res["stage"], res["reason"], res["detail"], res["metrics"], root_i)
+            rejects.append(reject.as_row())
     progress(len(unit.items))  # writing
     memory_budget(0)
     arrow_without_pandas()
@@ -434,7 +436,7 @@ def _unit_in_child(
             if r.uid in first:
                 dups.append((j, f"same quantized mesh as {first[r.uid]} (kept)"))
             else:
-                first[r.uid] = r.source
+                first[r.uid] = source_label(r.source, r.root, len(roots))
         if dups:  # their metrics as the shard would store them (float32), then gone from it
             picked = records_table([records[j] for j, _ in dups])
             rejects.extend(_duplicate_rejects(picked, [d for _, d in dups]))
@@ -445,9 +447,10 @@ def _unit_in_child(
     counters = {k: float(v) for k, v in sorted(t.items())}
     result = UnitResult(table, rejects, counters, len(unit.items))
     marker = write_unit(stage, unit.index, result, timer="write")
-    # for the commit pass, not on disk: the kept rows' uids and sources, so that it need not
-    # read them back from the shard
-    return {**marker, "rows": [(r.uid, r.source) for r in records]}
+    # for the commit pass, not on disk: the kept rows' uids and sources (as details name
+    # them), so that it need not read them back from the shard
+    labels = [source_label(r.source, r.root, len(roots)) for r in records]
+    return {**marker, "rows": [(r.uid, label) for r, label in zip(records, labels)]}
 
 
 #: the columns a duplicate's reject row keeps as its metrics
@@ -457,9 +460,11 @@ DUPLICATE_METRICS = ["uid", "num_vertices", "num_faces", *METRIC_NAMES, "file_sh
 def _duplicate_rejects(picked: pa.Table, details: list[str]) -> list[dict]:
     """Reject rows (stage ``dedup``) for the rows of ``picked``, one detail each."""
     out = []
-    for r, detail in zip(picked.select(["source", *DUPLICATE_METRICS]).to_pylist(), details):
+    for r, detail in zip(
+        picked.select(["source", "root", *DUPLICATE_METRICS]).to_pylist(), details
+    ):
         metrics = {k: r[k] for k in DUPLICATE_METRICS}
-        out.append(Reject(r["source"], "dedup", "duplicate", detail, metrics).as_row())
+        out.append(Reject(r["source"], "dedup", "duplicate", detail, metrics, r["root"]).as_row())
     return out
 
 
@@ -485,7 +490,7 @@ def _link(src: Path, dst: Path) -> None:
 class EarlyDedup:
     """Cross-unit duplicates found while units still run, and rewritten ahead of the commit.
 
-    :meth:`add` takes each unit's kept ``(uid, source)`` rows as it finishes (in any order). A
+    :meth:`add` takes each unit's kept ``(uid, label)`` rows as it finishes (in any order). A
     row whose uid a unit of lower index also holds is a duplicate whatever the units still
     running hold, so a unit's rows to drop only grow; when they do, the unit is rewritten
     without them (into ``stage/early/UNIT-ROWS``) while the other units run, instead of at the
@@ -631,13 +636,15 @@ def commit_units(
     workers: int = 1,
     run: str = "ingest",
     early: EarlyDedup | None = None,
+    roots: int = 1,
 ) -> dict[int, dict]:
     """Move staged units into ``out`` in unit order, rejecting later copies of a uid.
 
     A unit has already rejected the repeats inside it; here a row whose uid an earlier unit
     kept becomes a ``duplicate`` reject and its unit is rewritten. ``rows`` maps a unit index
-    to its kept rows' ``(uid, source)`` pairs where this run staged the unit (:func:`ingest_unit`
-    returns them); other staged units are read from their shard. ``final`` and ``staged``: the
+    to its kept rows' ``(uid, label)`` pairs where this run staged the unit (:func:`ingest_unit`
+    returns them; the label is :func:`source_label` of the row, ``roots`` the number of input
+    roots); other staged units are read from their shard. ``final`` and ``staged``: the
     done markers of ``out`` and ``stage`` when the caller has them (else they are read).
     The rewrites run side by side, ``workers`` at a time, each in a sandbox child of this
     process's pool ``run`` (one that has written shards already: its allocator is warm),
@@ -653,18 +660,13 @@ def commit_units(
         i = u.index
         if i in final:
             if dedup and final[i]["shard"]:
-                t = _read(out / shard_name(i), ["uid", "source"])
-                for uid, src in zip(t.column("uid").to_pylist(), t.column("source").to_pylist()):
-                    seen.setdefault(uid, src)
+                for uid, label in _shard_rows(out / shard_name(i), roots):
+                    seen.setdefault(uid, label)
             continue
         marker = staged[i]
         dup_rows = []
         if dedup and marker["shard"]:
-            if i in rows:
-                pairs = rows[i]
-            else:
-                t = _read(stage / shard_name(i), ["uid", "source"])
-                pairs = zip(t.column("uid").to_pylist(), t.column("source").to_pylist())
+            pairs = rows[i] if i in rows else _shard_rows(stage / shard_name(i), roots)
             for j, (uid, src) in enumerate(pairs):
                 if uid in seen:
                     dup_rows.append((j, f"same quantized mesh as {seen[uid]} (kept)"))
@@ -699,6 +701,19 @@ def commit_units(
         ):
             final[m["unit"]] = m
     return final
+
+
+def source_label(source: str, root: int, roots: int) -> str:
+    """How a reject's detail names a file: ``source``, with its input root when there are
+    several (``roots``), since two roots may hold the same relative path."""
+    return source if roots <= 1 else f"{source} in input {root}"
+
+
+def _shard_rows(path: Path, roots: int) -> list[tuple[str, str]]:
+    """The ``(uid, label)`` pairs of a shard's rows (:func:`source_label`)."""
+    t = _read(path, ["uid", "source", "root"])
+    src, root = t.column("source").to_pylist(), t.column("root").to_pylist()
+    return list(zip(t.column("uid").to_pylist(), map(source_label, src, root, [roots] * len(src))))
 
 
 def _kept_sources(marker: dict, seen: dict[str, str]) -> dict[str, str]:
@@ -738,7 +753,7 @@ def _rewrite_unit(
     drop = {j for j, _ in dup_rows}
     n = marker["shard"]["rows"]
     # a unit left with no rows (a folder that repeats another) needs no meshes read back
-    columns = None if len(drop) < n else ["source", *DUPLICATE_METRICS]
+    columns = None if len(drop) < n else ["source", "root", *DUPLICATE_METRICS]
     table = _read(stage / shard_name(i), columns, threads=False)  # a unit's: small; its CPU
     # then is all in the calling thread (see EarlyDedup)
     rejects = []
@@ -825,6 +840,7 @@ def ingest(
     fingerprint = {
         "kind": "meshes",
         "version": __version__,  # a resume never mixes units of two bptdata versions
+        "columns": MESHES_SCHEMA.names,  # nor two layouts of a shard
         "config": config,
         "inputs": roots,
         "entries": seen,
@@ -866,7 +882,7 @@ def ingest(
         rows = {m["unit"]: m.pop("rows") for m in markers}
         staged.update((m["unit"], m) for m in markers)
         final = commit_units(
-            out, stage, units, dedup, rows, final, staged, cfg, workers, run, early
+            out, stage, units, dedup, rows, final, staged, cfg, workers, run, early, len(roots)
         )
     except BaseException:  # Ctrl-C or an error: the children at work die now
         pool.stop()

@@ -25,6 +25,8 @@ class MeshRecord:
         Named measurements (str -> int or float), stored as columns.
     tokens, points, normals : optional arrays
         Filled by later stages (BPT ids (T,), surface points (N, 3), their normals (N, 3)).
+    root : int
+        Which input root ``source`` is under: an index into the manifest's ``inputs``.
     """
 
     uid: str
@@ -35,6 +37,7 @@ class MeshRecord:
     tokens: np.ndarray | None = None
     points: np.ndarray | None = None
     normals: np.ndarray | None = None
+    root: int = 0
 
 
 @dataclass(slots=True)
@@ -46,10 +49,12 @@ class Reject:
     reason: str
     detail: str = ""
     metrics: dict = field(default_factory=dict)
+    root: int = 0  # which input root ``source`` is under (an index into the manifest's inputs)
 
     def as_row(self) -> dict:
         return {
             "source": self.source,
+            "root": self.root,
             "stage": self.stage,
             "reason": self.reason,
             "detail": self.detail,

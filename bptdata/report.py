@@ -67,17 +67,23 @@ def _input_roots(manifest: dict) -> list[Path]:
     return found
 
 
-def _find_in_dataset(dataset: Path, source: str):
-    """(vertices, faces) of the row with ``source`` in a dataset folder, or None."""
+def _find_in_dataset(dataset: Path, source: str, root: int | None = None):
+    """(vertices, faces) of the row with ``source`` (and ``root``, when given and the dataset
+    has the column) in a dataset folder, or None."""
     try:
         shards = shard_paths(dataset)
     except Exception:
         return None
     for shard in shards:
         pf = pq.ParquetFile(shard)
-        sources = pf.read(columns=["source"]).column("source").to_pylist()
-        if source in sources:
-            row = read_row(shard, sources.index(source), ["vertices", "faces"])
+        by_root = root is not None and "root" in pf.schema_arrow.names
+        t = pf.read(columns=["source", "root"] if by_root else ["source"])
+        keys = t.column("source").to_pylist()
+        want = source
+        if by_root:
+            keys, want = list(zip(keys, t.column("root").to_pylist())), (source, root)
+        if want in keys:
+            row = read_row(shard, keys.index(want), ["vertices", "faces"])
             return row["vertices"], row["faces"]
     return None
 
@@ -89,16 +95,23 @@ RELOAD_MAX_FACES = 2_000_000
 
 
 def find_reject_geometry(
-    dataset_dir: str | os.PathLike, source: str, stage: str = "filter", _depth: int = 0
+    dataset_dir: str | os.PathLike,
+    source: str,
+    stage: str = "filter",
+    root: int | None = None,
+    _depth: int = 0,
 ):
     """Geometry of a rejected input, for its thumbnail.
 
     Looks through what the dataset's manifest names as ``inputs``: a bptdata dataset among them
     (the meshes dataset a training dataset was made from) is searched for a row with this
-    ``source``; an asset folder holding ``source`` (or a single input file of that name) has it
-    re-loaded with :func:`bptdata.load.load_mesh_safe` and :func:`bptdata.quantize.preprocess`
-    with the manifest's quantization settings. Rejects of the ``discover`` and ``load`` stages
-    are not re-loaded (they did not load, or not safely).
+    ``source`` and ``root``; an asset folder holding ``source`` (or a single input file of that
+    name) has it re-loaded with :func:`bptdata.load.load_mesh_safe` and
+    :func:`bptdata.quantize.preprocess` with the manifest's quantization settings. ``root``: the
+    reject's input root (its ``root`` column); with it, only that one of a meshes dataset's
+    inputs is looked in (two roots may hold the same relative path); None looks in each.
+    Rejects of the ``discover`` and ``load`` stages are not re-loaded (they did not load, or
+    not safely).
 
     Returns
     -------
@@ -113,25 +126,31 @@ def find_reject_geometry(
         manifest = load_manifest(dataset_dir)
     except Exception as exc:  # noqa: BLE001 - shown on the page
         return None, f"no manifest ({exc})"
-    roots = _input_roots(manifest)
+    inputs = manifest.get("inputs")
+    if root is not None and isinstance(inputs, list):  # a meshes dataset's input roots
+        if not 0 <= root < len(inputs) or not isinstance(inputs[root], str):
+            return None, f"the manifest names no input {root}"
+        roots = [Path(inputs[root])] if Path(inputs[root]).exists() else []
+    else:
+        roots = _input_roots(manifest)
     if not roots:
         return None, "the manifest names no input folder that exists here"
     config = manifest.get("config") if isinstance(manifest.get("config"), dict) else {}
     quant = config.get("quantize", {}) if isinstance(config.get("quantize"), dict) else {}
     load_cfg = config.get("load", {}) if isinstance(config.get("load"), dict) else {}
-    for root in roots:
-        if root.is_dir() and (root / MANIFEST).exists():
+    for folder in roots:
+        if folder.is_dir() and (folder / MANIFEST).exists():
             if _depth >= 2:
                 continue
-            got = _find_in_dataset(root, source)
+            got = _find_in_dataset(folder, source, root)
             if got is not None:
                 return got
-            got = find_reject_geometry(root, source, stage, _depth + 1)
+            got = find_reject_geometry(folder, source, stage, root, _depth + 1)
             if got[0] is not None:
                 return got
             continue
-        path = root / source if root.is_dir() else root
-        if path.is_file() and (root.is_dir() or root.name == source):
+        path = folder / source if folder.is_dir() else folder
+        if path.is_file() and (folder.is_dir() or folder.name == source):
             try:
                 raw, _ = load_mesh_safe(path, load_cfg.get("max_faces") or RELOAD_MAX_FACES)
                 q = preprocess(
@@ -332,7 +351,7 @@ def write_report(
         )
         for k, s in enumerate(items[:max_reject_thumbs]):
             cap = f"{esc(s['source'])}<br>{esc(s['stage'])}: {esc(s['detail'])}"
-            v, f = find_reject_geometry(dataset, s["source"], s["stage"])
+            v, f = find_reject_geometry(dataset, s["source"], s["stage"], s.get("root"))
             if v is not None:
                 name = f"reject-{_slug(reason)}-{k:02d}.png"
                 try:

@@ -19,6 +19,7 @@ TRIPLE_F16 = pa.list_(pa.list_(pa.float16(), 3))
 MESH_FIELDS = [
     pa.field("uid", pa.string()),  # hash of the canonical quantized mesh
     pa.field("source", pa.string()),  # path relative to its input root, POSIX separators
+    pa.field("root", pa.int32()),  # which input root: an index into the manifest's inputs
     pa.field("vertices", TRIPLE_I16),  # (V, 3) quantized 0..127, x y z, reference order
     pa.field("faces", TRIPLE_I32),  # (F, 3) vertex indices, reference order
     pa.field("num_vertices", pa.int32()),
@@ -29,6 +30,7 @@ MESH_FIELDS = [
 TRAIN_FIELDS = [
     pa.field("uid", pa.string()),
     pa.field("source", pa.string()),
+    pa.field("root", pa.int32()),  # index into the meshes dataset's manifest inputs
     pa.field("tokens", pa.list_(pa.int16())),  # BPT ids < 5120 fit int16
     pa.field("num_tokens", pa.int32()),
     pa.field("num_faces", pa.int32()),
@@ -43,6 +45,7 @@ TRAIN_FIELDS = [
 REJECT_SCHEMA = pa.schema(
     [
         pa.field("source", pa.string()),
+        pa.field("root", pa.int32()),  # as in the rows: which input root ``source`` is under
         pa.field("stage", pa.string()),  # discover, load, quantize, filter, dedup, tokenize
         pa.field("reason", pa.string()),  # short code, e.g. too_long, duplicate, load_error
         pa.field("detail", pa.string()),  # human-readable specifics

@@ -439,12 +439,13 @@ def compute_stats(
     rej_path = root / REJECTS
     if rej_path.exists():
         rpf = pq.ParquetFile(rej_path)
-        for batch in rpf.iter_batches(
-            batch_size=4096, columns=["source", "stage", "reason", "detail"]
-        ):
+        has_root = "root" in rpf.schema_arrow.names  # not in datasets made before it was
+        columns = ["source", "stage", "reason", "detail"] + (["root"] if has_root else [])
+        for batch in rpf.iter_batches(batch_size=4096, columns=columns):
             d = batch.to_pydict()
-            for src, stage, reason, detail in zip(
-                d["source"], d["stage"], d["reason"], d["detail"]
+            input_roots = d["root"] if has_root else [None] * batch.num_rows
+            for src, src_root, stage, reason, detail in zip(
+                d["source"], input_roots, d["stage"], d["reason"], d["detail"]
             ):
                 rej_rows += 1
                 rej_reasons[reason] += 1
@@ -453,7 +454,7 @@ def compute_stats(
                     rej_samples[reason] = _BottomK(reject_samples)
                 rej_samples[reason].add(
                     sample_key(seed, "reject", rej_rows),
-                    {"source": src, "stage": stage, "detail": detail},
+                    {"source": src, "root": src_root, "stage": stage, "detail": detail},
                 )
     else:
         warnings.append(f"{rej_path}: missing; reject counts come from the manifest only")

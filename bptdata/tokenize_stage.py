@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from . import __version__
 from .codec import encode
@@ -64,7 +65,7 @@ SHARD_ROWS = 128
 #: this many rows (about 5 MB with 50k points)
 TRAIN_ROW_GROUP_ROWS = 8
 TRAIN_SCHEMA = pa.schema(TRAIN_FIELDS)
-_INPUT_COLUMNS = ["uid", "source", "vertices", "faces"]
+_INPUT_COLUMNS = ["uid", "source", "root", "vertices", "faces"]
 
 
 @dataclass(frozen=True)
@@ -189,6 +190,7 @@ def _train_table(rows: list[dict]) -> pa.Table:
     cols = {
         "uid": pa.array([r["uid"] for r in rows], pa.string()),
         "source": pa.array([r["source"] for r in rows], pa.string()),
+        "root": pa.array([r["root"] for r in rows], pa.int32()),
         "tokens": tokens,
         "num_tokens": pa.array(num_tokens),
         "num_faces": pa.array(num_faces),
@@ -218,18 +220,21 @@ def tokenize_unit(
     for path, lo, hi in _unit_slices(shards, start, stop):
         t = time.perf_counter()
         try:
-            table = read_rows(path, lo, hi, _INPUT_COLUMNS)
+            # a meshes dataset written before the root column existed: all from one root
+            columns = [c for c in _INPUT_COLUMNS if c in pq.read_schema(path).names or c != "root"]
+            table = read_rows(path, lo, hi, columns)
         except (OSError, pa.ArrowException) as exc:  # the input itself is damaged: stop, say where
             raise DatasetError(
                 f"{path}: cannot read rows {lo}..{hi - 1} ({exc}); re-run bptdata ingest"
             ) from exc
         uids = table.column("uid").to_pylist()
         sources = table.column("source").to_pylist()
+        roots = table.column("root").to_pylist() if "root" in columns else [0] * len(uids)
         verts = column_to_arrays(table.column("vertices"), np.int16)
         faces = column_to_arrays(table.column("faces"), np.int32)
         seconds["read_s"] += time.perf_counter() - t
         t = time.perf_counter()
-        for uid, source, v, f in zip(uids, sources, verts, faces):
+        for uid, source, root, v, f in zip(uids, sources, roots, verts, faces):
             try:
                 row, rejected = tokenize_mesh(uid, v, f, config)
             except Exception as exc:  # anything unforeseen is this mesh's reject, not a crash
@@ -239,6 +244,7 @@ def tokenize_unit(
                 rejects.append(
                     {
                         "source": source,
+                        "root": root,
                         "stage": STAGE,
                         "reason": reason,
                         "detail": f"{source}: {detail}",
@@ -246,7 +252,9 @@ def tokenize_unit(
                     }
                 )
             else:
-                kept.append({"uid": uid, "source": source, "vertices": v, "faces": f, **row})
+                kept.append(
+                    {"uid": uid, "source": source, "root": root, "vertices": v, "faces": f, **row}
+                )
         seconds["encode_sample_s"] += time.perf_counter() - t
     table = _train_table(kept) if kept else None
     seconds["unit_s"] = time.perf_counter() - t0  # timings go to the marker, not the manifest
@@ -337,6 +345,7 @@ def tokenize_dataset(
     fingerprint = {
         "stage": STAGE,
         "version": __version__,
+        "columns": TRAIN_SCHEMA.names,  # a resume never mixes two layouts of a shard
         "config": asdict(config),
         "meshes_manifest_sha256": src_sha,
     }

@@ -69,6 +69,7 @@ def meshes_table(items: list[tuple[str, Quantized]]) -> pa.Table:
         {
             "uid": [mesh_uid(q) for _, q in items],
             "source": [s for s, _ in items],
+            "root": pa.array([0] * len(items), pa.int32()),
             "vertices": triples_column([q.vertices for _, q in items], TRIPLE_I16),
             "faces": triples_column([q.faces for _, q in items], TRIPLE_I32),
             "num_vertices": pa.array([len(q.vertices) for _, q in items], pa.int32()),

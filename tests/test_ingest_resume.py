@@ -82,6 +82,20 @@ def test_other_config_refused(small_input, tmp_path):
         ingest([src], out, "default", workers=1)
 
 
+def test_run_of_another_shard_layout_refused(small_input, tmp_path):
+    """A folder a bptdata with other shard columns began (e.g. before ``root``) is not resumed:
+    its units would mix two layouts."""
+    src, pipe, reference = small_input
+    out = tmp_path / "older"
+    shutil.copytree(reference, out)
+    fp = out / "_units" / "run.json"
+    run = json.loads(fp.read_text())
+    run["columns"] = [c for c in run["columns"] if c != "root"]
+    fp.write_text(json.dumps(run))
+    with pytest.raises(DatasetError, match="another configuration"):
+        ingest([src], out, pipe, workers=1)
+
+
 @pytest.mark.slow
 def test_sigkill_midway_then_resume(small_input, tmp_path):
     src, pipe, reference = small_input
@@ -145,6 +159,54 @@ def test_duplicates_inside_and_across_units(tmp_path):
         assert kept == ["a.obj", "b.obj"]
         runs[w] = dataset_bytes(tmp_path / f"out{w}")
     assert runs[1] == runs[2]
+
+
+def test_two_roots_holding_the_same_paths(tmp_path):
+    """Two SRCs with the same relative paths: rows and rejects say which root (``root``, an
+    index into the manifest's inputs), a duplicate's detail names the input of the copy kept,
+    and so do a report's re-load and the training rows made from the dataset."""
+    import numpy as np
+    import trimesh
+
+    from bptdata.quantize import preprocess
+    from bptdata.report import find_reject_geometry
+    from bptdata.tokenize_stage import tokenize_dataset
+
+    x, y = trimesh.creation.box(extents=[1, 2, 3]), trimesh.creation.icosphere(1)
+    z = trimesh.creation.torus(1.0, 0.35, 24, 12)
+    roots = [tmp_path / "in0", tmp_path / "in1"]
+    for root, meshes in zip(roots, [[("a", x), ("b", y)], [("a", y), ("c", z)]]):
+        root.mkdir()
+        for name, mesh in meshes:
+            mesh.export(root / f"{name}.obj")
+        (root / "bad.obj").write_text("v 0 0 0\nf 1 1\n")
+    # in0/a in0/b | in0/bad in1/a | in1/bad in1/c with units of 2; one unit of 16 after
+    for per_unit in (2, 16):
+        pipe = tmp_path / f"p{per_unit}.toml"
+        pipe.write_text(PIPELINE.replace("files_per_unit = 2", f"files_per_unit = {per_unit}"))
+        runs = {}
+        for w in (1, 2):
+            out = tmp_path / f"out{per_unit}-{w}"
+            m = ingest(roots, out, pipe, workers=w)
+            assert m["inputs"] == [str(r) for r in roots]
+            kept = [(r["source"], r["root"]) for r in iter_records(out, ["source", "root"])]
+            assert kept == [("a.obj", 0), ("b.obj", 0), ("c.obj", 1)]
+            rej = {(r["source"], r["root"]): r for r in read_rejects(out).to_pylist()}
+            assert set(rej) == {("bad.obj", 0), ("bad.obj", 1), ("a.obj", 1)}
+            assert rej[("a.obj", 1)]["detail"] == "same quantized mesh as b.obj in input 0 (kept)"
+            assert rej[("bad.obj", 0)]["reason"] == rej[("bad.obj", 1)]["reason"]
+            runs[w] = dataset_bytes(out)
+        assert runs[1] == runs[2]
+    # the report re-loads a reject from its own root: in1/a.obj is the sphere, not in0's box
+    for root, mesh in ((1, y), (0, x)):
+        v, f = find_reject_geometry(out, "a.obj", "dedup", root)
+        q = preprocess(mesh.vertices, mesh.faces)
+        assert np.array_equal(v, q.vertices) and np.array_equal(f, q.faces)
+    assert find_reject_geometry(out, "a.obj", "dedup", 2)[1] == "the manifest names no input 2"
+    train = tmp_path / "train"
+    tokenize_dataset(out, train, num_points=16)
+    rows = [(r["source"], r["root"]) for r in iter_records(train, ["source", "root"])]
+    assert rows == [("a.obj", 0), ("b.obj", 0), ("c.obj", 1)]
 
 
 def test_rewrites_ahead_of_the_commit_give_the_same_bytes(tmp_path, monkeypatch):

@@ -70,6 +70,7 @@ def tiny_unit(unit: Unit, out: str) -> dict:
             [
                 pa.array(sources),
                 pa.array(sources),
+                pa.array([0] * len(sources), pa.int32()),
                 triples_column(verts, TRIPLE_I16),
                 triples_column(faces, TRIPLE_I32),
                 pa.array([len(v) for v in verts], pa.int32()),

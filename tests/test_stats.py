@@ -52,6 +52,7 @@ def mesh_table(
     cols = {
         "uid": pa.array([f"uid-{i:06d}-{m[0]}" for i, m in enumerate(meshes)]),
         "source": pa.array([m[0] for m in meshes]),
+        "root": pa.array([0] * n, pa.int32()),
     }
     if kind == "meshes":
         cols["vertices"] = triples_column(verts, TRIPLE_I16)

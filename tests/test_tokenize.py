@@ -28,7 +28,7 @@ from bptdata.dataset import (
 from bptdata.points import sample_surface, uid_seed
 from bptdata.quantize import Quantized
 from bptdata.schema import TRAIN_FIELDS
-from bptdata.tokenize_stage import TokenizeError, tokenize_dataset
+from bptdata.tokenize_stage import TRAIN_SCHEMA, TokenizeError, tokenize_dataset
 
 from .mesh_fixtures import synthetic_dataset, synthetic_meshes, write_meshes_dataset
 
@@ -140,7 +140,7 @@ def test_shards_schema_row_groups_and_manifest(meshes, train):
     for s in manifest["shards"]:
         pf = pq.ParquetFile(out / s["path"])
         assert pf.schema_arrow.names == [f.name for f in TRAIN_FIELDS]
-        assert pf.schema_arrow.field("points").type == TRAIN_FIELDS[9].type
+        assert pf.schema_arrow.field("points").type == TRAIN_SCHEMA.field("points").type
         assert s["rows"] == pf.metadata.num_rows <= 5
         assert all(
             pf.metadata.row_group(g).num_rows <= 8 for g in range(pf.metadata.num_row_groups)
@@ -168,6 +168,18 @@ def test_max_len_zero_keeps_every_length(meshes, tmp_path):
     assert "too_long" not in m["counts"]["reasons"]
     assert m["counts"]["kept"] == 30  # all but the four bad rows
     assert max(r["num_tokens"] for r in iter_records(tmp_path / "t", ["num_tokens"])) > 1500
+
+
+def test_meshes_dataset_without_a_root_column(tmp_path):
+    """A meshes dataset written before ``root`` existed tokenizes, its rows from input 0."""
+    import pyarrow.parquet as pq
+
+    ds = synthetic_dataset(tmp_path / "m", 6, shard_rows=4)
+    for shard in sorted(ds.glob("shard-*.parquet")):
+        pq.write_table(pq.read_table(shard).drop_columns(["root"]), shard)
+    m = tokenize_dataset(ds, tmp_path / "t", max_len=0, num_points=16)
+    assert m["counts"]["kept"] == 6
+    assert [r["root"] for r in iter_records(tmp_path / "t", ["root"])] == [0] * 6
 
 
 def test_one_and_two_workers_give_identical_bytes(meshes, train, tmp_path):

@@ -85,6 +85,7 @@ def rows_table(rows: list[dict]) -> pa.Table:
         {
             "uid": pa.array([r["uid"] for r in rows], pa.string()),
             "source": pa.array([r["source"] for r in rows], pa.string()),
+            "root": pa.array([r.get("root", 0) for r in rows], pa.int32()),
             "tokens": pa.array([r["tokens"].astype(np.int16) for r in rows], pa.list_(pa.int16())),
             "num_tokens": pa.array([len(r["tokens"]) for r in rows], pa.int32()),
             "num_faces": pa.array([len(r["faces"]) for r in rows], pa.int32()),
