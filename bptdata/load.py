@@ -106,6 +106,50 @@ def scene_to_arrays(scene: trimesh.Scene, max_faces: int | None = None) -> RawMe
     return RawMesh(np.concatenate(verts), np.concatenate(faces))
 
 
+def load_archive(path: str | os.PathLike, kind: str | None = None) -> trimesh.Scene:
+    """Every mesh file in an archive (zip, tar.gz, tar.bz2, bz2) as one scene, or an error.
+
+    What ``trimesh.load_scene`` does with an archive (each mesh-format member loaded, its
+    references looked up inside the archive, the scenes appended), except that nothing is
+    dropped silently: trimesh skips a member that fails to load, or that its size budget
+    leaves unread, and keeps the rest; here either is a :class:`LoadError` naming the member
+    (``load_error``), as is a member that is itself an archive (not read). No mesh member at
+    all is ``no_faces``. Other members (textures, materials) are there for the references.
+    """
+    path = os.fspath(path)
+    kind = kind or file_type(path)
+    formats = trimesh.exchange.load.mesh_formats()
+    with open(path, "rb") as fh:
+        archive = trimesh.util.decompress(file_obj=fh, file_type=kind)
+        if kind.endswith("zip"):
+            fh.seek(0)
+            import zipfile
+
+            unread = [n for n in zipfile.ZipFile(fh).namelist() if n not in archive]
+            if unread:
+                detail = f"archive members not read (over trimesh's size budget): {unread[:5]}"
+                raise LoadError(path, "load_error", detail)
+    resolver = trimesh.resolvers.ZipResolver(archive)
+    scenes, members = [], 0
+    for name, member in archive.items():
+        ext = trimesh.util.split_extension(name, special=["tar.gz", "tar.bz2"]).lower()
+        if ext in _ARCHIVES:
+            raise LoadError(path, "load_error", f"archive member {name} is an archive (not read)")
+        if ext not in formats:
+            continue
+        members += 1
+        try:
+            scenes.append(
+                trimesh.load_scene(member, file_type=ext, resolver=resolver, process=False)
+            )
+        except Exception as exc:  # trimesh raises many types on bad input
+            detail = f"archive member {name}: {type(exc).__name__}: {exc}"
+            raise LoadError(path, "load_error", detail) from exc
+    if not members:
+        raise LoadError(path, "no_faces", f"no mesh file among the {len(archive)} archive members")
+    return trimesh.scene.scene.append_scenes(scenes)
+
+
 def file_type(path: str | os.PathLike) -> str:
     """The format trimesh reads ``path`` as: its extension, lower case (``tar.gz`` whole)."""
     return trimesh.util.split_extension(os.fspath(path), special=["tar.gz", "tar.bz2"]).lower()
@@ -148,11 +192,15 @@ def load_mesh(
     _LOADING.ids = set()
     try:
         kind = file_type(path)
-        if data is None or kind in _ARCHIVES:  # an archive's members are typed by its name
+        if kind in _ARCHIVES:  # members typed by their names, none dropped silently
+            scene = load_archive(path, kind)
+        elif data is None:
             scene = trimesh.load_scene(path, resolver=resolver, process=False)
         else:
             source = io.BytesIO(data)
             scene = trimesh.load_scene(source, file_type=kind, resolver=resolver, process=False)
+    except LoadError:
+        raise
     except Exception as exc:  # trimesh raises many types on bad input
         raise LoadError(path, "load_error", f"{type(exc).__name__}: {exc}") from exc
     finally:

@@ -262,3 +262,49 @@ def test_primitive_frames_never_share_a_name(tmp_path, monkeypatch):
     monkeypatch.setattr(random, "getrandbits", repeating)
     assert load_mesh(p).faces.shape == (3, 3)
     assert len(draws) > 2  # ids were drawn again
+
+
+def _zip(path, members: dict) -> None:
+    import zipfile
+
+    with zipfile.ZipFile(path, "w") as z:
+        for name, data in members.items():
+            z.writestr(name, data)
+
+
+def test_archives_load_whole_or_not_at_all(tmp_path):
+    """trimesh drops an archive member that fails to load and keeps the rest; bptdata rejects
+    the file naming the member, and otherwise loads what trimesh loads."""
+    box = trimesh.creation.box(extents=(1, 2, 3)).export(file_type="obj")
+    ball = trimesh.creation.icosphere(1).export(file_type="obj")
+    good = tmp_path / "good.zip"
+    _zip(good, {"a/box.obj": box, "ball.obj": ball, "notes.txt": "hello"})
+    raw = load_mesh(good)
+    ref = trimesh.load_scene(str(good), process=False).to_mesh()
+    assert np.array_equal(raw.vertices, ref.vertices) and np.array_equal(raw.faces, ref.faces)
+    assert len(raw.faces) == 12 + 80
+
+    broken = tmp_path / "broken.zip"
+    _zip(broken, {"box.obj": box, "bad.ply": b"ply\nformat binary_little_endian 1.0\nelement"})
+    assert len(trimesh.load_scene(str(broken), process=False).to_mesh().faces) == 12  # partial
+    with pytest.raises(LoadError, match="archive member bad.ply") as err:
+        load_mesh_safe(broken)
+    assert err.value.reason == "load_error"
+
+    nested = tmp_path / "nested.zip"
+    _zip(nested, {"box.obj": box, "more.zip": good.read_bytes()})
+    with pytest.raises(LoadError, match="more.zip is an archive") as err:
+        load_mesh_safe(nested)
+    assert err.value.reason == "load_error"
+
+    textures = tmp_path / "textures.zip"
+    _zip(textures, {"a.png": b"\x89PNG", "b.txt": "x"})
+    with pytest.raises(LoadError, match="no mesh file among the 2") as err:
+        load_mesh_safe(textures)
+    assert err.value.reason == "no_faces"
+
+    import bz2
+
+    single = tmp_path / "box.obj.bz2"
+    single.write_bytes(bz2.compress(box.encode()))
+    assert len(load_mesh_safe(single)[0].faces) == 12
