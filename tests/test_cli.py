@@ -29,3 +29,28 @@ def test_engine_ray_without_ray_is_a_clear_error(tmp_path):
     assert proc.returncode == 1, proc.stderr
     assert "Traceback" not in proc.stderr
     assert "--engine ray needs Ray" in proc.stderr and "bptdata[ray]" in proc.stderr
+
+
+def test_ctrl_c_while_trimesh_imports_is_not_lost(tmp_path):
+    """trimesh's imports catch BaseException: a SIGINT while they run was swallowed. Importing
+    bptdata holds it until they are done, then it arrives (a KeyboardInterrupt)."""
+    script = tmp_path / "kick.py"
+    script.write_text(
+        "import importlib.abc, os, signal, sys\n"
+        "class Kick(importlib.abc.MetaPathFinder):\n"
+        "    def find_spec(self, name, path, target=None):\n"
+        "        if name == 'trimesh.path':  # inside trimesh's try/except BaseException\n"
+        "            sys.meta_path.remove(self)\n"
+        "            os.kill(os.getpid(), signal.SIGINT)\n"
+        "        return None\n"
+        "sys.meta_path.insert(0, Kick())\n"
+        "try:\n"
+        "    import bptdata\n"
+        "except KeyboardInterrupt:\n"
+        "    import trimesh\n"
+        "    print('interrupted', type(trimesh.path).__name__)\n"
+        "    sys.exit(3)\n"
+        "print('not interrupted')\n"
+    )
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert (out.returncode, out.stdout.strip()) == (3, "interrupted module"), out.stderr
