@@ -67,6 +67,7 @@ def write(out: Path, rows: int, unit_rows: int = 1000, seed: int = 0) -> None:
             {
                 "uid": pa.array([f"u{start + i:07d}" for i in range(n)]),
                 "source": pa.array([f"gen/{start + i:07d}.obj" for i in range(n)]),
+                "root": pa.array([0] * n, pa.int32()),
                 "vertices": triples_column(verts, TRIPLE_I16),
                 "faces": triples_column(faces, TRIPLE_I32),
                 "num_vertices": pa.array([len(v) for v in verts], pa.int32()),

@@ -14,19 +14,21 @@ import threading as _threading
 from importlib.metadata import PackageNotFoundError, version
 
 # trimesh's imports catch BaseException (an optional part that fails becomes a placeholder), so
-# a Ctrl-C while they run was lost and left trimesh.path broken: SIGINT is held until they are
-# done, then delivered (a KeyboardInterrupt here, at the end of the import)
-_HOLD = (
-    hasattr(_signal, "pthread_sigmask") and _threading.current_thread() is _threading.main_thread()
-)
-_mask = _signal.pthread_sigmask(_signal.SIG_BLOCK, {_signal.SIGINT}) if _HOLD else None
+# a Ctrl-C while they ran was lost and left a part of trimesh broken: while they run, SIGINT
+# only records itself (Python runs signal handlers in the main thread, whichever thread the
+# signal reached), and is raised again once they are done, to the handler there was before
+_sigint: list = []
+_HOLD = _threading.current_thread() is _threading.main_thread()
+_previous = _signal.signal(_signal.SIGINT, lambda *_: _sigint.append(1)) if _HOLD else None
 try:
     from .codec import Decoded, MalformedTokens, decode, decode_lenient, encode
     from .load import LoadError, RawMesh, load_mesh
     from .quantize import Quantized, dequantize, preprocess
 finally:
     if _HOLD:
-        _signal.pthread_sigmask(_signal.SIG_SETMASK, _mask)
+        _signal.signal(_signal.SIGINT, _signal.SIG_DFL if _previous is None else _previous)
+        if _sigint:
+            _signal.raise_signal(_signal.SIGINT)
 
 try:
     __version__ = version("bptdata")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import posixpath
 import threading
 import time
 from dataclasses import dataclass
@@ -106,47 +107,154 @@ def scene_to_arrays(scene: trimesh.Scene, max_faces: int | None = None) -> RawMe
     return RawMesh(np.concatenate(verts), np.concatenate(faces))
 
 
-def load_archive(path: str | os.PathLike, kind: str | None = None) -> trimesh.Scene:
-    """Every mesh file in an archive (zip, tar.gz, tar.bz2, bz2) as one scene, or an error.
+#: extensions of the mesh files an archive may hold (read, or failing with a reason, never
+#: skipped): trimesh's mesh formats and those it reads with optional packages
+_MEMBER_MESHES = frozenset(trimesh.exchange.load.mesh_formats()) | {
+    "3dxml",
+    "3mf",
+    "ctm",
+    "dae",
+    "xaml",
+    "zae",
+}
 
-    What ``trimesh.load_scene`` does with an archive (each mesh-format member loaded, its
-    references looked up inside the archive, the scenes appended), except that nothing is
-    dropped silently: trimesh skips a member that fails to load, or that its size budget
-    leaves unread, and keeps the rest; here either is a :class:`LoadError` naming the member
-    (``load_error``), as is a member that is itself an archive (not read). No mesh member at
-    all is ``no_faces``. Other members (textures, materials) are there for the references.
+
+class ArchiveResolver(trimesh.resolvers.Resolver):
+    """The files of an archive (name -> bytes), for the member being loaded.
+
+    A reference is looked up relative to that member's folder in the archive (trimesh's own
+    ``ZipResolver`` looks from the top first, so ``big/model.gltf`` could read another model's
+    buffer of the same name); absolute names, URLs and names that climb out of the archive are
+    refused (:class:`UnsafeReference`, listed in ``refused``). Nothing outside is ever opened.
     """
+
+    def __init__(self, files: dict, folder: str = "", refused: list | None = None):
+        self.files = files
+        self.folder = folder.strip("/")
+        self.refused: list[str] = refused if refused is not None else []
+
+    def namespaced(self, namespace: str) -> ArchiveResolver:
+        return ArchiveResolver(self.files, self._path(namespace), self.refused)
+
+    def _path(self, name) -> str:
+        if isinstance(name, bytes):
+            name = name.decode("utf-8", "replace")
+        name = str(name).strip()
+        absolute = name.startswith(("/", "\\", "~")) or name[1:2] == ":"
+        if absolute or "://" in name or name.startswith(("data:", "file:")):
+            self.refused.append(name)
+            raise UnsafeReference(f"refused to read {name!r}: not a name inside the archive")
+        path = posixpath.normpath(posixpath.join(self.folder, name.replace("\\", "/")))
+        if path == ".." or path.startswith("../"):
+            self.refused.append(name)
+            raise UnsafeReference(f"refused to read {name!r}: outside the archive")
+        return "" if path == "." else path
+
+    def get(self, name: str) -> bytes:
+        path = self._path(name)
+        if path not in self.files:
+            raise FileNotFoundError(name)
+        return self.files[path]
+
+    def write(self, name: str, data) -> None:
+        raise NotImplementedError("archives are read, not written")
+
+    def keys(self):
+        prefix = self.folder + "/" if self.folder else ""
+        return [k[len(prefix) :] for k in self.files if k.startswith(prefix) and k != prefix]
+
+
+def archive_files(path: str | os.PathLike, kind: str | None = None) -> dict[str, bytes]:
+    """The regular files of an archive (zip, tar.gz, tar.bz2, bz2) by their names in it.
+
+    Unlike ``trimesh.util.decompress`` nothing is dropped silently: two members of one name, or
+    a link (a tar hard or symbolic link) named like a mesh file, are a :class:`LoadError`
+    (``load_error``). macOS resource forks (``__MACOSX/``, ``._*``) are left out. A ``.bz2``
+    holds one file, named as the archive without ``.bz2`` (not its folder).
+    """
+    import bz2
+    import tarfile
+    import zipfile
+
     path = os.fspath(path)
     kind = kind or file_type(path)
-    formats = trimesh.exchange.load.mesh_formats()
-    with open(path, "rb") as fh:
-        archive = trimesh.util.decompress(file_obj=fh, file_type=kind)
-        if kind.endswith("zip"):
-            fh.seek(0)
-            import zipfile
+    files: dict[str, bytes] = {}
 
-            unread = [n for n in zipfile.ZipFile(fh).namelist() if n not in archive]
-            if unread:
-                detail = f"archive members not read (over trimesh's size budget): {unread[:5]}"
-                raise LoadError(path, "load_error", detail)
-    resolver = trimesh.resolvers.ZipResolver(archive)
-    scenes, members = [], 0
-    for name, member in archive.items():
+    def add(name: str, read) -> None:
+        name = name.strip("/")
+        base = posixpath.basename(name)
+        if name.startswith("__MACOSX/") or base.startswith("._"):
+            return
+        if name in files:
+            raise LoadError(path, "load_error", f"the archive holds two members named {name}")
+        files[name] = read()
+
+    def mesh_like(name: str) -> bool:
+        ext = trimesh.util.split_extension(name, special=["tar.gz", "tar.bz2"]).lower()
+        return ext in _MEMBER_MESHES or ext in _ARCHIVES
+
+    if kind == "zip":
+        with zipfile.ZipFile(path) as z:
+            for info in z.infolist():
+                if not info.is_dir():
+                    add(info.filename, lambda info=info: z.read(info))
+    elif kind in ("tar.gz", "tar.bz2"):
+        with tarfile.open(path, mode="r:gz" if kind == "tar.gz" else "r:bz2") as t:
+            for m in t.getmembers():
+                if m.isfile():
+                    add(m.name, lambda m=m: t.extractfile(m).read())
+                elif not m.isdir() and mesh_like(m.name):
+                    raise LoadError(
+                        path, "load_error", f"archive member {m.name} is a link (not read)"
+                    )
+    elif kind == "bz2":
+        with bz2.open(path) as fh:
+            files[os.path.basename(path)[: -len(".bz2")]] = fh.read()
+    else:
+        raise LoadError(path, "load_error", f"not an archive format: {kind}")
+    return files
+
+
+def load_archive(
+    path: str | os.PathLike,
+    kind: str | None = None,
+    max_faces: int | None = None,
+    refused: list | None = None,
+) -> trimesh.Scene:
+    """Every mesh file in an archive (zip, tar.gz, tar.bz2, bz2) as one scene, or an error.
+
+    What ``trimesh.load_scene`` does with an archive (each mesh member loaded, the scenes
+    appended), except that nothing is dropped silently: trimesh skips a member that fails to
+    load, or that it cannot read (a format of an optional package, a link, a repeated name)
+    and keeps the rest; here each is a :class:`LoadError` naming the member (``load_error``),
+    as is a member that is itself an archive (not read). Each member gets the header checks of
+    :func:`precheck` (``max_faces`` over the archive) and an :class:`ArchiveResolver` for its
+    references (``refused`` collects those refused). No mesh member at all is ``no_faces``.
+    """
+    path = os.fspath(path)
+    files = archive_files(path, kind)
+    scenes, total = [], 0
+    for name, data in files.items():
         ext = trimesh.util.split_extension(name, special=["tar.gz", "tar.bz2"]).lower()
         if ext in _ARCHIVES:
             raise LoadError(path, "load_error", f"archive member {name} is an archive (not read)")
-        if ext not in formats:
-            continue
-        members += 1
+        if ext not in _MEMBER_MESHES:
+            continue  # textures, materials, buffers: there for the references
+        declared = precheck_faces(name, data)
+        total += declared or 0
+        if max_faces is not None and total > max_faces:
+            raise LoadError(path, "too_many_faces", f"{total} faces > {max_faces} in the archive")
+        resolver = ArchiveResolver(files, posixpath.dirname(name), refused)
         try:
-            scenes.append(
-                trimesh.load_scene(member, file_type=ext, resolver=resolver, process=False)
+            scene = trimesh.load_scene(
+                io.BytesIO(data), file_type=ext, resolver=resolver, process=False
             )
         except Exception as exc:  # trimesh raises many types on bad input
             detail = f"archive member {name}: {type(exc).__name__}: {exc}"
             raise LoadError(path, "load_error", detail) from exc
-    if not members:
-        raise LoadError(path, "no_faces", f"no mesh file among the {len(archive)} archive members")
+        scenes.append(scene)
+    if not scenes:
+        raise LoadError(path, "no_faces", f"no mesh file among the {len(files)} archive members")
     return trimesh.scene.scene.append_scenes(scenes)
 
 
@@ -193,7 +301,7 @@ def load_mesh(
     try:
         kind = file_type(path)
         if kind in _ARCHIVES:  # members typed by their names, none dropped silently
-            scene = load_archive(path, kind)
+            scene = load_archive(path, kind, max_faces, getattr(resolver, "refused", None))
         elif data is None:
             scene = trimesh.load_scene(path, resolver=resolver, process=False)
         else:

@@ -317,18 +317,25 @@ def write_report(
 
     # kept meshes
     kept = stats["samples"]["kept"]
+    rej = stats["samples"]["rejected"]
+    # with several input roots two samples may share a source: captions then name the root
+    several = any(s.get("root") for s in [*kept, *(s for v in rej.values() for s in v)])
+
+    def where(s: dict) -> str:
+        root = s.get("root")
+        return s["source"] + (f" (input {root})" if several and root is not None else "")
+
     parts.append(f"<h2>Kept meshes ({len(kept)} sampled of {stats['counts']['rows_read']:,})</h2>")
     parts.append("<div class='grid'>")
     for k, s in enumerate(kept):
-        cap = f"{s['source']}<br>{s['num_faces']:,} faces, {s['num_tokens']:,} tokens"
+        cap = f"{esc(where(s))}<br>{s['num_faces']:,} faces, {s['num_tokens']:,} tokens"
         try:
             row = read_row(dataset / s["shard"], s["row"], ["vertices", "faces"])
             name = f"kept-{k:03d}.png"
             save_thumbnail(row["vertices"], row["faces"], img / name, thumb_size)
             parts.append(
-                f"<figure><img src='{IMG}/{name}' alt='{esc(s['source'])}'>"
-                f"<figcaption>{esc(s['source'])}<br>{s['num_faces']:,} faces, "
-                f"{s['num_tokens']:,} tokens</figcaption></figure>"
+                f"<figure><img src='{IMG}/{name}' alt='{esc(where(s))}'>"
+                f"<figcaption>{cap}</figcaption></figure>"
             )
         except Exception as exc:  # noqa: BLE001 - one bad row must not sink the page
             parts.append(
@@ -338,7 +345,6 @@ def write_report(
     parts.append("</div>")
 
     # rejected meshes per reason
-    rej = stats["samples"]["rejected"]
     parts.append("<h2>Rejected meshes by reason</h2>")
     if not rej:
         parts.append("<p class='note'>No rejects.</p>")
@@ -350,14 +356,14 @@ def write_report(
             f"{min(len(items), max_reject_thumbs)} shown)</h3><div class='grid'>"
         )
         for k, s in enumerate(items[:max_reject_thumbs]):
-            cap = f"{esc(s['source'])}<br>{esc(s['stage'])}: {esc(s['detail'])}"
+            cap = f"{esc(where(s))}<br>{esc(s['stage'])}: {esc(s['detail'])}"
             v, f = find_reject_geometry(dataset, s["source"], s["stage"], s.get("root"))
             if v is not None:
                 name = f"reject-{_slug(reason)}-{k:02d}.png"
                 try:
                     save_thumbnail(v, f, img / name, thumb_size)
                     parts.append(
-                        f"<figure><img src='{IMG}/{name}' alt='{esc(s['source'])}'>"
+                        f"<figure><img src='{IMG}/{name}' alt='{esc(where(s))}'>"
                         f"<figcaption>{cap}</figcaption></figure>"
                     )
                     continue

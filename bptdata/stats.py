@@ -254,6 +254,8 @@ def shard_state(
     missing = [c for c in cols if c not in pf.schema_arrow.names]
     if missing:
         raise DatasetError(f"{shard}: no column(s) {missing} for a {kind} dataset")
+    has_root = "root" in pf.schema_arrow.names  # not in datasets made before it was
+    cols += ["root"] if has_root else []
     row0 = 0
     for batch in pf.iter_batches(batch_size=batch_rows, columns=cols):
         if max_rows is not None and row0 >= max_rows:
@@ -264,6 +266,7 @@ def shard_state(
         toks = _list_column(batch.column("tokens")) if kind == "train" else None
         uids = batch.column("uid").to_pylist()
         sources = batch.column("source").to_pylist()
+        roots = batch.column("root").to_pylist() if has_root else [None] * batch.num_rows
         nf = np.zeros(n, np.int64)
         nv = np.zeros(n, np.int64)
         nt = np.zeros(n, np.int64)
@@ -279,6 +282,7 @@ def shard_state(
                 {
                     "uid": uids[i],
                     "source": sources[i],
+                    "root": roots[i],
                     "shard": shard.name,
                     "row": row,
                     "num_faces": int(nf[i]),

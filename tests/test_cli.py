@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
 import trimesh
 
 from .conftest import ROOT
@@ -31,12 +32,22 @@ def test_engine_ray_without_ray_is_a_clear_error(tmp_path):
     assert "--engine ray needs Ray" in proc.stderr and "bptdata[ray]" in proc.stderr
 
 
-def test_ctrl_c_while_trimesh_imports_is_not_lost(tmp_path):
+@pytest.mark.parametrize(
+    "before",
+    [
+        "",
+        "import numpy, threading, time\n"
+        "threading.Thread(target=time.sleep, args=(30,), daemon=True).start()\n",
+    ],
+    ids=["one thread", "other threads"],
+)
+def test_ctrl_c_while_trimesh_imports_is_not_lost(tmp_path, before):
     """trimesh's imports catch BaseException: a SIGINT while they run was swallowed. Importing
-    bptdata holds it until they are done, then it arrives (a KeyboardInterrupt)."""
+    bptdata holds it until they are done, then it arrives (a KeyboardInterrupt), also when the
+    process has other threads (numpy's BLAS pool, a thread of the caller's) the signal may reach."""
     script = tmp_path / "kick.py"
     script.write_text(
-        "import importlib.abc, os, signal, sys\n"
+        before + "import importlib.abc, os, signal, sys\n"
         "class Kick(importlib.abc.MetaPathFinder):\n"
         "    def find_spec(self, name, path, target=None):\n"
         "        if name == 'trimesh.path':  # inside trimesh's try/except BaseException\n"

@@ -207,6 +207,12 @@ def test_two_roots_holding_the_same_paths(tmp_path):
     tokenize_dataset(out, train, num_points=16)
     rows = [(r["source"], r["root"]) for r in iter_records(train, ["source", "root"])]
     assert rows == [("a.obj", 0), ("b.obj", 0), ("c.obj", 1)]
+    # the report's captions say which input a sample is from
+    from bptdata.report import write_report
+    from bptdata.stats import compute_stats
+
+    page = write_report(compute_stats(out, compare=False), tmp_path / "report").read_text()
+    assert "c.obj (input 1)<br>" in page and "a.obj (input 1)<br>dedup: " in page
 
 
 def test_rewrites_ahead_of_the_commit_give_the_same_bytes(tmp_path, monkeypatch):

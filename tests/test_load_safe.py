@@ -308,3 +308,100 @@ def test_archives_load_whole_or_not_at_all(tmp_path):
     single = tmp_path / "box.obj.bz2"
     single.write_bytes(bz2.compress(box.encode()))
     assert len(load_mesh_safe(single)[0].faces) == 12
+
+
+def _gltf_files(mesh) -> dict:
+    """A mesh as trimesh's glTF export: model.gltf and its buffer files (fixed names)."""
+    return mesh.export(file_type="gltf")
+
+
+def test_archive_references_are_relative_to_their_member(tmp_path):
+    """Two glTF models in one zip whose buffers have the same names: each reads its own (trimesh's
+    ZipResolver looked from the top first, so the second model read the first one's buffer)."""
+    small, big = trimesh.creation.box(extents=(1, 1, 1)), trimesh.creation.box(extents=(5, 6, 7))
+    members = dict(_gltf_files(small))
+    members.update({f"big/{k}": v for k, v in _gltf_files(big).items()})
+    assert any(k.startswith("big/") and k[4:] in members for k in members)  # same buffer names
+    path = tmp_path / "two.zip"
+    _zip(path, members)
+    raw = load_mesh(path)
+    assert len(raw.faces) == 24
+    assert sorted(map(tuple, raw.vertices)) == sorted(
+        map(tuple, np.concatenate([small.vertices, big.vertices]))
+    )
+    # the usual "zip a folder" layout: a glTF and its buffer under a folder
+    path = tmp_path / "folder.zip"
+    _zip(path, {f"model/{k}": v for k, v in _gltf_files(big).items()})
+    assert len(load_mesh(path).faces) == 12
+
+
+def test_archive_members_refused_outside_the_archive(tmp_path):
+    """A member's reference that is absolute or climbs out of the archive is refused (and
+    recorded), never read from disk."""
+    gltf = json.loads(_gltf_files(trimesh.creation.box())["model.gltf"])
+    secret = tmp_path / "secret.bin"
+    secret.write_bytes(b"\0" * 4096)
+    for uri in (str(secret), "../../secret.bin", "a/../../../secret.bin", "file:///etc/passwd"):
+        gltf["buffers"][0]["uri"] = uri
+        path = tmp_path / "out.zip"
+        _zip(path, {"x/model.gltf": json.dumps(gltf)})
+        with pytest.raises(LoadError) as err:
+            load_mesh_safe(path)
+        assert err.value.reason == "unsafe_reference", uri
+
+
+def test_archives_never_drop_a_member_silently(tmp_path):
+    import io
+    import tarfile
+    import zipfile
+
+    box = trimesh.creation.box(extents=(1, 2, 3)).export(file_type="obj")
+    ball = trimesh.creation.icosphere(1).export(file_type="obj")
+    # a format trimesh reads only with an optional package (or not at all): named, not skipped
+    path = tmp_path / "dae.zip"
+    _zip(path, {"a.obj": box, "b.dae": b"<COLLADA>broken"})
+    with pytest.raises(LoadError, match="archive member b.dae"):
+        load_mesh_safe(path)
+    # two members of one name: trimesh kept the last
+    path = tmp_path / "twice.zip"
+    with zipfile.ZipFile(path, "w") as z, pytest.warns(UserWarning, match="Duplicate name"):
+        z.writestr("a.obj", ball)
+        z.writestr("a.obj", box)
+    with pytest.raises(LoadError, match="two members named a.obj"):
+        load_mesh_safe(path)
+    # a tar hard link: trimesh skipped it
+    path = tmp_path / "links.tar.gz"
+    with tarfile.open(path, "w:gz") as t:
+        info = tarfile.TarInfo("a.obj")
+        info.size = len(box)
+        t.addfile(info, io.BytesIO(box.encode()))
+        link = tarfile.TarInfo("b.obj")
+        link.type, link.linkname = tarfile.LNKTYPE, "a.obj"
+        t.addfile(link)
+    with pytest.raises(LoadError, match="b.obj is a link"):
+        load_mesh_safe(path)
+    # tar.bz2 (trimesh read it as one bz2 member and found no mesh)
+    path = tmp_path / "both.tar.bz2"
+    with tarfile.open(path, "w:bz2") as t:
+        for name, text in (("a.obj", box), ("sub/b.obj", ball)):
+            info = tarfile.TarInfo(name)
+            info.size = len(text)
+            t.addfile(info, io.BytesIO(text.encode()))
+    assert len(load_mesh_safe(path)[0].faces) == 12 + 80
+    # macOS's resource forks are not meshes
+    path = tmp_path / "mac.zip"
+    glb = trimesh.creation.box().export(file_type="glb")
+    _zip(path, {"m/box.glb": glb, "__MACOSX/m/._box.glb": b"\0\5\26\7 resource fork"})
+    assert len(load_mesh_safe(path)[0].faces) == 12
+
+
+def test_a_bz2_member_is_named_without_its_folder(tmp_path):
+    """A broken .bz2's detail names the file inside, not the absolute path of the input."""
+    import bz2
+
+    path = tmp_path / "deep" / "bad.ply.bz2"
+    path.parent.mkdir()
+    path.write_bytes(bz2.compress(b"ply\nformat ascii 1.0\nelement vertex 1\nend_header\n1 2\n"))
+    with pytest.raises(LoadError) as err:
+        load_mesh_safe(path)
+    assert err.value.detail.startswith("archive member bad.ply: ")
