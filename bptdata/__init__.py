@@ -16,10 +16,11 @@ from importlib.metadata import PackageNotFoundError, version
 # trimesh's imports catch BaseException (an optional part that fails becomes a placeholder), so
 # a Ctrl-C while they ran was lost and left a part of trimesh broken: while they run, SIGINT
 # only records itself (Python runs signal handlers in the main thread, whichever thread the
-# signal reached), and is raised again once they are done, to the handler there was before
+# signal reached), and once they are done the handler there was before gets it (called, not
+# signalled again: a wakeup fd, asyncio's, saw the signal once already)
 _sigint: list = []
 _HOLD = _threading.current_thread() is _threading.main_thread()
-_previous = _signal.signal(_signal.SIGINT, lambda *_: _sigint.append(1)) if _HOLD else None
+_previous = _signal.signal(_signal.SIGINT, lambda *a: _sigint.append(a[1])) if _HOLD else None
 try:
     from .codec import Decoded, MalformedTokens, decode, decode_lenient, encode
     from .load import LoadError, RawMesh, load_mesh
@@ -28,7 +29,10 @@ finally:
     if _HOLD:
         _signal.signal(_signal.SIGINT, _signal.SIG_DFL if _previous is None else _previous)
         if _sigint:
-            _signal.raise_signal(_signal.SIGINT)
+            if callable(_previous):  # Python's default raises KeyboardInterrupt here
+                _previous(_signal.SIGINT, _sigint[0])
+            elif _previous in (_signal.SIG_DFL, None):
+                _signal.raise_signal(_signal.SIGINT)
 
 try:
     __version__ = version("bptdata")

@@ -53,12 +53,16 @@ _IDENTITY3 = np.eye(3)
 
 
 class LoadError(Exception):
-    """A file could not be read as a triangle mesh; ``reason`` is a short code."""
+    """A file could not be read as a triangle mesh; ``reason`` is a short code.
 
-    def __init__(self, path: str | os.PathLike, reason: str, detail: str):
+    ``member``: the archive member the error is about (its detail names it), if any.
+    """
+
+    def __init__(self, path: str | os.PathLike, reason: str, detail: str, member=None):
         self.path = os.fspath(path)
         self.reason = reason
         self.detail = detail
+        self.member = member
         super().__init__(f"{self.path}: {reason}: {detail}")
 
 
@@ -141,10 +145,10 @@ class ArchiveResolver(trimesh.resolvers.Resolver):
             name = name.decode("utf-8", "replace")
         name = str(name).strip()
         absolute = name.startswith(("/", "\\", "~")) or name[1:2] == ":"
-        if absolute or "://" in name or name.startswith(("data:", "file:")):
+        if not name or absolute or "://" in name or name.startswith(("data:", "file:")):
             self.refused.append(name)
             raise UnsafeReference(f"refused to read {name!r}: not a name inside the archive")
-        path = posixpath.normpath(posixpath.join(self.folder, name.replace("\\", "/")))
+        path = member_name(posixpath.join(self.folder, name))
         if path == ".." or path.startswith("../"):
             self.refused.append(name)
             raise UnsafeReference(f"refused to read {name!r}: outside the archive")
@@ -164,13 +168,22 @@ class ArchiveResolver(trimesh.resolvers.Resolver):
         return [k[len(prefix) :] for k in self.files if k.startswith(prefix) and k != prefix]
 
 
+def member_name(name: str) -> str:
+    """An archive member's name as bptdata keys it: POSIX separators (old Windows zippers
+    write backslashes), ``./``, ``//`` and a leading ``/`` removed (``tar -C dir .`` stores
+    ``./a.obj``); references are looked up the same way."""
+    return posixpath.normpath(name.replace("\\", "/")).lstrip("/")
+
+
 def archive_files(path: str | os.PathLike, kind: str | None = None) -> dict[str, bytes]:
     """The regular files of an archive (zip, tar.gz, tar.bz2, bz2) by their names in it.
 
-    Unlike ``trimesh.util.decompress`` nothing is dropped silently: two members of one name, or
-    a link (a tar hard or symbolic link) named like a mesh file, are a :class:`LoadError`
-    (``load_error``). macOS resource forks (``__MACOSX/``, ``._*``) are left out. A ``.bz2``
-    holds one file, named as the archive without ``.bz2`` (not its folder).
+    Names as :func:`member_name` gives them. Unlike ``trimesh.util.decompress`` nothing is
+    dropped silently: two members of one name are a :class:`LoadError` (``load_error``); a tar
+    link (hard or symbolic) is read as the member it points to, and one that points to nothing
+    in the archive, or a device or FIFO entry, is an error when named like a mesh file (else
+    left out, like a missing texture). macOS resource forks (``__MACOSX/``, ``._*``) are left
+    out. A ``.bz2`` holds one file, named as the archive without ``.bz2`` (not its folder).
     """
     import bz2
     import tarfile
@@ -181,7 +194,7 @@ def archive_files(path: str | os.PathLike, kind: str | None = None) -> dict[str,
     files: dict[str, bytes] = {}
 
     def add(name: str, read) -> None:
-        name = name.strip("/")
+        name = member_name(name)
         base = posixpath.basename(name)
         if name.startswith("__MACOSX/") or base.startswith("._"):
             return
@@ -201,12 +214,20 @@ def archive_files(path: str | os.PathLike, kind: str | None = None) -> dict[str,
     elif kind in ("tar.gz", "tar.bz2"):
         with tarfile.open(path, mode="r:gz" if kind == "tar.gz" else "r:bz2") as t:
             for m in t.getmembers():
-                if m.isfile():
-                    add(m.name, lambda m=m: t.extractfile(m).read())
-                elif not m.isdir() and mesh_like(m.name):
-                    raise LoadError(
-                        path, "load_error", f"archive member {m.name} is a link (not read)"
-                    )
+                if m.isdir():
+                    continue
+                data = None
+                if m.isfile() or m.islnk() or m.issym():
+                    try:  # a link is read as its target in the archive, never from the disk
+                        data = t.extractfile(m).read()
+                    except (KeyError, tarfile.TarError, AttributeError):
+                        data = None
+                if data is not None:
+                    add(m.name, lambda data=data: data)
+                elif mesh_like(m.name):
+                    link = m.issym() or m.islnk()
+                    what = "a link to nothing in the archive" if link else "not a file"
+                    raise LoadError(path, "load_error", f"archive member {m.name} is {what}")
     elif kind == "bz2":
         with bz2.open(path) as fh:
             files[os.path.basename(path)[: -len(".bz2")]] = fh.read()
@@ -240,18 +261,28 @@ def load_archive(
             raise LoadError(path, "load_error", f"archive member {name} is an archive (not read)")
         if ext not in _MEMBER_MESHES:
             continue  # textures, materials, buffers: there for the references
+        try:
+            _check_truncated(name, data)
+        except LoadError as exc:
+            detail = f"archive member {name}: {exc.detail}"
+            raise LoadError(path, exc.reason, detail, name) from None
         declared = precheck_faces(name, data)
         total += declared or 0
         if max_faces is not None and total > max_faces:
             raise LoadError(path, "too_many_faces", f"{total} faces > {max_faces} in the archive")
-        resolver = ArchiveResolver(files, posixpath.dirname(name), refused)
+        own: list[str] = []  # this member's refused references
+        resolver = ArchiveResolver(files, posixpath.dirname(name), own)
         try:
             scene = trimesh.load_scene(
                 io.BytesIO(data), file_type=ext, resolver=resolver, process=False
             )
         except Exception as exc:  # trimesh raises many types on bad input
-            detail = f"archive member {name}: {type(exc).__name__}: {exc}"
-            raise LoadError(path, "load_error", detail) from exc
+            reason = "unsafe_reference" if own else "load_error"
+            why = "refused " + "; ".join(own) if own else f"{type(exc).__name__}: {exc}"
+            raise LoadError(path, reason, f"archive member {name}: {why}", name) from exc
+        finally:
+            if refused is not None:
+                refused.extend(own)
         scenes.append(scene)
     if not scenes:
         raise LoadError(path, "no_faces", f"no mesh file among the {len(files)} archive members")
@@ -575,7 +606,7 @@ def load_mesh_safe(
     try:
         raw = load_mesh(path, resolver=resolver, times=times, data=data, max_faces=max_faces)
     except LoadError as exc:
-        if resolver.refused and exc.reason == "load_error":
+        if resolver.refused and exc.reason == "load_error" and exc.member is None:
             raise LoadError(path, "unsafe_reference", "; ".join(resolver.refused)) from exc
         cause = exc.__cause__
         if isinstance(cause, IndexError) and "out of bounds" in str(cause):

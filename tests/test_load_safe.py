@@ -369,7 +369,8 @@ def test_archives_never_drop_a_member_silently(tmp_path):
         z.writestr("a.obj", box)
     with pytest.raises(LoadError, match="two members named a.obj"):
         load_mesh_safe(path)
-    # a tar hard link: trimesh skipped it
+    # tar links: trimesh skipped them; a link is read as its target in the archive, and one
+    # to nothing there named like a mesh is an error
     path = tmp_path / "links.tar.gz"
     with tarfile.open(path, "w:gz") as t:
         info = tarfile.TarInfo("a.obj")
@@ -378,7 +379,13 @@ def test_archives_never_drop_a_member_silently(tmp_path):
         link = tarfile.TarInfo("b.obj")
         link.type, link.linkname = tarfile.LNKTYPE, "a.obj"
         t.addfile(link)
-    with pytest.raises(LoadError, match="b.obj is a link"):
+    assert len(load_mesh_safe(path)[0].faces) == 24
+    path = tmp_path / "dangling.tar.gz"
+    with tarfile.open(path, "w:gz") as t:
+        link = tarfile.TarInfo("c.obj")
+        link.type, link.linkname = tarfile.SYMTYPE, "/etc/passwd"
+        t.addfile(link)
+    with pytest.raises(LoadError, match="c.obj is a link to nothing in the archive"):
         load_mesh_safe(path)
     # tar.bz2 (trimesh read it as one bz2 member and found no mesh)
     path = tmp_path / "both.tar.bz2"
@@ -405,3 +412,55 @@ def test_a_bz2_member_is_named_without_its_folder(tmp_path):
     with pytest.raises(LoadError) as err:
         load_mesh_safe(path)
     assert err.value.detail.startswith("archive member bad.ply: ")
+
+
+def test_archive_member_names_are_normalized(tmp_path):
+    """``./``, ``//`` and backslash member names (``tar -C dir .``, old Windows zippers) are the
+    same names as their references, and two spellings of one name are still two members."""
+    import io
+    import tarfile
+    import zipfile
+
+    ball = trimesh.creation.icosphere(1)
+    gltf = _gltf_files(ball)
+    path = tmp_path / "dot.tar.gz"
+    with tarfile.open(path, "w:gz") as t:
+        for k, v in gltf.items():
+            info = tarfile.TarInfo(f"./{k}")
+            info.size = len(v)
+            t.addfile(info, io.BytesIO(v))
+    assert len(load_mesh_safe(path)[0].faces) == 80
+    path = tmp_path / "windows.zip"
+    _zip(path, {f"model\\{k}": v for k, v in gltf.items()})
+    assert len(load_mesh_safe(path)[0].faces) == 80
+    glb = ball.export(file_type="glb")
+    path = tmp_path / "twice.zip"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("Duck.glb", glb)
+        z.writestr("./Duck.glb", glb)
+    with pytest.raises(LoadError, match="two members named Duck.glb"):
+        load_mesh_safe(path)
+
+
+def test_archive_members_get_the_checks_files_get(tmp_path):
+    """A truncated GLB member is ``truncated_file``, an empty buffer name ``unsafe_reference``
+    (as on disk), and one member's refused reference does not relabel another's failure."""
+    glb = trimesh.creation.box().export(file_type="glb")
+    path = tmp_path / "trunc.zip"
+    _zip(path, {"t.glb": glb[: len(glb) - 64]})
+    with pytest.raises(LoadError, match="archive member t.glb") as err:
+        load_mesh_safe(path)
+    assert err.value.reason == "truncated_file"
+    gltf = json.loads(_gltf_files(trimesh.creation.box())["model.gltf"])
+    gltf["buffers"][0]["uri"] = ""
+    path = tmp_path / "empty-uri.zip"
+    _zip(path, {"model.gltf": json.dumps(gltf)})
+    with pytest.raises(LoadError) as err:
+        load_mesh_safe(path)
+    assert err.value.reason == "unsafe_reference"
+    obj = "mtllib /etc/passwd\n" + trimesh.creation.box().export(file_type="obj")
+    path = tmp_path / "two-failures.zip"
+    _zip(path, {"a.obj": obj, "b.glb": b"glTF-not-really"})
+    with pytest.raises(LoadError, match="archive member b.glb") as err:
+        load_mesh_safe(path)
+    assert err.value.reason in ("load_error", "truncated_file")
