@@ -207,15 +207,19 @@ def main() -> None:
         f"= {total / ref:.2f}x it"
     )
     med = {w: statistics.median(v) for w, v in walls.items()}
+    paired = statistics.median(a / b for a, b in zip(walls[1], walls[2]))
     print(
         f"speed-up 2 workers / 1: best {best[1]['wall'] / best[2]['wall']:.2f}x, median "
-        f"{med[1] / med[2]:.2f}x over {args.repeat} alternated runs (target >= 1.8); "
+        f"{med[1] / med[2]:.2f}x, median of the run-by-run ratios {paired:.2f}x over "
+        f"{args.repeat} alternated runs (target >= 1.8); "
         f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
     )
+    bare_paired = statistics.median(a / b for a, b in zip(bare[1], bare[2]))
     print(
         f"the host's ceiling, in the same runs: the same per-file work (process_file) dealt to 1 "
         f"and 2 bare forked processes, no sandbox, shard or commit: best {min(bare[1]) / min(bare[2]):.2f}x, "
-        f"median {statistics.median(bare[1]) / statistics.median(bare[2]):.2f}x"
+        f"median {statistics.median(bare[1]) / statistics.median(bare[2]):.2f}x, run by run "
+        f"{bare_paired:.2f}x"
     )
     spread = ", ".join(
         f"{what} {w}: {min(v):.3f} to {max(v):.3f} s"
