@@ -11,6 +11,7 @@ import io
 import json
 import os
 import posixpath
+import stat
 import threading
 import time
 from dataclasses import dataclass
@@ -179,10 +180,11 @@ def archive_files(path: str | os.PathLike, kind: str | None = None) -> dict[str,
     """The regular files of an archive (zip, tar.gz, tar.bz2, bz2) by their names in it.
 
     Names as :func:`member_name` gives them. Unlike ``trimesh.util.decompress`` nothing is
-    dropped silently: two members of one name are a :class:`LoadError` (``load_error``); a tar
-    link (hard or symbolic) is read as the member it points to, and one that points to nothing
-    in the archive, or a device or FIFO entry, is an error when named like a mesh file (else
-    left out, like a missing texture). macOS resource forks (``__MACOSX/``, ``._*``) are left
+    dropped silently: two members of one name are a :class:`LoadError` (``load_error``); a
+    link (a tar hard or symbolic link, a zip symbolic link) is read as the member it points to
+    in the archive, and one that points to nothing there (or round in a cycle), or a device or
+    FIFO entry, is an error when named like a mesh file (else left out, like a missing
+    texture). macOS resource forks (``__MACOSX/``, ``._*``) are left
     out. A ``.bz2`` holds one file, named as the archive without ``.bz2`` (not its folder).
     """
     import bz2
@@ -199,18 +201,37 @@ def archive_files(path: str | os.PathLike, kind: str | None = None) -> dict[str,
         if name.startswith("__MACOSX/") or base.startswith("._"):
             return
         if name in files:
-            raise LoadError(path, "load_error", f"the archive holds two members named {name}")
+            detail = f"the archive holds two members named {name}"
+            raise LoadError(path, "load_error", detail, name)
         files[name] = read()
+
+    def unreadable(name: str, link: bool) -> None:
+        if mesh_like(name):
+            what = "a link to nothing in the archive" if link else "not a file"
+            raise LoadError(path, "load_error", f"archive member {name} is {what}", name)
 
     def mesh_like(name: str) -> bool:
         ext = trimesh.util.split_extension(name, special=["tar.gz", "tar.bz2"]).lower()
         return ext in _MEMBER_MESHES or ext in _ARCHIVES
 
     if kind == "zip":
+        links = {}  # symbolic links (``zip --symlinks``): their data is the target's name
         with zipfile.ZipFile(path) as z:
             for info in z.infolist():
-                if not info.is_dir():
+                if stat.S_ISLNK(info.external_attr >> 16):
+                    links[member_name(info.filename)] = z.read(info).decode("utf-8", "replace")
+                elif not info.is_dir():
                     add(info.filename, lambda info=info: z.read(info))
+        for name, target in links.items():
+            for _ in range(40):  # a chain of links, as far as the kernel follows one
+                target = member_name(posixpath.join(posixpath.dirname(name), target))
+                if target not in links:
+                    break
+                target = links[target]
+            if target in files:
+                add(name, lambda target=target: files[target])
+            else:
+                unreadable(name, True)
     elif kind in ("tar.gz", "tar.bz2"):
         with tarfile.open(path, mode="r:gz" if kind == "tar.gz" else "r:bz2") as t:
             for m in t.getmembers():
@@ -220,14 +241,12 @@ def archive_files(path: str | os.PathLike, kind: str | None = None) -> dict[str,
                 if m.isfile() or m.islnk() or m.issym():
                     try:  # a link is read as its target in the archive, never from the disk
                         data = t.extractfile(m).read()
-                    except (KeyError, tarfile.TarError, AttributeError):
-                        data = None
+                    except (KeyError, tarfile.TarError, AttributeError, RecursionError):
+                        data = None  # nothing there, or a cycle of links
                 if data is not None:
                     add(m.name, lambda data=data: data)
-                elif mesh_like(m.name):
-                    link = m.issym() or m.islnk()
-                    what = "a link to nothing in the archive" if link else "not a file"
-                    raise LoadError(path, "load_error", f"archive member {m.name} is {what}")
+                else:
+                    unreadable(member_name(m.name), m.issym() or m.islnk())
     elif kind == "bz2":
         with bz2.open(path) as fh:
             files[os.path.basename(path)[: -len(".bz2")]] = fh.read()
@@ -258,7 +277,8 @@ def load_archive(
     for name, data in files.items():
         ext = trimesh.util.split_extension(name, special=["tar.gz", "tar.bz2"]).lower()
         if ext in _ARCHIVES:
-            raise LoadError(path, "load_error", f"archive member {name} is an archive (not read)")
+            detail = f"archive member {name} is an archive (not read)"
+            raise LoadError(path, "load_error", detail, name)
         if ext not in _MEMBER_MESHES:
             continue  # textures, materials, buffers: there for the references
         try:
@@ -278,7 +298,7 @@ def load_archive(
             )
         except Exception as exc:  # trimesh raises many types on bad input
             reason = "unsafe_reference" if own else "load_error"
-            why = "refused " + "; ".join(own) if own else f"{type(exc).__name__}: {exc}"
+            why = "refused " + "; ".join(map(repr, own)) if own else f"{type(exc).__name__}: {exc}"
             raise LoadError(path, reason, f"archive member {name}: {why}", name) from exc
         finally:
             if refused is not None:
@@ -606,7 +626,9 @@ def load_mesh_safe(
     try:
         raw = load_mesh(path, resolver=resolver, times=times, data=data, max_faces=max_faces)
     except LoadError as exc:
-        if resolver.refused and exc.reason == "load_error" and exc.member is None:
+        # an archive's members say themselves which failure a refused reference caused
+        archive = file_type(path) in _ARCHIVES
+        if resolver.refused and exc.reason == "load_error" and not archive:
             raise LoadError(path, "unsafe_reference", "; ".join(resolver.refused)) from exc
         cause = exc.__cause__
         if isinstance(cause, IndexError) and "out of bounds" in str(cause):

@@ -464,3 +464,64 @@ def test_archive_members_get_the_checks_files_get(tmp_path):
     with pytest.raises(LoadError, match="archive member b.glb") as err:
         load_mesh_safe(path)
     assert err.value.reason in ("load_error", "truncated_file")
+
+
+def _zip_symlink(z, name: str, target: str) -> None:
+    """A symbolic link as ``zip --symlinks`` stores it: the target's name, with S_IFLNK."""
+    import stat
+    import zipfile
+
+    info = zipfile.ZipInfo(name)
+    info.external_attr = (stat.S_IFLNK | 0o777) << 16
+    z.writestr(info, target)
+
+
+def test_archive_links_of_zips_and_tar_cycles(tmp_path):
+    """A zip's symbolic link is read as its target in the archive (its data is the target's
+    name); a tar cycle of links is a link to nothing: left out when not a mesh, an error when
+    named like one."""
+    import io
+    import tarfile
+    import zipfile
+
+    stl = trimesh.creation.box().export(file_type="stl")
+    path = tmp_path / "links.zip"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("real/box.stl", stl)
+        _zip_symlink(z, "link.stl", "real/box.stl")
+        _zip_symlink(z, "chain.stl", "link.stl")
+    assert len(load_mesh_safe(path)[0].faces) == 36
+    path = tmp_path / "dangling.zip"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("box.stl", stl)
+        _zip_symlink(z, "gone.stl", "../outside.stl")
+    with pytest.raises(LoadError, match="gone.stl is a link to nothing"):
+        load_mesh_safe(path)
+
+    def tar_with(*links):
+        path = tmp_path / "cycle.tar.gz"
+        with tarfile.open(path, "w:gz") as t:
+            info = tarfile.TarInfo("box.stl")
+            info.size = len(stl)
+            t.addfile(info, io.BytesIO(stl))
+            for name, target in links:
+                link = tarfile.TarInfo(name)
+                link.type, link.linkname = tarfile.SYMTYPE, target
+                t.addfile(link)
+        return path
+
+    path = tar_with(("a.png", "b.png"), ("b.png", "a.png"), ("self.png", "self.png"))
+    assert len(load_mesh_safe(path)[0].faces) == 12
+    with pytest.raises(LoadError, match="loop.obj is a link to nothing"):
+        load_mesh_safe(tar_with(("loop.obj", "loop.obj")))
+
+
+def test_a_refused_reference_never_relabels_another_members_failure(tmp_path):
+    obj = "mtllib /etc/hostname\n" + trimesh.creation.box().export(file_type="obj")
+    path = tmp_path / "mixed.zip"
+    inner = tmp_path / "inner.zip"
+    _zip(inner, {"x.obj": obj})
+    _zip(path, {"a.obj": obj, "inner.zip": inner.read_bytes()})
+    with pytest.raises(LoadError, match="inner.zip is an archive") as err:
+        load_mesh_safe(path)
+    assert err.value.reason == "load_error"
