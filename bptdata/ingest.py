@@ -226,7 +226,7 @@ def process_file(path: str, cfg: Pipeline) -> dict:
     start = clock()
     try:
         raw, refused = load_mesh_safe(
-            path, cfg.load.max_faces, check_header=False, times=t, data=data
+            path, cfg.load.max_faces, False, t, data, cfg.load.max_file_bytes
         )
     except LoadError as exc:
         return _reject("load", exc.reason, exc.detail)

@@ -176,7 +176,9 @@ def member_name(name: str) -> str:
     return posixpath.normpath(name.replace("\\", "/")).lstrip("/")
 
 
-def archive_files(path: str | os.PathLike, kind: str | None = None) -> dict[str, bytes]:
+def archive_files(
+    path: str | os.PathLike, kind: str | None = None, max_bytes: int | None = None
+) -> dict[str, bytes]:
     """The regular files of an archive (zip, tar.gz, tar.bz2, bz2) by their names in it.
 
     Names as :func:`member_name` gives them. Unlike ``trimesh.util.decompress`` nothing is
@@ -186,6 +188,8 @@ def archive_files(path: str | os.PathLike, kind: str | None = None) -> dict[str,
     FIFO entry, is an error when named like a mesh file (else left out, like a missing
     texture). macOS resource forks (``__MACOSX/``, ``._*``) are left
     out. A ``.bz2`` holds one file, named as the archive without ``.bz2`` (not its folder).
+    ``max_bytes``: more bytes than this unpacked (declared by a zip's directory or the tar
+    headers before anything is read; counted as a bz2 is read) is ``too_large_file``.
     """
     import bz2
     import tarfile
@@ -194,6 +198,14 @@ def archive_files(path: str | os.PathLike, kind: str | None = None) -> dict[str,
     path = os.fspath(path)
     kind = kind or file_type(path)
     files: dict[str, bytes] = {}
+    unpacked = 0
+
+    def budget(size: int) -> None:  # before the bytes are read
+        nonlocal unpacked
+        unpacked += size
+        if max_bytes is not None and unpacked > max_bytes:
+            detail = f"the archive unpacks to at least {unpacked} bytes > {max_bytes}"
+            raise LoadError(path, "too_large_file", detail)
 
     def add(name: str, read) -> None:
         name = member_name(name)
@@ -217,6 +229,7 @@ def archive_files(path: str | os.PathLike, kind: str | None = None) -> dict[str,
     if kind == "zip":
         links = {}  # symbolic links (``zip --symlinks``): their data is the target's name
         with zipfile.ZipFile(path) as z:
+            budget(sum(info.file_size for info in z.infolist()))  # a bomb: refused unread
             for info in z.infolist():
                 if stat.S_ISLNK(info.external_attr >> 16):
                     links[member_name(info.filename)] = z.read(info).decode("utf-8", "replace")
@@ -238,6 +251,7 @@ def archive_files(path: str | os.PathLike, kind: str | None = None) -> dict[str,
                 if m.isdir():
                     continue
                 data = None
+                budget(m.size)
                 if m.isfile() or m.islnk() or m.issym():
                     try:  # a link is read as its target in the archive, never from the disk
                         data = t.extractfile(m).read()
@@ -249,7 +263,10 @@ def archive_files(path: str | os.PathLike, kind: str | None = None) -> dict[str,
                     unreadable(member_name(m.name), m.issym() or m.islnk())
     elif kind == "bz2":
         with bz2.open(path) as fh:
-            files[os.path.basename(path)[: -len(".bz2")]] = fh.read()
+            limit = -1 if max_bytes is None else max_bytes + 1
+            data = fh.read(limit)
+            budget(len(data))
+            files[os.path.basename(path)[: -len(".bz2")]] = data
     else:
         raise LoadError(path, "load_error", f"not an archive format: {kind}")
     return files
@@ -260,6 +277,7 @@ def load_archive(
     kind: str | None = None,
     max_faces: int | None = None,
     refused: list | None = None,
+    max_bytes: int | None = None,
 ) -> trimesh.Scene:
     """Every mesh file in an archive (zip, tar.gz, tar.bz2, bz2) as one scene, or an error.
 
@@ -270,9 +288,10 @@ def load_archive(
     as is a member that is itself an archive (not read). Each member gets the header checks of
     :func:`precheck` (``max_faces`` over the archive) and an :class:`ArchiveResolver` for its
     references (``refused`` collects those refused). No mesh member at all is ``no_faces``.
+    ``max_bytes``: the most the archive may unpack to (:func:`archive_files`).
     """
     path = os.fspath(path)
-    files = archive_files(path, kind)
+    files = archive_files(path, kind, max_bytes)
     scenes, total = [], 0
     for name, data in files.items():
         ext = trimesh.util.split_extension(name, special=["tar.gz", "tar.bz2"]).lower()
@@ -320,6 +339,7 @@ def load_mesh(
     times: dict | None = None,
     data: bytes | None = None,
     max_faces: int | None = None,
+    max_bytes: int | None = None,
 ) -> RawMesh:
     """Load ``path`` as one triangle mesh (scene flattened, no processing).
 
@@ -339,6 +359,9 @@ def load_mesh(
     max_faces : int, optional
         More faces than this, counted over the scene's instances before they are copied,
         raise ``too_many_faces``.
+    max_bytes : int, optional
+        For an archive: more bytes than this unpacked is ``too_large_file``, found before they
+        are read where the archive declares them (a zip bomb costs nothing).
 
     Raises
     ------
@@ -352,7 +375,8 @@ def load_mesh(
     try:
         kind = file_type(path)
         if kind in _ARCHIVES:  # members typed by their names, none dropped silently
-            scene = load_archive(path, kind, max_faces, getattr(resolver, "refused", None))
+            refused = getattr(resolver, "refused", None)
+            scene = load_archive(path, kind, max_faces, refused, max_bytes)
         elif data is None:
             scene = trimesh.load_scene(path, resolver=resolver, process=False)
         else:
@@ -605,26 +629,28 @@ def load_mesh_safe(
     check_header: bool = True,
     times: dict | None = None,
     data: bytes | None = None,
+    max_bytes: int | None = None,
 ) -> tuple[RawMesh, list]:
     """:func:`load_mesh` with a :class:`SafeResolver`, header prechecks and array checks.
 
     Returns the mesh and the references the resolver refused (the caller decides whether that
     rejects the file). ``check_header=False`` skips :func:`precheck` (run it yourself first).
-    ``times`` and ``data`` as in :func:`load_mesh`.
+    ``times``, ``data`` and ``max_bytes`` as in :func:`load_mesh`.
 
     Raises
     ------
     LoadError
         ``truncated_file``, ``too_many_faces``, ``load_error``, ``no_faces``,
-        ``nonfinite_coords``, ``index_out_of_range``; ``unsafe_reference`` when a refused
-        reference made loading fail.
+        ``nonfinite_coords``, ``index_out_of_range``, ``too_large_file`` (an archive over
+        ``max_bytes`` unpacked); ``unsafe_reference`` when a refused reference made loading
+        fail.
     """
     path = os.fspath(path)
     if check_header:
         precheck(path, max_faces, data)
     resolver = SafeResolver(path)
     try:
-        raw = load_mesh(path, resolver=resolver, times=times, data=data, max_faces=max_faces)
+        raw = load_mesh(path, resolver, times, data, max_faces, max_bytes)
     except LoadError as exc:
         # an archive's members say themselves which failure a refused reference caused
         archive = file_type(path) in _ARCHIVES

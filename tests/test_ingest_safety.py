@@ -180,6 +180,26 @@ def test_too_many_faces_from_the_header(tmp_path):
     assert all("header declares 1280" in r["detail"] for r in rej)
 
 
+def test_archive_bomb_refused_before_it_unpacks(tmp_path):
+    """An archive under ``load.max_file_bytes`` that unpacks to more is ``too_large_file``."""
+    import zipfile
+
+    root = tmp_path / "in"
+    root.mkdir()
+    obj = trimesh.creation.box().export(file_type="obj") + "#" * 200_000 + "\n"
+    with zipfile.ZipFile(root / "bomb.zip", "w", compression=zipfile.ZIP_DEFLATED) as z:
+        z.writestr("a.obj", obj)
+    pipe = tmp_path / "small.toml"
+    pipe.write_text("[load]\nmax_file_bytes = 100000\n")
+    m = ingest([root], tmp_path / "out", pipe)
+    assert m["counts"]["reasons"] == {"too_large_file": 1}
+    (rej,) = read_rejects(tmp_path / "out").to_pylist()
+    assert (rej["stage"], rej["detail"]) == (
+        "load",
+        f"the archive unpacks to at least {len(obj)} bytes > 100000",
+    )
+
+
 def _abort():
     os.abort()
 

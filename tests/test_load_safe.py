@@ -525,3 +525,36 @@ def test_a_refused_reference_never_relabels_another_members_failure(tmp_path):
     with pytest.raises(LoadError, match="inner.zip is an archive") as err:
         load_mesh_safe(path)
     assert err.value.reason == "load_error"
+
+
+def test_archives_that_unpack_too_large_are_refused_unread(tmp_path, monkeypatch):
+    """A zip or tar declares its sizes: more than ``max_bytes`` is ``too_large_file`` before a
+    byte is unpacked (a zip bomb); a bz2 is counted as it is read."""
+    import bz2
+    import io
+    import tarfile
+    import zipfile
+
+    obj = trimesh.creation.box().export(file_type="obj") + "#" * 100_000 + "\n"
+    big = tmp_path / "big.zip"
+    with zipfile.ZipFile(big, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        z.writestr("a.obj", obj)
+    assert big.stat().st_size < 2_000
+    tgz = tmp_path / "big.tar.gz"
+    with tarfile.open(tgz, "w:gz") as t:
+        info = tarfile.TarInfo("a.obj")
+        info.size = len(obj)
+        t.addfile(info, io.BytesIO(obj.encode()))
+    single = tmp_path / "a.obj.bz2"
+    single.write_bytes(bz2.compress(obj.encode()))
+    monkeypatch.setattr(zipfile.ZipFile, "read", lambda *a: pytest.fail("read a zip member"))
+    with pytest.raises(LoadError, match="unpacks to at least 100") as err:
+        load_mesh_safe(big, max_bytes=50_000)
+    assert err.value.reason == "too_large_file"
+    monkeypatch.undo()
+    for path in (tgz, single):
+        with pytest.raises(LoadError, match="unpacks to at least") as err:
+            load_mesh_safe(path, max_bytes=50_000)
+        assert err.value.reason == "too_large_file"
+        assert len(load_mesh_safe(path, max_bytes=200_000)[0].faces) == 12
+    assert len(load_mesh_safe(big, max_bytes=200_000)[0].faces) == 12
