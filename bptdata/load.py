@@ -242,6 +242,7 @@ def archive_files(
                     break
                 target = links[target]
             if target in files:
+                budget(len(files[target]))  # each link is one more file to parse
                 add(name, lambda target=target: files[target])
             else:
                 unreadable(name, True)
@@ -258,6 +259,8 @@ def archive_files(
                     except (KeyError, tarfile.TarError, AttributeError, RecursionError):
                         data = None  # nothing there, or a cycle of links
                 if data is not None:
+                    if not m.isfile():  # a link's header declares no size: its target's
+                        budget(len(data))
                     add(m.name, lambda data=data: data)
                 else:
                     unreadable(member_name(m.name), m.issym() or m.islnk())

@@ -558,3 +558,32 @@ def test_archives_that_unpack_too_large_are_refused_unread(tmp_path, monkeypatch
         assert err.value.reason == "too_large_file"
         assert len(load_mesh_safe(path, max_bytes=200_000)[0].faces) == 12
     assert len(load_mesh_safe(big, max_bytes=200_000)[0].faces) == 12
+
+
+def test_links_count_towards_what_an_archive_unpacks(tmp_path):
+    """Many links to one member unpack (and parse) it many times: they count."""
+    import io
+    import tarfile
+    import zipfile
+
+    obj = trimesh.creation.box().export(file_type="obj") + "#" * 10_000 + "\n"
+    path = tmp_path / "links.tar.gz"
+    with tarfile.open(path, "w:gz") as t:
+        info = tarfile.TarInfo("a.obj")
+        info.size = len(obj)
+        t.addfile(info, io.BytesIO(obj.encode()))
+        for k in range(20):
+            link = tarfile.TarInfo(f"l{k}.obj")
+            link.type, link.linkname = tarfile.LNKTYPE, "a.obj"
+            t.addfile(link)
+    with pytest.raises(LoadError, match="unpacks to at least") as err:
+        load_mesh_safe(path, max_bytes=100_000)
+    assert err.value.reason == "too_large_file"
+    path = tmp_path / "links.zip"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("a.obj", obj)
+        for k in range(20):
+            _zip_symlink(z, f"l{k}.obj", "a.obj")
+    with pytest.raises(LoadError, match="unpacks to at least") as err:
+        load_mesh_safe(path, max_bytes=100_000)
+    assert err.value.reason == "too_large_file"
