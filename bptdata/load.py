@@ -186,8 +186,8 @@ def archive_files(
     link (a tar hard or symbolic link, a zip symbolic link) is read as the member it points to
     in the archive, and one that points to nothing there (or round in a cycle), or a device or
     FIFO entry, is an error when named like a mesh file (else left out, like a missing
-    texture). macOS resource forks (``__MACOSX/``, ``._*``) are left
-    out. A ``.bz2`` holds one file, named as the archive without ``.bz2`` (not its folder).
+    texture). macOS resource forks (``__MACOSX/``, ``._*``) are left out. A ``.bz2`` holds
+    one file, named as the archive without ``.bz2`` (not its folder).
     ``max_bytes``: more bytes than this unpacked (declared by a zip's directory or the tar
     headers before anything is read; counted as a bz2 is read) is ``too_large_file``.
     """
@@ -200,7 +200,7 @@ def archive_files(
     files: dict[str, bytes] = {}
     unpacked = 0
 
-    def budget(size: int) -> None:  # before the bytes are read
+    def budget(size: int) -> None:  # bytes to unpack, counted before they are where declared
         nonlocal unpacked
         unpacked += size
         if max_bytes is not None and unpacked > max_bytes:
@@ -232,7 +232,11 @@ def archive_files(
             budget(sum(info.file_size for info in z.infolist()))  # a bomb: refused unread
             for info in z.infolist():
                 if stat.S_ISLNK(info.external_attr >> 16):
-                    links[member_name(info.filename)] = z.read(info).decode("utf-8", "replace")
+                    name = member_name(info.filename)
+                    if name in links:
+                        detail = f"the archive holds two members named {name}"
+                        raise LoadError(path, "load_error", detail, name)
+                    links[name] = z.read(info).decode("utf-8", "replace")
                 elif not info.is_dir():
                     add(info.filename, lambda info=info: z.read(info))
         for name, target in links.items():

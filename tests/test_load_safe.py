@@ -497,6 +497,13 @@ def test_archive_links_of_zips_and_tar_cycles(tmp_path):
         _zip_symlink(z, "gone.stl", "../outside.stl")
     with pytest.raises(LoadError, match="gone.stl is a link to nothing"):
         load_mesh_safe(path)
+    path = tmp_path / "two-links.zip"
+    with zipfile.ZipFile(path, "w") as z, pytest.warns(UserWarning, match="Duplicate name"):
+        z.writestr("box.stl", stl)
+        _zip_symlink(z, "l.stl", "box.stl")
+        _zip_symlink(z, "l.stl", "box.stl")
+    with pytest.raises(LoadError, match="two members named l.stl"):
+        load_mesh_safe(path)
 
     def tar_with(*links):
         path = tmp_path / "cycle.tar.gz"
