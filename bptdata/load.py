@@ -176,6 +176,48 @@ def member_name(name: str) -> str:
     return posixpath.normpath(name.replace("\\", "/")).lstrip("/")
 
 
+class _Capped(io.RawIOBase):
+    """A decompressed stream (a tar's) that refuses to go past ``cap`` bytes, before it reads
+    them: tarfile reads header records (long names, pax) whole, so the cap is on the stream."""
+
+    def __init__(self, raw, cap: int, path: str):
+        self.raw, self.cap, self.path = raw, cap, path
+
+    def _over(self) -> LoadError:
+        detail = f"the archive unpacks to more than {self.cap} bytes"
+        return LoadError(self.path, "too_large_file", detail)
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self.raw.tell()
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        target = offset if whence == 0 else self.raw.tell() + offset if whence == 1 else None
+        if target is None:
+            raise io.UnsupportedOperation("seek from the end")
+        if target > self.cap:
+            raise self._over()
+        return self.raw.seek(target)
+
+    def read(self, n: int = -1) -> bytes:
+        pos = self.raw.tell()
+        room = self.cap - pos + 1  # one byte past the cap tells a longer stream
+        data = self.raw.read(room if n is None or n < 0 else min(n, room))
+        if pos + len(data) > self.cap:
+            raise self._over()
+        return data
+
+    def readinto(self, b) -> int:
+        data = self.read(len(b))
+        b[: len(data)] = data
+        return len(data)
+
+
 def archive_files(
     path: str | os.PathLike, kind: str | None = None, max_bytes: int | None = None
 ) -> dict[str, bytes]:
@@ -188,8 +230,12 @@ def archive_files(
     FIFO entry, is an error when named like a mesh file (else left out, like a missing
     texture). macOS resource forks (``__MACOSX/``, ``._*``) are left out. A ``.bz2`` holds
     one file, named as the archive without ``.bz2`` (not its folder).
-    ``max_bytes``: more bytes than this unpacked (declared by a zip's directory or the tar
-    headers before anything is read; counted as a bz2 is read) is ``too_large_file``.
+    ``max_bytes``: more bytes than this unpacked is ``too_large_file``: the sizes a zip's
+    directory declares are counted before anything is read, and then what each member really
+    gives (read in bounded pieces); a tar's decompressed stream, header records included, is
+    cut at it; links count again as their targets' bytes. With it, zip members compressed
+    otherwise than stored or deflated (bzip2, lzma: Python's zipfile unpacks a whole piece of
+    those at once, however large) are not read (``load_error``).
     """
     import bz2
     import tarfile
@@ -226,19 +272,38 @@ def archive_files(
         ext = trimesh.util.split_extension(name, special=["tar.gz", "tar.bz2"]).lower()
         return ext in _MEMBER_MESHES or ext in _ARCHIVES
 
+    def read_member(z, info) -> bytes:  # what it really holds, counted as it comes
+        bounded = info.compress_type in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED)
+        if max_bytes is None and not bounded:
+            return z.read(info)
+        if not bounded:
+            method = {zipfile.ZIP_BZIP2: "bzip2", zipfile.ZIP_LZMA: "lzma"}.get(
+                info.compress_type, f"method {info.compress_type}"
+            )
+            detail = f"archive member {info.filename}: {method} compression is not read"
+            raise LoadError(path, "load_error", detail, info.filename)
+        parts = []
+        with z.open(info) as fh:
+            while part := fh.read(1 << 20):
+                budget(len(part))
+                parts.append(part)
+        return b"".join(parts)
+
     if kind == "zip":
         links = {}  # symbolic links (``zip --symlinks``): their data is the target's name
         with zipfile.ZipFile(path) as z:
-            budget(sum(info.file_size for info in z.infolist()))  # a bomb: refused unread
+            declared = sum(info.file_size for info in z.infolist())
+            budget(declared)  # a bomb: refused unread
+            unpacked -= declared  # then what the members really give
             for info in z.infolist():
                 if stat.S_ISLNK(info.external_attr >> 16):
                     name = member_name(info.filename)
                     if name in links:
                         detail = f"the archive holds two members named {name}"
                         raise LoadError(path, "load_error", detail, name)
-                    links[name] = z.read(info).decode("utf-8", "replace")
+                    links[name] = read_member(z, info).decode("utf-8", "replace")
                 elif not info.is_dir():
-                    add(info.filename, lambda info=info: z.read(info))
+                    add(info.filename, lambda info=info: read_member(z, info))
         for name, target in links.items():
             for _ in range(40):  # a chain of links, as far as the kernel follows one
                 target = member_name(posixpath.join(posixpath.dirname(name), target))
@@ -251,7 +316,12 @@ def archive_files(
             else:
                 unreadable(name, True)
     elif kind in ("tar.gz", "tar.bz2"):
-        with tarfile.open(path, mode="r:gz" if kind == "tar.gz" else "r:bz2") as t:
+        import gzip
+
+        stream = (gzip.GzipFile if kind == "tar.gz" else bz2.BZ2File)(path)
+        if max_bytes is not None:
+            stream = _Capped(stream, max_bytes, path)
+        with stream, tarfile.open(fileobj=stream, mode="r:") as t:
             for m in t.getmembers():
                 if m.isdir():
                     continue

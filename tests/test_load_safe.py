@@ -554,13 +554,13 @@ def test_archives_that_unpack_too_large_are_refused_unread(tmp_path, monkeypatch
         t.addfile(info, io.BytesIO(obj.encode()))
     single = tmp_path / "a.obj.bz2"
     single.write_bytes(bz2.compress(obj.encode()))
-    monkeypatch.setattr(zipfile.ZipFile, "read", lambda *a: pytest.fail("read a zip member"))
+    monkeypatch.setattr(zipfile.ZipFile, "open", lambda *a: pytest.fail("read a zip member"))
     with pytest.raises(LoadError, match="unpacks to at least 100") as err:
         load_mesh_safe(big, max_bytes=50_000)
     assert err.value.reason == "too_large_file"
     monkeypatch.undo()
     for path in (tgz, single):
-        with pytest.raises(LoadError, match="unpacks to at least") as err:
+        with pytest.raises(LoadError, match="the archive unpacks to") as err:
             load_mesh_safe(path, max_bytes=50_000)
         assert err.value.reason == "too_large_file"
         assert len(load_mesh_safe(path, max_bytes=200_000)[0].faces) == 12
@@ -594,3 +594,45 @@ def test_links_count_towards_what_an_archive_unpacks(tmp_path):
     with pytest.raises(LoadError, match="unpacks to at least") as err:
         load_mesh_safe(path, max_bytes=100_000)
     assert err.value.reason == "too_large_file"
+
+
+def test_tar_header_records_and_early_links_stay_within_the_budget(tmp_path):
+    """tarfile reads a long-name (GNU or pax) record whole, and a symbolic link may come before
+    its target: the tar's decompressed stream is cut at the budget, so neither unpacks past it;
+    zip members compressed with bzip2 or lzma (whose pieces zipfile unpacks unbounded) are not
+    read."""
+    import io
+    import tarfile
+    import zipfile
+
+    obj = trimesh.creation.box().export(file_type="obj")
+
+    def member(name, text):
+        info = tarfile.TarInfo(name)
+        info.size = len(text)
+        return info, io.BytesIO(text.encode())
+
+    for fmt in (tarfile.GNU_FORMAT, tarfile.PAX_FORMAT):
+        path = tmp_path / f"longname-{fmt}.tar.bz2"
+        with tarfile.open(path, "w:bz2", format=fmt) as t:
+            t.addfile(*member("x" * 400_000 + ".png", "p"))
+            t.addfile(*member("a.obj", obj))
+        assert path.stat().st_size < 2_000
+        with pytest.raises(LoadError, match="unpacks to more than 100000") as err:
+            load_mesh_safe(path, max_bytes=100_000)
+        assert err.value.reason == "too_large_file"
+        assert len(load_mesh_safe(path, max_bytes=2_000_000)[0].faces) == 12
+    path = tmp_path / "early-link.tar.gz"
+    with tarfile.open(path, "w:gz") as t:
+        link = tarfile.TarInfo("link.obj")
+        link.type, link.linkname = tarfile.SYMTYPE, "big.obj"
+        t.addfile(link)
+        t.addfile(*member("big.obj", obj + "#" * 300_000 + "\n"))
+    with pytest.raises(LoadError, match="unpacks to more than 100000"):
+        load_mesh_safe(path, max_bytes=100_000)
+    path = tmp_path / "bzip2.zip"
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_BZIP2) as z:
+        z.writestr("a.obj", obj)
+    with pytest.raises(LoadError, match="a.obj: bzip2 compression is not read"):
+        load_mesh_safe(path, max_bytes=100_000)
+    assert len(load_mesh_safe(path)[0].faces) == 12  # no budget: read as trimesh would
