@@ -184,7 +184,7 @@ class _Capped(io.RawIOBase):
         self.raw, self.cap, self.path = raw, cap, path
 
     def _over(self) -> LoadError:
-        detail = f"the archive unpacks to more than {self.cap} bytes"
+        detail = f"the archive unpacks to a tar stream of more than {self.cap} bytes"
         return LoadError(self.path, "too_large_file", detail)
 
     def readable(self) -> bool:
@@ -218,6 +218,13 @@ class _Capped(io.RawIOBase):
         return len(data)
 
 
+#: bytes a tar stream may hold beyond twice the budget, for headers and padding (1 MiB: about
+#: a thousand members' worth on top of the doubling)
+TAR_STREAM_SLACK = 1 << 20
+#: pax header keys a tar member may carry (real ones carry a handful: path, times, xattrs)
+MAX_PAX_KEYS = 256
+
+
 def archive_files(
     path: str | os.PathLike, kind: str | None = None, max_bytes: int | None = None
 ) -> dict[str, bytes]:
@@ -232,8 +239,12 @@ def archive_files(
     one file, named as the archive without ``.bz2`` (not its folder).
     ``max_bytes``: more bytes than this unpacked is ``too_large_file``: the sizes a zip's
     directory declares are counted before anything is read, and then what each member really
-    gives (read in bounded pieces); a tar's decompressed stream, header records included, is
-    cut at it; links count again as their targets' bytes. With it, zip members compressed
+    gives (read in bounded pieces); a tar's members' declared sizes are counted as their
+    headers are read, one at a time, and its decompressed stream, header records included
+    (tarfile reads long-name and pax records whole), is cut at twice the budget plus
+    :data:`TAR_STREAM_SLACK`; a member with more than :data:`MAX_PAX_KEYS` pax header keys is
+    refused too (a global header's keys are copied into every later member); links count again
+    as their targets' bytes. With it, zip members compressed
     otherwise than stored or deflated (bzip2, lzma: Python's zipfile unpacks a whole piece of
     those at once, however large) are not read (``load_error``).
     """
@@ -319,14 +330,21 @@ def archive_files(
         import gzip
 
         stream = (gzip.GzipFile if kind == "tar.gz" else bz2.BZ2File)(path)
-        if max_bytes is not None:
-            stream = _Capped(stream, max_bytes, path)
+        if max_bytes is not None:  # the files' bytes are counted exactly (budget); the stream
+            # also holds a 512-byte header and padding per member: room for those
+            stream = _Capped(stream, 2 * max_bytes + TAR_STREAM_SLACK, path)
         with stream, tarfile.open(fileobj=stream, mode="r:") as t:
-            for m in t.getmembers():
-                if m.isdir():
-                    continue
+            members = []
+            for m in t:  # the headers, one at a time: a bomb is refused at its first sign
+                if len(m.pax_headers) > MAX_PAX_KEYS:  # tarfile copies a global header's
+                    # keys into every later member: K keys x N members
+                    detail = f"archive member {m.name}: {len(m.pax_headers)} pax header keys"
+                    raise LoadError(path, "too_large_file", detail, m.name)
+                if not m.isdir():
+                    budget(m.size)
+                    members.append(m)
+            for m in members:  # then the data (a link may point to a later member)
                 data = None
-                budget(m.size)
                 if m.isfile() or m.islnk() or m.issym():
                     try:  # a link is read as its target in the archive, never from the disk
                         data = t.extractfile(m).read()

@@ -615,24 +615,61 @@ def test_tar_header_records_and_early_links_stay_within_the_budget(tmp_path):
     for fmt in (tarfile.GNU_FORMAT, tarfile.PAX_FORMAT):
         path = tmp_path / f"longname-{fmt}.tar.bz2"
         with tarfile.open(path, "w:bz2", format=fmt) as t:
-            t.addfile(*member("x" * 400_000 + ".png", "p"))
+            t.addfile(*member("x" * 3_000_000 + ".png", "p"))
             t.addfile(*member("a.obj", obj))
         assert path.stat().st_size < 2_000
-        with pytest.raises(LoadError, match="unpacks to more than 100000") as err:
+        with pytest.raises(LoadError, match="a tar stream of more than 1248576") as err:
             load_mesh_safe(path, max_bytes=100_000)
         assert err.value.reason == "too_large_file"
-        assert len(load_mesh_safe(path, max_bytes=2_000_000)[0].faces) == 12
+        assert len(load_mesh_safe(path, max_bytes=4_000_000)[0].faces) == 12
     path = tmp_path / "early-link.tar.gz"
     with tarfile.open(path, "w:gz") as t:
         link = tarfile.TarInfo("link.obj")
         link.type, link.linkname = tarfile.SYMTYPE, "big.obj"
         t.addfile(link)
         t.addfile(*member("big.obj", obj + "#" * 300_000 + "\n"))
-    with pytest.raises(LoadError, match="unpacks to more than 100000"):
+    with pytest.raises(LoadError, match="the archive unpacks to") as err:
         load_mesh_safe(path, max_bytes=100_000)
+    assert err.value.reason == "too_large_file"
+    # a global pax header's keys are copied into every member after it
+    path = tmp_path / "pax-global.tar.gz"
+    keys = {f"k{i}": "v" for i in range(1000)}
+    with tarfile.open(path, "w:gz", format=tarfile.PAX_FORMAT, pax_headers=keys) as t:
+        info, data = member("a.obj", obj)
+        info.pax_headers = {"comment": "its own extended header"}
+        t.addfile(info, data)
+    with pytest.raises(LoadError, match="a.obj: 1001 pax header keys") as err:
+        load_mesh_safe(path, max_bytes=100_000)
+    assert err.value.reason == "too_large_file"
     path = tmp_path / "bzip2.zip"
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_BZIP2) as z:
         z.writestr("a.obj", obj)
     with pytest.raises(LoadError, match="a.obj: bzip2 compression is not read"):
         load_mesh_safe(path, max_bytes=100_000)
     assert len(load_mesh_safe(path)[0].faces) == 12  # no budget: read as trimesh would
+
+
+def test_tar_headers_and_padding_do_not_count_as_contents(tmp_path):
+    """A tar holds a 512-byte header and padding per member: one just under the budget, or
+    many tiny members, load as the same files zipped do."""
+    import io
+    import tarfile
+
+    text = trimesh.creation.box().export(file_type="obj")
+    one = text + "#" * (99_500 - len(text) - 1) + "\n"
+    path = tmp_path / "near.tar.gz"
+    with tarfile.open(path, "w:gz") as t:
+        info = tarfile.TarInfo("sub/m.obj")
+        info.size = len(one)
+        t.addfile(info, io.BytesIO(one.encode()))
+    assert len(load_mesh_safe(path, max_bytes=100_000)[0].faces) == 12
+    path = tmp_path / "many.tar.bz2"
+    with tarfile.open(path, "w:bz2") as t:
+        for k in range(120):
+            info = tarfile.TarInfo(f"parts/{k:03d}.mtl")
+            info.size = 30
+            t.addfile(info, io.BytesIO(b"#" * 29 + b"\n"))
+        info = tarfile.TarInfo("m.obj")
+        info.size = len(text)
+        t.addfile(info, io.BytesIO(text.encode()))
+    assert len(load_mesh_safe(path, max_bytes=100_000)[0].faces) == 12
