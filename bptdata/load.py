@@ -242,9 +242,10 @@ def archive_files(
     gives (read in bounded pieces); a tar's members' declared sizes are counted as their
     headers are read, one at a time, and its decompressed stream, header records included
     (tarfile reads long-name and pax records whole), is cut at twice the budget plus
-    :data:`TAR_STREAM_SLACK`; a member with more than :data:`MAX_PAX_KEYS` pax header keys is
-    refused too (a global header's keys are copied into every later member); links count again
-    as their targets' bytes. With it, zip members compressed
+    :data:`TAR_STREAM_SLACK`; each member's pax header keys count (about 100 bytes each: a
+    global header's keys are copied into every later member), and a member with more than
+    :data:`MAX_PAX_KEYS` is refused; a negative declared size is a ``load_error``; links count
+    again as their targets' bytes. With it, zip members compressed
     otherwise than stored or deflated (bzip2, lzma: Python's zipfile unpacks a whole piece of
     those at once, however large) are not read (``load_error``).
     """
@@ -340,8 +341,14 @@ def archive_files(
                     # keys into every later member: K keys x N members
                     detail = f"archive member {m.name}: {len(m.pax_headers)} pax header keys"
                     raise LoadError(path, "too_large_file", detail, m.name)
+                if m.size < 0:  # a pax "size" may say anything; a negative one would
+                    # credit the budget (and ends tarfile's reading early)
+                    detail = f"archive member {m.name} declares {m.size} bytes"
+                    raise LoadError(path, "load_error", detail, m.name)
+                # the keys' copies held for this member (a dict entry is ~100 bytes)
+                budget(sum(100 + len(k) + len(str(v)) for k, v in m.pax_headers.items()))
                 if not m.isdir():
-                    budget(m.size)
+                    budget(m.size if m.isfile() else 0)  # a link's bytes: its target's, later
                     members.append(m)
             for m in members:  # then the data (a link may point to a later member)
                 data = None

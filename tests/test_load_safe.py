@@ -673,3 +673,33 @@ def test_tar_headers_and_padding_do_not_count_as_contents(tmp_path):
         info.size = len(text)
         t.addfile(info, io.BytesIO(text.encode()))
     assert len(load_mesh_safe(path, max_bytes=100_000)[0].faces) == 12
+
+
+def test_tar_declared_sizes_and_pax_keys_cannot_cheat_the_budget(tmp_path):
+    """A negative pax ``size`` would credit the budget: refused. 250 global pax keys (under the
+    per-member cap) copied into thousands of members count as what they cost."""
+    import io
+    import tarfile
+
+    obj = trimesh.creation.box().export(file_type="obj").encode()
+    path = tmp_path / "negative.tar.gz"
+    with tarfile.open(path, "w:gz", format=tarfile.PAX_FORMAT) as t:
+        link = tarfile.TarInfo("credit")
+        link.type, link.linkname = tarfile.SYMTYPE, "m.obj"
+        link.pax_headers = {"size": str(-(10**15))}
+        t.addfile(link)
+        info = tarfile.TarInfo("m.obj")
+        info.size = len(obj)
+        t.addfile(info, io.BytesIO(obj))
+    with pytest.raises(LoadError, match="credit declares -1000000000000000 bytes"):
+        load_mesh_safe(path, max_bytes=100_000)
+    path = tmp_path / "global.tar.gz"
+    keys = {f"key{i:03d}": "value" for i in range(250)}
+    with tarfile.open(path, "w:gz", format=tarfile.PAX_FORMAT, pax_headers=keys) as t:
+        for k in range(2_000):
+            info = tarfile.TarInfo(f"e{k}.txt")
+            info.pax_headers = {"comment": "c"}  # its own extended header: the keys are copied
+            t.addfile(info, io.BytesIO(b""))
+    with pytest.raises(LoadError, match="unpacks to at least") as err:
+        load_mesh_safe(path, max_bytes=1_000_000)
+    assert err.value.reason == "too_large_file"
