@@ -242,9 +242,9 @@ def archive_files(
     gives (read in bounded pieces); a tar's members' declared sizes are counted as their
     headers are read, one at a time, and its decompressed stream, header records included
     (tarfile reads long-name and pax records whole), is cut at twice the budget plus
-    :data:`TAR_STREAM_SLACK`; each member's pax header keys count (about 100 bytes each: a
-    global header's keys are copied into every later member), and a member with more than
-    :data:`MAX_PAX_KEYS` is refused; a negative declared size is a ``load_error``; links count
+    :data:`TAR_STREAM_SLACK`; the members' pax header keys (about 100 bytes each: a global
+    header's keys are copied into every later member) may hold as much again, and a member
+    with more than :data:`MAX_PAX_KEYS` is refused; a negative declared size is a ``load_error``; links count
     again as their targets' bytes. With it, zip members compressed
     otherwise than stored or deflated (bzip2, lzma: Python's zipfile unpacks a whole piece of
     those at once, however large) are not read (``load_error``).
@@ -335,7 +335,7 @@ def archive_files(
             # also holds a 512-byte header and padding per member: room for those
             stream = _Capped(stream, 2 * max_bytes + TAR_STREAM_SLACK, path)
         with stream, tarfile.open(fileobj=stream, mode="r:") as t:
-            members = []
+            members, keys = [], 0
             for m in t:  # the headers, one at a time: a bomb is refused at its first sign
                 if len(m.pax_headers) > MAX_PAX_KEYS:  # tarfile copies a global header's
                     # keys into every later member: K keys x N members
@@ -345,11 +345,21 @@ def archive_files(
                     # credit the budget (and ends tarfile's reading early)
                     detail = f"archive member {m.name} declares {m.size} bytes"
                     raise LoadError(path, "load_error", detail, m.name)
-                # the keys' copies held for this member (a dict entry is ~100 bytes)
-                budget(sum(100 + len(k) + len(str(v)) for k, v in m.pax_headers.items()))
+                # the keys' copies held for this member (a dict entry is ~100 bytes), counted
+                # apart from the files' bytes, against the same limit
+                keys += sum(100 + len(k) + len(str(v)) for k, v in m.pax_headers.items())
+                if max_bytes is not None and keys > max_bytes:
+                    detail = f"the archive's pax headers hold about {keys} bytes > {max_bytes}"
+                    raise LoadError(path, "too_large_file", detail)
                 if not m.isdir():
                     budget(m.size if m.isfile() else 0)  # a link's bytes: its target's, later
                     members.append(m)
+            # tarfile ends quietly at a header it cannot read after the first (a pax "size"
+            # such as "0x10"): what follows it is data, where the end holds only zero blocks
+            stream.seek(t.offset)
+            if stream.read(2 * tarfile.BLOCKSIZE).strip(b"\0"):
+                detail = f"unreadable tar header at byte {t.offset} (the members after it)"
+                raise LoadError(path, "load_error", detail)
             for m in members:  # then the data (a link may point to a later member)
                 data = None
                 if m.isfile() or m.islnk() or m.issym():

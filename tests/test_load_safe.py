@@ -673,6 +673,36 @@ def test_tar_headers_and_padding_do_not_count_as_contents(tmp_path):
         info.size = len(text)
         t.addfile(info, io.BytesIO(text.encode()))
     assert len(load_mesh_safe(path, max_bytes=100_000)[0].faces) == 12
+    # pax headers (times, as GNU tar --format=pax writes them) are not the file's bytes
+    path = tmp_path / "near-pax.tar.gz"
+    with tarfile.open(path, "w:gz", format=tarfile.PAX_FORMAT) as t:
+        info = tarfile.TarInfo("sub/m.obj")
+        info.size = len(one)
+        info.pax_headers = {"mtime": "1.5", "atime": "1.5", "ctime": "1.5", "comment": "x" * 200}
+        t.addfile(info, io.BytesIO(one.encode()))
+    assert len(load_mesh_safe(path, max_bytes=100_000)[0].faces) == 12
+
+
+def test_a_tar_read_past_an_unreadable_header_is_refused(tmp_path):
+    """tarfile ends quietly at a header it cannot read after the first (a pax ``size`` of
+    ``0x10``): the members after it would be lost without a word."""
+    import io
+    import tarfile
+
+    obj = trimesh.creation.box().export(file_type="obj").encode()
+    path = tmp_path / "stops.tar.gz"
+    with tarfile.open(path, "w:gz", format=tarfile.PAX_FORMAT) as t:
+        for name in ("a.obj", "bad.dat", "b.obj"):
+            info = tarfile.TarInfo(name)
+            data = b"abc" if name == "bad.dat" else obj
+            info.size = len(data)
+            if name == "bad.dat":
+                info.pax_headers = {"size": "0x10"}
+            t.addfile(info, io.BytesIO(data))
+    assert "b.obj" not in [m.name for m in tarfile.open(path)]  # what tarfile itself sees
+    with pytest.raises(LoadError, match="unreadable tar header at byte") as err:
+        load_mesh_safe(path)
+    assert err.value.reason == "load_error"
 
 
 def test_tar_declared_sizes_and_pax_keys_cannot_cheat_the_budget(tmp_path):
@@ -700,6 +730,6 @@ def test_tar_declared_sizes_and_pax_keys_cannot_cheat_the_budget(tmp_path):
             info = tarfile.TarInfo(f"e{k}.txt")
             info.pax_headers = {"comment": "c"}  # its own extended header: the keys are copied
             t.addfile(info, io.BytesIO(b""))
-    with pytest.raises(LoadError, match="unpacks to at least") as err:
+    with pytest.raises(LoadError, match="pax headers hold about") as err:
         load_mesh_safe(path, max_bytes=1_000_000)
     assert err.value.reason == "too_large_file"
