@@ -176,12 +176,20 @@ def member_name(name: str) -> str:
     return posixpath.normpath(name.replace("\\", "/")).lstrip("/")
 
 
-class _Capped(io.RawIOBase):
-    """A decompressed stream (a tar's) that refuses to go past ``cap`` bytes, before it reads
-    them: tarfile reads header records (long names, pax) whole, so the cap is on the stream."""
+class _TarStream(io.RawIOBase):
+    """A tar's decompressed stream, read once from start to end.
 
-    def __init__(self, raw, cap: int, path: str):
+    ``cap``: it refuses to go past that many bytes, before it reads them (tarfile reads header
+    records, long names and pax, whole, so the cap is on the stream); None for no cap. The
+    last :attr:`KEEP` bytes read are kept (:meth:`behind`): a gzip or bzip2 stream seeks back
+    only by decompressing again from its start.
+    """
+
+    KEEP = 1 << 16
+
+    def __init__(self, raw, cap: int | None, path: str):
         self.raw, self.cap, self.path = raw, cap, path
+        self.tail, self.tail_at = b"", 0  # the latest bytes read, and where they begin
 
     def _over(self) -> LoadError:
         detail = f"the archive unpacks to a tar stream of more than {self.cap} bytes"
@@ -200,22 +208,43 @@ class _Capped(io.RawIOBase):
         target = offset if whence == 0 else self.raw.tell() + offset if whence == 1 else None
         if target is None:
             raise io.UnsupportedOperation("seek from the end")
-        if target > self.cap:
+        if self.cap is not None and target > self.cap:
             raise self._over()
         return self.raw.seek(target)
 
     def read(self, n: int = -1) -> bytes:
         pos = self.raw.tell()
-        room = self.cap - pos + 1  # one byte past the cap tells a longer stream
-        data = self.raw.read(room if n is None or n < 0 else min(n, room))
-        if pos + len(data) > self.cap:
-            raise self._over()
+        if self.cap is None:
+            data = self.raw.read(n)
+        else:
+            room = self.cap - pos + 1  # one byte past the cap tells a longer stream
+            data = self.raw.read(room if n is None or n < 0 else min(n, room))
+            if pos + len(data) > self.cap:
+                raise self._over()
+        if len(data) >= self.KEEP:
+            self.tail, self.tail_at = data[-self.KEEP :], pos + len(data) - self.KEEP
+        elif data:
+            if self.tail_at + len(self.tail) != pos:  # after a seek
+                self.tail, self.tail_at = b"", pos
+            tail = self.tail + data
+            cut = max(0, len(tail) - self.KEEP)
+            self.tail, self.tail_at = tail[cut:], self.tail_at + cut
         return data
 
     def readinto(self, b) -> int:
         data = self.read(len(b))
         b[: len(data)] = data
         return len(data)
+
+    def block_at(self, offset: int, n: int) -> bytes:
+        """The ``n`` bytes at ``offset`` (or fewer at the end), from the kept bytes where they
+        are there and read on from the current position."""
+        end = self.raw.tell()
+        if not self.tail_at <= offset <= end or end - self.tail_at > len(self.tail):
+            self.seek(offset)  # not kept: decompressed again
+            return self.read(n)
+        have = self.tail[offset - self.tail_at :][:n]
+        return have + (self.read(n - len(have)) if len(have) < n else b"")
 
 
 #: bytes a tar stream may hold beyond twice the budget, for headers and padding (1 MiB: about
@@ -235,8 +264,12 @@ def archive_files(
     link (a tar hard or symbolic link, a zip symbolic link) is read as the member it points to
     in the archive, and one that points to nothing there (or round in a cycle), or a device or
     FIFO entry, is an error when named like a mesh file (else left out, like a missing
-    texture). macOS resource forks (``__MACOSX/``, ``._*``) are left out. A ``.bz2`` holds
-    one file, named as the archive without ``.bz2`` (not its folder).
+    texture); an absolute link target points out of the archive, to nothing in it. macOS
+    resource forks (``__MACOSX/``, ``._*``) are left out. A ``.bz2`` holds one file, named as
+    the archive without ``.bz2`` (not its folder). A tar is read in one pass over its
+    decompressed stream, each member's data right after its header, and its links take their
+    targets' bytes from the members read (seeking back in a gzip or bzip2 stream decompresses
+    it again from the start).
     ``max_bytes``: more bytes than this unpacked is ``too_large_file``: the sizes a zip's
     directory declares are counted before anything is read, and then what each member really
     gives (read in bounded pieces); a tar's members' declared sizes are counted as their
@@ -317,11 +350,15 @@ def archive_files(
                 elif not info.is_dir():
                     add(info.filename, lambda info=info: read_member(z, info))
         for name, target in links.items():
+            at = name  # the link being followed: a target is relative to its folder
             for _ in range(40):  # a chain of links, as far as the kernel follows one
-                target = member_name(posixpath.join(posixpath.dirname(name), target))
+                if target.startswith("/"):  # out of the archive, to the disk
+                    target = None
+                    break
+                target = member_name(posixpath.join(posixpath.dirname(at), target))
                 if target not in links:
                     break
-                target = links[target]
+                at, target = target, links[target]
             if target in files:
                 budget(len(files[target]))  # each link is one more file to parse
                 add(name, lambda target=target: files[target])
@@ -330,13 +367,14 @@ def archive_files(
     elif kind in ("tar.gz", "tar.bz2"):
         import gzip
 
-        stream = (gzip.GzipFile if kind == "tar.gz" else bz2.BZ2File)(path)
-        if max_bytes is not None:  # the files' bytes are counted exactly (budget); the stream
-            # also holds a 512-byte header and padding per member: room for those
-            stream = _Capped(stream, 2 * max_bytes + TAR_STREAM_SLACK, path)
+        raw = (gzip.GzipFile if kind == "tar.gz" else bz2.BZ2File)(path)
+        # the files' bytes are counted exactly (budget); the stream also holds a 512-byte
+        # header and padding per member: room for those
+        cap = None if max_bytes is None else 2 * max_bytes + TAR_STREAM_SLACK
+        stream = _TarStream(raw, cap, path)
         with stream, tarfile.open(fileobj=stream, mode="r:") as t:
-            members, keys = [], 0
-            for m in t:  # the headers, one at a time: a bomb is refused at its first sign
+            entries, keys = [], 0  # (member, its data or None), in the archive's order
+            for m in t:  # one pass: each member's data is read right after its header
                 if len(m.pax_headers) > MAX_PAX_KEYS:  # tarfile copies a global header's
                     # keys into every later member: K keys x N members
                     detail = f"archive member {m.name}: {len(m.pax_headers)} pax header keys"
@@ -351,28 +389,33 @@ def archive_files(
                 if max_bytes is not None and keys > max_bytes:
                     detail = f"the archive's pax headers hold about {keys} bytes > {max_bytes}"
                     raise LoadError(path, "too_large_file", detail)
-                if not m.isdir():
-                    budget(m.size if m.isfile() else 0)  # a link's bytes: its target's, later
-                    members.append(m)
+                if m.isdir():
+                    continue
+                data = None
+                if m.isfile():
+                    budget(m.size)  # a bomb is refused at its first header, unread
+                    try:
+                        data = t.extractfile(m).read()
+                    except tarfile.TarError:
+                        data = None
+                entries.append((m, data))
             # tarfile ends quietly at a header it cannot read after the first (a pax "size"
             # such as "0x10"): what follows it is data, where the end holds only zero blocks
-            stream.seek(t.offset)
-            if stream.read(2 * tarfile.BLOCKSIZE).strip(b"\0"):
+            if stream.block_at(t.offset, 2 * tarfile.BLOCKSIZE).strip(b"\0"):
                 detail = f"unreadable tar header at byte {t.offset} (the members after it)"
                 raise LoadError(path, "load_error", detail)
-            for m in members:  # then the data (a link may point to a later member)
-                data = None
-                if m.isfile() or m.islnk() or m.issym():
-                    try:  # a link is read as its target in the archive, never from the disk
-                        data = t.extractfile(m).read()
-                    except (KeyError, tarfile.TarError, AttributeError, RecursionError):
-                        data = None  # nothing there, or a cycle of links
-                if data is not None:
-                    if not m.isfile():  # a link's header declares no size: its target's
-                        budget(len(data))
-                    add(m.name, lambda data=data: data)
-                else:
-                    unreadable(member_name(m.name), m.issym() or m.islnk())
+        # links are read as their targets in the archive, never from the disk, and never by
+        # seeking back in the stream (each would decompress it again from its start)
+        where = {member_name(m.name): k for k, (m, _) in enumerate(entries)}
+        for k, (m, data) in enumerate(entries):
+            if m.islnk() or m.issym():
+                data = _tar_link_target(entries, where, k)
+                if data is not None:  # a link's header declares no size: its target's
+                    budget(len(data))
+            if data is not None:
+                add(m.name, lambda data=data: data)
+            else:
+                unreadable(member_name(m.name), m.issym() or m.islnk())
     elif kind == "bz2":
         with bz2.open(path) as fh:
             limit = -1 if max_bytes is None else max_bytes + 1
@@ -382,6 +425,31 @@ def archive_files(
     else:
         raise LoadError(path, "load_error", f"not an archive format: {kind}")
     return files
+
+
+def _tar_link_target(entries: list, where: dict[str, int], k: int) -> bytes | None:
+    """The data of the member the link ``entries[k]`` points to, as tarfile would find it: a
+    hard link's target by its name in the archive, among the members before it; a symbolic
+    link's relative to its folder, anywhere in the archive (an absolute one points out of
+    it). None for nothing there, not a file, or a chain of more than 40 links (a cycle)."""
+    for _ in range(40):
+        m = entries[k][0]
+        if m.issym():
+            if m.linkname.startswith("/"):
+                return None
+            folder = posixpath.dirname(member_name(m.name))
+            j = where.get(member_name(posixpath.join(folder, m.linkname)))
+        else:
+            j = where.get(member_name(m.linkname))
+            if j is not None and j >= k:
+                j = None
+        if j is None:
+            return None
+        target, data = entries[j]
+        if not (target.islnk() or target.issym()):
+            return data  # None for a device, a FIFO or an unreadable file
+        k = j
+    return None
 
 
 def load_archive(

@@ -523,6 +523,94 @@ def test_archive_links_of_zips_and_tar_cycles(tmp_path):
         load_mesh_safe(tar_with(("loop.obj", "loop.obj")))
 
 
+def test_tar_links_are_read_from_the_members_already_read(tmp_path, monkeypatch):
+    """A tar's links take their targets' bytes from the one pass over the stream: a gzip
+    stream seeks back only by decompressing again from its start (a link pointing back, for
+    each link: quadratic), and the end check used to seek back too. Hard links find earlier
+    members (chains too), symbolic links any member relative to their folder; an absolute
+    target points out of the archive."""
+    import gzip
+    import io
+    import tarfile
+
+    box = trimesh.creation.box().export(file_type="stl")
+    ball = trimesh.creation.icosphere(1).export(file_type="stl")
+    backward = []
+    seek = gzip.GzipFile.seek
+
+    def counted(self, offset, whence=0):
+        if whence == 0 and offset < self.tell():
+            backward.append(offset)
+        return seek(self, offset, whence)
+
+    monkeypatch.setattr(gzip.GzipFile, "seek", counted)
+
+    def tar_of(path, entries):
+        with tarfile.open(path, "w:gz") as t:
+            for name, kind, what in entries:
+                info = tarfile.TarInfo(name)
+                if kind == "file":
+                    info.size = len(what)
+                    t.addfile(info, io.BytesIO(what))
+                else:
+                    info.type, info.linkname = kind, what
+                    t.addfile(info)
+        return path
+
+    path = tar_of(
+        tmp_path / "links.tar.gz",
+        [
+            ("real/box.stl", "file", box),
+            ("hard.stl", tarfile.LNKTYPE, "real/box.stl"),
+            ("hard2.stl", tarfile.LNKTYPE, "hard.stl"),  # a link to a link
+            ("sub/early.stl", tarfile.SYMTYPE, "../real/ball.stl"),  # to a later member
+            ("sub/abs.png", tarfile.SYMTYPE, "/real/box.stl"),  # out: not a mesh, left out
+            ("real/ball.stl", "file", ball),
+        ],
+    )
+    files = load_mod.archive_files(path)
+    assert sorted(files) == [
+        "hard.stl",
+        "hard2.stl",
+        "real/ball.stl",
+        "real/box.stl",
+        "sub/early.stl",
+    ]
+    assert files["hard2.stl"] == files["hard.stl"] == box and files["sub/early.stl"] == ball
+    assert len(load_mesh_safe(path, max_bytes=10 * len(ball))[0].faces) == 3 * 12 + 2 * 80
+    assert backward == []
+    for name, kind, target in [
+        ("abs.stl", tarfile.SYMTYPE, "/box.stl"),
+        ("ahead.stl", tarfile.LNKTYPE, "later.stl"),  # a hard link's target comes first
+    ]:
+        path = tar_of(
+            tmp_path / f"{name}.tar.gz",
+            [("box.stl", "file", box), (name, kind, target), ("later.stl", "file", box)],
+        )
+        with pytest.raises(LoadError, match=f"{name} is a link to nothing"):
+            load_mesh_safe(path)
+
+
+def test_zip_links_resolve_from_each_links_folder(tmp_path):
+    """A chain of zip symbolic links is followed from each link's own folder, and an absolute
+    target points out of the archive (to nothing in it)."""
+    import zipfile
+
+    stl = trimesh.creation.box().export(file_type="stl")
+    path = tmp_path / "chain.zip"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("b/real.stl", stl)
+        _zip_symlink(z, "a/l1.stl", "../b/l2.stl")
+        _zip_symlink(z, "b/l2.stl", "real.stl")  # b/real.stl, not a/real.stl
+    assert len(load_mesh_safe(path)[0].faces) == 36
+    path = tmp_path / "absolute.zip"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("box.stl", stl)
+        _zip_symlink(z, "abs.stl", "/box.stl")
+    with pytest.raises(LoadError, match="abs.stl is a link to nothing"):
+        load_mesh_safe(path)
+
+
 def test_a_refused_reference_never_relabels_another_members_failure(tmp_path):
     obj = "mtllib /etc/hostname\n" + trimesh.creation.box().export(file_type="obj")
     path = tmp_path / "mixed.zip"
