@@ -478,25 +478,35 @@ def _zip_symlink(z, name: str, target: str) -> None:
 
 def test_archive_links_of_zips_and_tar_cycles(tmp_path):
     """A zip's symbolic link is read as its target in the archive (its data is the target's
-    name); a tar cycle of links is a link to nothing: left out when not a mesh, an error when
+    name), a chain of them followed from each link's folder; a tar cycle of links is a link to nothing: left out when not a mesh, an error when
     named like one."""
     import io
     import tarfile
     import zipfile
 
     stl = trimesh.creation.box().export(file_type="stl")
-    path = tmp_path / "links.zip"
-    with zipfile.ZipFile(path, "w") as z:
-        z.writestr("real/box.stl", stl)
-        _zip_symlink(z, "link.stl", "real/box.stl")
-        _zip_symlink(z, "chain.stl", "link.stl")
+
+    def zip_with(name, real, *links):
+        path = tmp_path / name
+        with zipfile.ZipFile(path, "w") as z:
+            z.writestr(real, stl)
+            for link, target in links:
+                _zip_symlink(z, link, target)
+        return path
+
+    path = zip_with(
+        "links.zip", "real/box.stl", ("link.stl", "real/box.stl"), ("chain.stl", "link.stl")
+    )
     assert len(load_mesh_safe(path)[0].faces) == 36
-    path = tmp_path / "dangling.zip"
-    with zipfile.ZipFile(path, "w") as z:
-        z.writestr("box.stl", stl)
-        _zip_symlink(z, "gone.stl", "../outside.stl")
-    with pytest.raises(LoadError, match="gone.stl is a link to nothing"):
-        load_mesh_safe(path)
+    # a chain is followed from each link's own folder: b/real.stl, not a/real.stl
+    path = zip_with(
+        "chain.zip", "b/real.stl", ("a/l1.stl", "../b/l2.stl"), ("b/l2.stl", "real.stl")
+    )
+    assert len(load_mesh_safe(path)[0].faces) == 36
+    for name, target in [("gone.stl", "../outside.stl"), ("abs.stl", "/box.stl")]:
+        # out of the archive; an absolute target is on the disk, not the archive's box.stl
+        with pytest.raises(LoadError, match=f"{name} is a link to nothing"):
+            load_mesh_safe(zip_with(f"{name}.zip", "box.stl", (name, target)))
     path = tmp_path / "two-links.zip"
     with zipfile.ZipFile(path, "w") as z, pytest.warns(UserWarning, match="Duplicate name"):
         z.writestr("box.stl", stl)
@@ -589,26 +599,6 @@ def test_tar_links_are_read_from_the_members_already_read(tmp_path, monkeypatch)
         )
         with pytest.raises(LoadError, match=f"{name} is a link to nothing"):
             load_mesh_safe(path)
-
-
-def test_zip_links_resolve_from_each_links_folder(tmp_path):
-    """A chain of zip symbolic links is followed from each link's own folder, and an absolute
-    target points out of the archive (to nothing in it)."""
-    import zipfile
-
-    stl = trimesh.creation.box().export(file_type="stl")
-    path = tmp_path / "chain.zip"
-    with zipfile.ZipFile(path, "w") as z:
-        z.writestr("b/real.stl", stl)
-        _zip_symlink(z, "a/l1.stl", "../b/l2.stl")
-        _zip_symlink(z, "b/l2.stl", "real.stl")  # b/real.stl, not a/real.stl
-    assert len(load_mesh_safe(path)[0].faces) == 36
-    path = tmp_path / "absolute.zip"
-    with zipfile.ZipFile(path, "w") as z:
-        z.writestr("box.stl", stl)
-        _zip_symlink(z, "abs.stl", "/box.stl")
-    with pytest.raises(LoadError, match="abs.stl is a link to nothing"):
-        load_mesh_safe(path)
 
 
 def test_a_refused_reference_never_relabels_another_members_failure(tmp_path):
