@@ -14,6 +14,7 @@ import posixpath
 import stat
 import threading
 import time
+import urllib.parse
 from dataclasses import dataclass
 
 import numpy as np
@@ -156,6 +157,9 @@ class ArchiveResolver(trimesh.resolvers.Resolver):
         return "" if path == "." else path
 
     def get(self, name: str) -> bytes:
+        return _percent_decoded(self._get, name)
+
+    def _get(self, name: str) -> bytes:
         path = self._path(name)
         if path not in self.files:
             raise FileNotFoundError(name)
@@ -167,6 +171,23 @@ class ArchiveResolver(trimesh.resolvers.Resolver):
     def keys(self):
         prefix = self.folder + "/" if self.folder else ""
         return [k[len(prefix) :] for k in self.files if k.startswith(prefix) and k != prefix]
+
+
+def _percent_decoded(get, name):
+    """``get(name)``, else ``get`` of ``name`` percent-decoded when that is another name.
+
+    glTF URIs are RFC 3986 references: exporters write ``my%20buffer.bin`` for the file
+    ``my buffer.bin``, and trimesh looks for the name as written (not found: the mesh failed to
+    load). The name as written comes first (an OBJ's ``mtllib`` is a plain file name, and
+    ``a%20b.mtl`` may be one); a decoded name gets the same checks (``%2e%2e/`` is ``../``).
+    """
+    try:
+        return get(name)
+    except FileNotFoundError:
+        decoded = urllib.parse.unquote(name) if isinstance(name, str) else name
+        if decoded == name:
+            raise
+        return get(decoded)
 
 
 def member_name(name: str) -> str:
@@ -634,6 +655,9 @@ class SafeResolver(trimesh.resolvers.FilePathResolver):
         return real
 
     def get(self, name: str):
+        return _percent_decoded(self._get, name)
+
+    def _get(self, name: str) -> bytes:
         real = self.check(name)
         if not os.path.isfile(real):
             raise FileNotFoundError(name)

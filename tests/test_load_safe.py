@@ -350,6 +350,44 @@ def test_archive_members_refused_outside_the_archive(tmp_path):
         assert err.value.reason == "unsafe_reference", uri
 
 
+def test_percent_encoded_references_are_decoded(tmp_path):
+    """A glTF URI is percent-encoded (``my%20buffer.bin`` names ``my buffer.bin``, as
+    exporters write it; trimesh looked for the name as written and the mesh failed to load),
+    on disk and in an archive; a decoded name gets the same checks, and a name as written
+    that exists is read as it is."""
+    files = _gltf_files(trimesh.creation.box(extents=(1, 2, 3)))
+    gltf = json.loads(files.pop("model.gltf"))
+    renamed = {}
+    for k, buf in enumerate(gltf["buffers"]):
+        renamed[f"my buffer {k}.bin"] = files[buf["uri"]]
+        buf["uri"] = f"my%20buffer%20{k}.bin"
+    members = {"m/model.gltf": json.dumps(gltf), **{f"m/{k}": v for k, v in renamed.items()}}
+    disk = tmp_path / "disk"
+    for name, data in members.items():
+        (disk / name).parent.mkdir(parents=True, exist_ok=True)
+        (disk / name).write_bytes(data if isinstance(data, bytes) else data.encode())
+    path = tmp_path / "encoded.zip"
+    _zip(path, members)
+    for p in (disk / "m" / "model.gltf", path):
+        raw, refused = load_mesh_safe(p)
+        assert len(raw.faces) == 12 and np.ptp(raw.vertices, axis=0).tolist() == [1, 2, 3]
+        assert refused == []
+    # the name as written first: a file literally named with a percent sign
+    zeros = b"\0" * len(renamed["my buffer 1.bin"])  # the positions' buffer
+    (disk / "m" / "my%20buffer%201.bin").write_bytes(zeros)
+    raw, _ = load_mesh_safe(disk / "m" / "model.gltf")
+    assert np.ptp(raw.vertices, axis=0).tolist() == [0, 0, 0]  # the zeros were read
+    # %2e%2e/ is ../: refused, never read
+    (tmp_path / "secret.bin").write_bytes(renamed["my buffer 0.bin"])
+    gltf["buffers"][0]["uri"] = "%2e%2e/%2e%2e/secret.bin"
+    (disk / "m" / "model.gltf").write_text(json.dumps(gltf))
+    _zip(path, {"m/model.gltf": json.dumps(gltf)})
+    for p in (disk / "m" / "model.gltf", path):
+        with pytest.raises(LoadError) as err:
+            load_mesh_safe(p)
+        assert err.value.reason == "unsafe_reference", p
+
+
 def test_archives_never_drop_a_member_silently(tmp_path):
     import io
     import tarfile
