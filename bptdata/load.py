@@ -185,7 +185,7 @@ def _percent_decoded(get, name):
         return get(name)
     except FileNotFoundError:
         decoded = urllib.parse.unquote(name) if isinstance(name, str) else name
-        if decoded == name:
+        if decoded == name or decoded != decoded.strip():  # (the resolvers strip a name)
             raise
         return get(decoded)
 
@@ -202,15 +202,20 @@ class _TarStream(io.RawIOBase):
 
     ``cap``: it refuses to go past that many bytes, before it reads them (tarfile reads header
     records, long names and pax, whole, so the cap is on the stream); None for no cap. The
-    last :attr:`KEEP` bytes read are kept (:meth:`behind`): a gzip or bzip2 stream seeks back
-    only by decompressing again from its start.
+    latest reads since the last seek, at least :attr:`KEEP` bytes of them, are kept
+    (:meth:`block_at`): a gzip or bzip2 stream seeks back only by decompressing again from its
+    start.
     """
 
     KEEP = 1 << 16
 
     def __init__(self, raw, cap: int | None, path: str):
+        from collections import deque
+
         self.raw, self.cap, self.path = raw, cap, path
-        self.tail, self.tail_at = b"", 0  # the latest bytes read, and where they begin
+        self.pos = raw.tell()
+        self.kept: deque = deque()  # (position, bytes) of the latest reads, in order
+        self.kept_bytes = 0
 
     def _over(self) -> LoadError:
         detail = f"the archive unpacks to a tar stream of more than {self.cap} bytes"
@@ -223,18 +228,22 @@ class _TarStream(io.RawIOBase):
         return True
 
     def tell(self) -> int:
-        return self.raw.tell()
+        return self.pos
 
     def seek(self, offset: int, whence: int = 0) -> int:
-        target = offset if whence == 0 else self.raw.tell() + offset if whence == 1 else None
+        target = offset if whence == 0 else self.pos + offset if whence == 1 else None
         if target is None:
             raise io.UnsupportedOperation("seek from the end")
         if self.cap is not None and target > self.cap:
             raise self._over()
-        return self.raw.seek(target)
+        if target != self.pos:
+            self.kept.clear()  # what is kept is the bytes just before the position
+            self.kept_bytes = 0
+        self.pos = self.raw.seek(target)
+        return self.pos
 
     def read(self, n: int = -1) -> bytes:
-        pos = self.raw.tell()
+        pos = self.pos
         if self.cap is None:
             data = self.raw.read(n)
         else:
@@ -242,14 +251,12 @@ class _TarStream(io.RawIOBase):
             data = self.raw.read(room if n is None or n < 0 else min(n, room))
             if pos + len(data) > self.cap:
                 raise self._over()
-        if len(data) >= self.KEEP:
-            self.tail, self.tail_at = data[-self.KEEP :], pos + len(data) - self.KEEP
-        elif data:
-            if self.tail_at + len(self.tail) != pos:  # after a seek
-                self.tail, self.tail_at = b"", pos
-            tail = self.tail + data
-            cut = max(0, len(tail) - self.KEEP)
-            self.tail, self.tail_at = tail[cut:], self.tail_at + cut
+        self.pos = pos + len(data)
+        if data:
+            self.kept.append((pos, data))
+            self.kept_bytes += len(data)
+            while self.kept_bytes - len(self.kept[0][1]) >= self.KEEP:
+                self.kept_bytes -= len(self.kept.popleft()[1])
         return data
 
     def readinto(self, b) -> int:
@@ -258,13 +265,14 @@ class _TarStream(io.RawIOBase):
         return len(data)
 
     def block_at(self, offset: int, n: int) -> bytes:
-        """The ``n`` bytes at ``offset`` (or fewer at the end), from the kept bytes where they
-        are there and read on from the current position."""
-        end = self.raw.tell()
-        if not self.tail_at <= offset <= end or end - self.tail_at > len(self.tail):
-            self.seek(offset)  # not kept: decompressed again
+        """The ``n`` bytes at ``offset`` (or fewer at the end): those kept, then read on from
+        the current position; decompressed again from the start when they are not kept."""
+        end = self.pos
+        start = self.kept[0][0] if self.kept else end
+        if not start <= offset <= end:
+            self.seek(offset)
             return self.read(n)
-        have = self.tail[offset - self.tail_at :][:n]
+        have = b"".join(d for _, d in self.kept)[offset - start :][:n]
         return have + (self.read(n - len(have)) if len(have) < n else b"")
 
 
@@ -380,6 +388,8 @@ def archive_files(
                 if target not in links:
                     break
                 at, target = target, links[target]
+            else:  # still a link after 40: a cycle
+                target = None
             if target in files:
                 budget(len(files[target]))  # each link is one more file to parse
                 add(name, lambda target=target: files[target])
@@ -394,7 +404,7 @@ def archive_files(
         cap = None if max_bytes is None else 2 * max_bytes + TAR_STREAM_SLACK
         stream = _TarStream(raw, cap, path)
         with stream, tarfile.open(fileobj=stream, mode="r:") as t:
-            entries, keys = [], 0  # (member, its data or None), in the archive's order
+            entries, keys = [], 0  # (member, its name, its data or None), in order
             for m in t:  # one pass: each member's data is read right after its header
                 if len(m.pax_headers) > MAX_PAX_KEYS:  # tarfile copies a global header's
                     # keys into every later member: K keys x N members
@@ -419,7 +429,12 @@ def archive_files(
                         data = t.extractfile(m).read()
                     except tarfile.TarError:
                         data = None
-                entries.append((m, data))
+                    if stream.tell() > t.offset:  # a sparse map that reads more than the
+                        # member stores: tarfile would seek back to the next header, and the
+                        # stream would be decompressed again from its start, per member
+                        detail = f"archive member {m.name} reads past its stored data"
+                        raise LoadError(path, "load_error", detail, m.name)
+                entries.append((m, member_name(m.name), data))
             # tarfile ends quietly at a header it cannot read after the first (a pax "size"
             # such as "0x10"): what follows it is data, where the end holds only zero blocks
             if stream.block_at(t.offset, 2 * tarfile.BLOCKSIZE).strip(b"\0"):
@@ -427,16 +442,18 @@ def archive_files(
                 raise LoadError(path, "load_error", detail)
         # links are read as their targets in the archive, never from the disk, and never by
         # seeking back in the stream (each would decompress it again from its start)
-        where = {member_name(m.name): k for k, (m, _) in enumerate(entries)}
-        for k, (m, data) in enumerate(entries):
+        where: dict[str, list[int]] = {}  # a name -> the members of that name, in order
+        for k, (_, name, _) in enumerate(entries):
+            where.setdefault(name, []).append(k)
+        for k, (m, name, data) in enumerate(entries):
             if m.islnk() or m.issym():
                 data = _tar_link_target(entries, where, k)
                 if data is not None:  # a link's header declares no size: its target's
                     budget(len(data))
             if data is not None:
-                add(m.name, lambda data=data: data)
+                add(name, lambda data=data: data)
             else:
-                unreadable(member_name(m.name), m.issym() or m.islnk())
+                unreadable(name, m.issym() or m.islnk())
     elif kind == "bz2":
         with bz2.open(path) as fh:
             limit = -1 if max_bytes is None else max_bytes + 1
@@ -448,25 +465,25 @@ def archive_files(
     return files
 
 
-def _tar_link_target(entries: list, where: dict[str, int], k: int) -> bytes | None:
+def _tar_link_target(entries: list, where: dict[str, list[int]], k: int) -> bytes | None:
     """The data of the member the link ``entries[k]`` points to, as tarfile would find it: a
-    hard link's target by its name in the archive, among the members before it; a symbolic
-    link's relative to its folder, anywhere in the archive (an absolute one points out of
-    it). None for nothing there, not a file, or a chain of more than 40 links (a cycle)."""
+    hard link's target by its name in the archive, the last member of that name before it; a
+    symbolic link's relative to its folder, the last of that name in the archive (an absolute
+    one points out of it). None for nothing there, not a file, or a chain of more than 40
+    links (a cycle)."""
     for _ in range(40):
-        m = entries[k][0]
+        m, name, _ = entries[k]
         if m.issym():
             if m.linkname.startswith("/"):
                 return None
-            folder = posixpath.dirname(member_name(m.name))
-            j = where.get(member_name(posixpath.join(folder, m.linkname)))
+            folder = posixpath.dirname(name)
+            found = where.get(member_name(posixpath.join(folder, m.linkname)), [])
         else:
-            j = where.get(member_name(m.linkname))
-            if j is not None and j >= k:
-                j = None
-        if j is None:
+            found = [j for j in where.get(member_name(m.linkname), []) if j < k]
+        if not found:
             return None
-        target, data = entries[j]
+        j = found[-1]
+        target, _, data = entries[j]
         if not (target.islnk() or target.issym()):
             return data  # None for a device, a FIFO or an unreadable file
         k = j

@@ -377,6 +377,11 @@ def test_percent_encoded_references_are_decoded(tmp_path):
     (disk / "m" / "my%20buffer%201.bin").write_bytes(zeros)
     raw, _ = load_mesh_safe(disk / "m" / "model.gltf")
     assert np.ptp(raw.vertices, axis=0).tolist() == [0, 0, 0]  # the zeros were read
+    # a decoded name is not stripped into another one (" x.bin" is not "x.bin")
+    assert load_mod.ArchiveResolver({"x.bin": b"X"}).get("x.bin") == b"X"
+    for name in ("%20x.bin", "x.bin%20"):
+        with pytest.raises(FileNotFoundError):
+            load_mod.ArchiveResolver({"x.bin": b"X"}).get(name)
     # %2e%2e/ is ../: refused, never read
     (tmp_path / "secret.bin").write_bytes(renamed["my buffer 0.bin"])
     gltf["buffers"][0]["uri"] = "%2e%2e/%2e%2e/secret.bin"
@@ -571,18 +576,11 @@ def test_archive_links_of_zips_and_tar_cycles(tmp_path):
         load_mesh_safe(tar_with(("loop.obj", "loop.obj")))
 
 
-def test_tar_links_are_read_from_the_members_already_read(tmp_path, monkeypatch):
-    """A tar's links take their targets' bytes from the one pass over the stream: a gzip
-    stream seeks back only by decompressing again from its start (a link pointing back, for
-    each link: quadratic), and the end check used to seek back too. Hard links find earlier
-    members (chains too), symbolic links any member relative to their folder; an absolute
-    target points out of the archive."""
+@pytest.fixture
+def gzip_backward_seeks(monkeypatch) -> list[int]:
+    """The backward seeks made on gzip streams meanwhile (each decompresses from the start)."""
     import gzip
-    import io
-    import tarfile
 
-    box = trimesh.creation.box().export(file_type="stl")
-    ball = trimesh.creation.icosphere(1).export(file_type="stl")
     backward = []
     seek = gzip.GzipFile.seek
 
@@ -592,6 +590,20 @@ def test_tar_links_are_read_from_the_members_already_read(tmp_path, monkeypatch)
         return seek(self, offset, whence)
 
     monkeypatch.setattr(gzip.GzipFile, "seek", counted)
+    return backward
+
+
+def test_tar_links_are_read_from_the_members_already_read(tmp_path, gzip_backward_seeks):
+    """A tar's links take their targets' bytes from the one pass over the stream: a gzip
+    stream seeks back only by decompressing again from its start (a link pointing back, for
+    each link: quadratic), and the end check used to seek back too. Hard links find earlier
+    members (chains too), symbolic links any member relative to their folder; an absolute
+    target points out of the archive."""
+    import io
+    import tarfile
+
+    box = trimesh.creation.box().export(file_type="stl")
+    ball = trimesh.creation.icosphere(1).export(file_type="stl")
 
     def tar_of(path, entries):
         with tarfile.open(path, "w:gz") as t:
@@ -626,7 +638,7 @@ def test_tar_links_are_read_from_the_members_already_read(tmp_path, monkeypatch)
     ]
     assert files["hard2.stl"] == files["hard.stl"] == box and files["sub/early.stl"] == ball
     assert len(load_mesh_safe(path, max_bytes=10 * len(ball))[0].faces) == 3 * 12 + 2 * 80
-    assert backward == []
+    assert gzip_backward_seeks == []
     for name, kind, target in [
         ("abs.stl", tarfile.SYMTYPE, "/box.stl"),
         ("ahead.stl", tarfile.LNKTYPE, "later.stl"),  # a hard link's target comes first
@@ -637,6 +649,86 @@ def test_tar_links_are_read_from_the_members_already_read(tmp_path, monkeypatch)
         )
         with pytest.raises(LoadError, match=f"{name} is a link to nothing"):
             load_mesh_safe(path)
+
+
+def test_tar_link_and_stream_corner_cases(tmp_path, gzip_backward_seeks):
+    """A hard link finds the last member of its name before it (a later member of that name
+    does not hide it); a sparse member whose map reads more than it stores is refused at once
+    (tarfile would seek back to the next header: the stream decompressed again from its start,
+    once per member: a 189 KB tar.gz of 500 of them cost 5 s under a 10 MB limit); a zip
+    cycle of links is a link to nothing (it read unrelated top-level members of the names)."""
+    import gzip
+    import io
+    import stat
+    import tarfile
+    import zipfile
+
+    raw = io.BytesIO()
+    with tarfile.open(fileobj=raw, mode="w") as t:
+        info = tarfile.TarInfo("a.png")
+        info.size = 1
+        t.addfile(info, io.BytesIO(b"x"))
+        for name, kind, target in (
+            ("L.obj", tarfile.LNKTYPE, "a.png"),
+            ("a.png", tarfile.SYMTYPE, "gone.png"),
+        ):
+            info = tarfile.TarInfo(name)
+            info.type, info.linkname = kind, target
+            t.addfile(info)
+    path = tmp_path / "later.tar.gz"
+    path.write_bytes(gzip.compress(raw.getvalue()))
+    assert load_mod.archive_files(path) == {"a.png": b"x", "L.obj": b"x"}
+
+    def sparse_header(name, realsize):  # stores nothing, maps realsize bytes of data
+        info = tarfile.TarInfo(name)
+        info.type, info.size = tarfile.GNUTYPE_SPARSE, 0
+        h = bytearray(info.tobuf(tarfile.GNU_FORMAT))
+        h[386:398] = tarfile.itn(0, 12, tarfile.GNU_FORMAT)
+        h[398:410] = h[483:495] = tarfile.itn(realsize, 12, tarfile.GNU_FORMAT)
+        h[148:156] = b"        "
+        h[148:156] = b"%06o\0 " % sum(h[:512])
+        return bytes(h)
+
+    body = b"".join(sparse_header(f"s{i}.png", 9000) for i in range(3)) + b"\0" * 10_000
+    path = tmp_path / "sparse.tar.gz"
+    path.write_bytes(gzip.compress(body))
+    with pytest.raises(LoadError, match="s0.png reads past its stored data"):
+        load_mod.archive_files(path, max_bytes=10_000_000)
+    assert gzip_backward_seeks == []
+
+    path = tmp_path / "cycle.zip"
+    box = trimesh.creation.box().export(file_type="stl")
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("a.stl", box)
+        z.writestr("b.stl", box)
+        for name, target in (("sub/a.stl", "b.stl"), ("sub/b.stl", "a.stl")):
+            info = zipfile.ZipInfo(name)
+            info.external_attr = (stat.S_IFLNK | 0o777) << 16
+            z.writestr(info, target)
+    with pytest.raises(LoadError, match="is a link to nothing"):
+        load_mesh_safe(path)
+
+
+def test_tar_stream_gives_the_bytes_at_an_offset():
+    """``_TarStream.block_at``: kept bytes where they are there, else read again, right after
+    reads, forward seeks and backward ones."""
+    import io
+
+    data = os.urandom(300_000)
+    for moves in (
+        [("read", 4096)],
+        [("read", 4096), ("seek", 1024)],
+        [("read", 200_000), ("seek", 250_000), ("read", 700)],
+        [("read", 100), ("read", 100_000)],
+    ):
+        s = load_mod._TarStream(io.BytesIO(data), None, "x")
+        for what, n in moves:
+            s.read(n) if what == "read" else s.seek(n)
+        for offset in (0, 1024, 3000, 4096, 150_000, 250_000, 250_700):
+            here = s.tell()
+            if offset <= here:
+                assert s.block_at(offset, 4096) == data[offset : offset + 4096], (moves, offset)
+            s.seek(here)
 
 
 def test_a_refused_reference_never_relabels_another_members_failure(tmp_path):
