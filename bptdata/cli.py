@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import click
 import numpy as np
@@ -22,6 +26,32 @@ def main():
       bptdata stats data/train --report report/
       bptdata train data/train --out runs/tiny
     """
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill``, ``timeout``, a scheduler ending a job), stopped as Ctrl-C is."""
+
+
+@contextmanager
+def resumable(stage: str) -> Iterator[None]:
+    """Run a resumable stage: Ctrl-C or SIGTERM stops it (its children killed, what is done
+    kept), says how to go on, and exits 130 or 143 as shells expect."""
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+
+        def stop(signum, frame):
+            raise Terminated()
+
+        previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    except KeyboardInterrupt as exc:
+        what = "terminated" if isinstance(exc, Terminated) else "interrupted"
+        click.echo(f"\n{stage} {what}: run the same command again to resume", err=True)
+        sys.exit(143 if isinstance(exc, Terminated) else 130)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def engine_options(fn):
@@ -175,20 +205,21 @@ def tokenize(meshes_dir, out, max_len, num_points, workers, engine, address, sha
     from .engine import EngineError
     from .tokenize_stage import TokenizeError, summary, tokenize_dataset
 
-    try:
-        manifest = tokenize_dataset(
-            meshes_dir,
-            out,
-            max_len=max_len,
-            num_points=num_points,
-            workers=workers,
-            engine=engine,
-            address=address,
-            shard_rows=shard_rows,
-            seed=seed,
-        )
-    except (DatasetError, TokenizeError, EngineError) as exc:
-        raise click.ClickException(str(exc)) from exc
+    with resumable("tokenize"):
+        try:
+            manifest = tokenize_dataset(
+                meshes_dir,
+                out,
+                max_len=max_len,
+                num_points=num_points,
+                workers=workers,
+                engine=engine,
+                address=address,
+                shard_rows=shard_rows,
+                seed=seed,
+            )
+        except (DatasetError, TokenizeError, EngineError) as exc:
+            raise click.ClickException(str(exc)) from exc
     click.echo(summary(manifest))
 
 
@@ -220,10 +251,11 @@ def ingest(sources, out, pipeline, workers, engine, address):
     from .pipeline import PipelineError
 
     arrow_without_pandas()  # this process is the command's: no pandas needed
-    try:
-        manifest = run_ingest(list(sources), out, pipeline, workers, engine, address)
-    except (PipelineError, DatasetError, FileNotFoundError, EngineError) as exc:
-        raise click.ClickException(str(exc)) from exc
+    with resumable("ingest"):
+        try:
+            manifest = run_ingest(list(sources), out, pipeline, workers, engine, address)
+        except (PipelineError, DatasetError, FileNotFoundError, EngineError) as exc:
+            raise click.ClickException(str(exc)) from exc
     click.echo(summary_table(manifest))
     click.echo(f"wrote {out} ({len(manifest['shards'])} shards)")
 

@@ -20,9 +20,11 @@ import hashlib
 import json
 import os
 import sys
+import threading
 import time
 from collections import Counter
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -298,24 +300,126 @@ def done_units(out: str | os.PathLike) -> dict[int, dict]:
     return found
 
 
+def _check_writable_here(out: Path) -> None:
+    """Refuse ``out`` unless it is missing, empty, or a folder bptdata has begun a run in.
+
+    A run deletes its own leftovers (``*.tmp``) and writes shards beside what is there: in
+    any other folder (the input's, a home folder) it would delete and mix a user's files.
+    """
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise DatasetError(f"{out}: exists and is not a folder")
+    if (out / UNITS_DIR / "run.json").is_file():
+        return
+    ours = out / UNITS_DIR  # a run killed before it wrote run.json leaves this only
+    for entry in out.iterdir():
+        if (
+            entry == ours
+            and entry.is_dir()
+            and all(p.name == LOCK or p.name.endswith(".tmp") for p in entry.iterdir())
+        ):
+            continue
+        raise DatasetError(
+            f"{out}: is not empty and holds no bptdata run (no {UNITS_DIR}/run.json), e.g. "
+            f"{entry.name}; give a new or empty folder"
+        )
+
+
+#: the lock file a run holds in ``OUT/_units`` while it writes ``OUT``
+LOCK = "lock"
+
+
+@contextmanager
+def claim_output(out: str | os.PathLike) -> Iterator[Path]:
+    """Hold ``out`` for one run: a missing, empty or bptdata folder, locked (``flock``) for
+    the ``with`` block, so that a second run on it is refused instead of mixing the two.
+
+    Raises
+    ------
+    DatasetError
+        When ``out`` is another kind of folder or file, or another run holds it.
+    """
+    import fcntl
+
+    out = Path(out)
+    _check_writable_here(out)
+    try:
+        (out / UNITS_DIR).mkdir(parents=True, exist_ok=True)
+    except (NotADirectoryError, FileExistsError) as exc:
+        raise DatasetError(f"{out}: cannot be made a folder ({exc.strerror})") from None
+    busy = DatasetError(
+        f"{out}: another bptdata run is writing it; wait for it to end (or stop it) and run again"
+    )
+    key = os.path.realpath(out)
+    with _CLAIMS_LOCK:  # a POSIX lock never conflicts within one process: this set does
+        if key in _CLAIMS:
+            raise busy
+        _CLAIMS.add(key)
+    try:
+        fd = os.open(out / UNITS_DIR / LOCK, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        try:
+            try:  # a POSIX record lock, which a forked child does not inherit (a flock's
+                # would stay held by the run's sandbox children after the run)
+                fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                raise busy from None
+            yield out
+        finally:
+            os.close(fd)  # (the lock with it)
+    finally:
+        with _CLAIMS_LOCK:
+            _CLAIMS.discard(key)
+
+
+_CLAIMS: set[str] = set()  # the folders claim_output holds in this process
+_CLAIMS_LOCK = threading.Lock()
+
+
+#: what a run's fingerprint holds, as a refusal names it
+_FINGERPRINT_PARTS = {
+    "kind": "the kind of dataset",
+    "stage": "the stage",
+    "version": "the bptdata version",
+    "columns": "the shard columns",
+    "config": "the configuration (pipeline)",
+    "inputs": "the input folders",
+    "entries": "the input files (one added, removed, or changed in size or time)",
+    "meshes_manifest_sha256": "the input meshes dataset",
+}
+
+
 def prepare_output(out: str | os.PathLike, fingerprint: dict) -> Path:
     """Create ``out`` or check that it holds a run of the same configuration (for resume).
 
     Raises
     ------
     DatasetError
-        When ``out`` holds a run with another configuration or input.
+        When ``out`` holds a run with another configuration or input, or is a folder that is
+        not empty and holds no bptdata run.
     """
     out = Path(out)
+    _check_writable_here(out)
     (out / UNITS_DIR).mkdir(parents=True, exist_ok=True)
     fp_path = out / UNITS_DIR / "run.json"
     want = _jsonable(fingerprint)
     if fp_path.exists():
-        have = json.loads(fp_path.read_text())
-        if have != want:
+        try:
+            have = json.loads(fp_path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise DatasetError(
-                f"{out}: holds a run with another configuration or input; "
-                "use a new --out folder or delete this one"
+                f"{fp_path}: unreadable ({exc}); delete {out} and run again"
+            ) from None
+        if have != want:
+            keys = [
+                k
+                for k in {**have, **want}
+                if not isinstance(have, dict) or have.get(k) != want.get(k)
+            ]
+            what = ", ".join(_FINGERPRINT_PARTS.get(k, k) for k in keys) or "its fingerprint"
+            raise DatasetError(
+                f"{out}: holds a run with another configuration or input: it differs in "
+                f"{what}; use a new --out folder or delete this one"
             )
     else:
         write_json_atomic(want, fp_path)

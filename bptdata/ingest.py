@@ -47,9 +47,11 @@ import pyarrow.parquet as pq
 from . import __version__
 from .dataset import (
     UNITS_DIR,
+    DatasetError,
     Unit,
     UnitResult,
     arrow_without_pandas,
+    claim_output,
     done_units,
     finalize,
     merged_counters,
@@ -832,7 +834,15 @@ def ingest(
         if not os.path.lexists(s):
             raise FileNotFoundError(f"{s}: no such file or folder")
         roots.append(os.path.abspath(s))
-    exclude = (os.path.realpath(out),)
+    out_real = os.path.realpath(out)
+    for s in roots:
+        real = os.path.realpath(s)
+        if os.path.commonpath([real, out_real]) == out_real:
+            raise DatasetError(
+                f"--out {out} is an input folder or holds one ({s}): give a folder outside "
+                "the inputs (one inside an input folder is fine: it is not read as input)"
+            )
+    exclude = (out_real,)
     items, seen = discover(roots, cfg.discover, cfg.load.max_file_bytes, exclude)
     n = cfg.discover.files_per_unit
     units = [Unit(k // n, items[k : k + n]) for k in range(0, len(items), n)]
@@ -845,73 +855,74 @@ def ingest(
         "inputs": roots,
         "entries": seen,
     }
-    out = prepare_output(out, fingerprint)
-    stage = prepare_output(out / STAGE_DIR, fingerprint)
-    final, staged = done_units(out), done_units(stage)
-    todo = [u for u in units if u.index not in final and u.index not in staged]
-    # largest units first (by bytes to read), so that with several workers no big unit is left
-    # to run alone at the end; the output does not depend on the order
-    todo.sort(key=lambda u: -_unit_bytes(u, roots))
-    for name in _preload(cfg):  # once here, so every forked worker and child has them
-        importlib.import_module(name)
-    run = f"ingest-{uuid.uuid4().hex}"  # this call's sandbox pool: other runs keep theirs
-    pool = _pool(cfg, run)
-    folders = [r if os.path.isdir(r) else os.path.dirname(r) for r in roots]
-    dedup = cfg.dedup.enabled
-    early = EarlyDedup(stage, [u.index for u in todo]) if dedup else None
-    start, cpu = time.perf_counter(), time.process_time()
-    try:
-        markers = run_units(
-            ingest_unit,
-            todo,
-            (str(stage), folders, cfg, process_file, run),
-            workers=workers,
-            engine=engine,
-            address=address,
-            desc="ingest",
-            unit="file",
-            total_items=sum(len(u.items) for u in todo),
-            threads=True,  # a unit's work is in its sandbox child; a thread only supervises
-            on_abort=pool.stop,  # Ctrl-C or a failed unit: the children in flight die now
-            on_result=(lambda u, m: early.add(m)) if early else None,
-        )
-        process_wall = time.perf_counter() - start
-        supervise = time.process_time() - cpu  # this process while the children worked
-        early_cpu = early.cpu() if early is not None else 0.0  # rewrites ahead, so far
+    with claim_output(out):  # one run at a time writes a folder
+        out = prepare_output(out, fingerprint)
+        stage = prepare_output(out / STAGE_DIR, fingerprint)
+        final, staged = done_units(out), done_units(stage)
+        todo = [u for u in units if u.index not in final and u.index not in staged]
+        # largest units first (by bytes to read), so that with several workers no big unit is left
+        # to run alone at the end; the output does not depend on the order
+        todo.sort(key=lambda u: -_unit_bytes(u, roots))
+        for name in _preload(cfg):  # once here, so every forked worker and child has them
+            importlib.import_module(name)
+        run = f"ingest-{uuid.uuid4().hex}"  # this call's sandbox pool: other runs keep theirs
+        pool = _pool(cfg, run)
+        folders = [r if os.path.isdir(r) else os.path.dirname(r) for r in roots]
+        dedup = cfg.dedup.enabled
+        early = EarlyDedup(stage, [u.index for u in todo]) if dedup else None
         start, cpu = time.perf_counter(), time.process_time()
-        rows = {m["unit"]: m.pop("rows") for m in markers}
-        staged.update((m["unit"], m) for m in markers)
-        final = commit_units(
-            out, stage, units, dedup, rows, final, staged, cfg, workers, run, early, len(roots)
-        )
-    except BaseException:  # Ctrl-C or an error: the children at work die now
-        pool.stop()
+        try:
+            markers = run_units(
+                ingest_unit,
+                todo,
+                (str(stage), folders, cfg, process_file, run),
+                workers=workers,
+                engine=engine,
+                address=address,
+                desc="ingest",
+                unit="file",
+                total_items=sum(len(u.items) for u in todo),
+                threads=True,  # a unit's work is in its sandbox child; a thread only supervises
+                on_abort=pool.stop,  # Ctrl-C or a failed unit: the children in flight die now
+                on_result=(lambda u, m: early.add(m)) if early else None,
+            )
+            process_wall = time.perf_counter() - start
+            supervise = time.process_time() - cpu  # this process while the children worked
+            early_cpu = early.cpu() if early is not None else 0.0  # rewrites ahead, so far
+            start, cpu = time.perf_counter(), time.process_time()
+            rows = {m["unit"]: m.pop("rows") for m in markers}
+            staged.update((m["unit"], m) for m in markers)
+            final = commit_units(
+                out, stage, units, dedup, rows, final, staged, cfg, workers, run, early, len(roots)
+            )
+        except BaseException:  # Ctrl-C or an error: the children at work die now
+            pool.stop()
+            if early is not None:
+                early.close()
+            close_pool(pool)
+            raise
         if early is not None:
             early.close()
-        close_pool(pool)
-        raise
-    if early is not None:
-        early.close()
-    close_pool(pool, wait=False)  # idle: they exit on their own
-    manifest = {
-        "kind": "meshes",
-        "bptdata_version": __version__,
-        "pipeline": cfg.name,
-        "config": config,
-        "inputs": roots,
-        "columns": MESHES_SCHEMA.names,
-    }
-    manifest = finalize(out, manifest, len(units), final)
-    shutil.rmtree(stage, ignore_errors=True)
-    timings = merged_counters(out, final)
-    timings["wall_process"] = process_wall
-    timings["supervise"] = supervise - early_cpu
-    timings["wall_commit"] = time.perf_counter() - start
-    # dedup, links, manifest (this process), the rewrites (in children, from their markers)
-    # and those done ahead (this process: after the units, in the time measured here)
-    timings["commit"] = timings.get("commit", 0.0) + time.process_time() - cpu + early_cpu
-    manifest["timings"] = timings
-    return manifest
+        close_pool(pool, wait=False)  # idle: they exit on their own
+        manifest = {
+            "kind": "meshes",
+            "bptdata_version": __version__,
+            "pipeline": cfg.name,
+            "config": config,
+            "inputs": roots,
+            "columns": MESHES_SCHEMA.names,
+        }
+        manifest = finalize(out, manifest, len(units), final)
+        shutil.rmtree(stage, ignore_errors=True)
+        timings = merged_counters(out, final)
+        timings["wall_process"] = process_wall
+        timings["supervise"] = supervise - early_cpu
+        timings["wall_commit"] = time.perf_counter() - start
+        # dedup, links, manifest (this process), the rewrites (in children, from their markers)
+        # and those done ahead (this process: after the units, in the time measured here)
+        timings["commit"] = timings.get("commit", 0.0) + time.process_time() - cpu + early_cpu
+        manifest["timings"] = timings
+        return manifest
 
 
 def summary_table(manifest: dict) -> str:

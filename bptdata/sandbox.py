@@ -129,9 +129,32 @@ def _flush_stdio() -> None:
             pass
 
 
-def _serve(conn, parent_end, max_memory_mb: int, preload: tuple[str, ...], shared) -> None:
+def _die_with(parent: int) -> None:
+    """Have the kernel kill this child when its parent dies (Linux), and exit if it has.
+
+    Else a child outlives a parent killed with SIGKILL (or by the OOM killer) until its call
+    ends: a whole unit, with no timeout left to stop it, writing into a folder that a resumed
+    run may have finished by then. The signal comes when the thread that forked the child ends
+    (not the process): the children are forked by :func:`_spawner`'s thread, which lives as
+    long as the process.
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the pipe's EOF ends it after its call
+        pass
+    if os.getppid() != parent:  # it died before the prctl
+        os._exit(1)
+
+
+def _serve(
+    conn, parent_end, max_memory_mb: int, preload: tuple[str, ...], shared, parent: int
+) -> None:
     import importlib
 
+    _die_with(parent)
     parent_end.close()  # else the pipe never reports EOF when the parent closes or dies
     own = conn.fileno()
     for box in list(_ALL_BOXES):  # nor those of this process's other children
@@ -230,6 +253,10 @@ class Sandbox:
         _ALL_BOXES.add(self)
 
     def _start(self) -> None:
+        _spawner().submit(self._fork).result()
+
+    def _fork(self) -> None:
+        """Fork the child (in :func:`_spawner`'s thread: see there)."""
         ctx = mp.get_context("fork")
         # one start at a time: a fork from another thread between making these pipes and
         # closing the child's ends here would leak them into that child, and then neither
@@ -239,7 +266,7 @@ class Sandbox:
                 raise SandboxStopped("sandboxes are stopping (the run was interrupted)")
             parent, child = ctx.Pipe(duplex=True)
             shared = ctx.RawArray("d", 2)  # progress: the last step and when it was reached
-            args = (child, parent, self.max_memory_mb, self.preload, shared)
+            args = (child, parent, self.max_memory_mb, self.preload, shared, os.getpid())
             proc = ctx.Process(target=_serve, args=args, daemon=True)
             proc.start()
             child.close()
@@ -413,6 +440,25 @@ def no_forks() -> Iterator[None]:
 
 
 _POOLS_LOCK = threading.Lock()
+_SPAWNER: tuple[int, Any] | None = None  # (pid, the executor) of _spawner
+
+
+def _spawner():
+    """This process's one thread that forks the sandbox children (made on first use).
+
+    A child asks the kernel for SIGKILL when its parent dies (:func:`_die_with`), which Linux
+    sends when the forking *thread* ends: forked from a worker thread, a child would die when
+    that thread did, though the pool lends it to others. This thread lives until the process
+    ends. It takes ``_START_LOCK`` itself, so that a pipe closed by a garbage collection
+    during its fork (:func:`_close_conn`) re-enters the lock instead of waiting for a caller.
+    """
+    global _SPAWNER
+    with _POOLS_LOCK:
+        if _SPAWNER is None or _SPAWNER[0] != os.getpid():  # a fork gets its own
+            from concurrent.futures import ThreadPoolExecutor
+
+            _SPAWNER = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="bptdata-fork"))
+        return _SPAWNER[1]
 
 
 def get_sandbox(max_memory_mb: int = 0, preload: tuple[str, ...] = ()) -> Sandbox:

@@ -37,6 +37,7 @@ from .dataset import (
     DatasetError,
     Unit,
     UnitResult,
+    claim_output,
     done_units,
     finalize,
     load_manifest,
@@ -349,35 +350,36 @@ def tokenize_dataset(
         "config": asdict(config),
         "meshes_manifest_sha256": src_sha,
     }
-    out = prepare_output(out, fingerprint)
-    done = done_units(out)
-    todo = [u for u in units if u.index not in done]
-    run_units(
-        tokenize_unit,
-        todo,
-        (shards, str(out), config),
-        workers=workers,
-        engine=engine,
-        address=address,
-        desc="tokenize",
-        total_items=sum(len(u.items) for u in todo),
-        unit="mesh",
-    )
-    manifest = {
-        "kind": "train",
-        "stage": STAGE,
-        "version": __version__,
-        "config": asdict(config),
-        "inputs": {
-            "meshes_dir": str(meshes_dir.resolve()),
-            "meshes_manifest_sha256": src_sha,
-            "rows": total,
-        },
-        "schema": [f"{f.name}: {f.type}" for f in TRAIN_FIELDS],
-    }
-    manifest = finalize(out, manifest, len(units))
-    manifest["timings"] = merged_counters(out)
-    return manifest
+    with claim_output(out):  # one run at a time writes a folder
+        out = prepare_output(out, fingerprint)
+        done = done_units(out)
+        todo = [u for u in units if u.index not in done]
+        run_units(
+            tokenize_unit,
+            todo,
+            (shards, str(out), config),
+            workers=workers,
+            engine=engine,
+            address=address,
+            desc="tokenize",
+            total_items=sum(len(u.items) for u in todo),
+            unit="mesh",
+        )
+        manifest = {
+            "kind": "train",
+            "stage": STAGE,
+            "version": __version__,
+            "config": asdict(config),
+            "inputs": {
+                "meshes_dir": str(meshes_dir.resolve()),
+                "meshes_manifest_sha256": src_sha,
+                "rows": total,
+            },
+            "schema": [f"{f.name}: {f.type}" for f in TRAIN_FIELDS],
+        }
+        manifest = finalize(out, manifest, len(units))
+        manifest["timings"] = merged_counters(out)
+        return manifest
 
 
 def summary(manifest: dict) -> str:

@@ -65,3 +65,29 @@ def test_ctrl_c_while_trimesh_imports_is_not_lost(tmp_path, before):
     )
     out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
     assert (out.returncode, out.stdout.strip()) == (3, "interrupted module"), out.stderr
+
+
+def test_sigterm_and_ctrl_c_stop_a_stage_with_a_way_on(capsys):
+    """SIGTERM (``kill``, ``timeout``, a scheduler) stops a resumable stage as Ctrl-C does (it
+    killed the process with its children left running); both say how to go on and exit 143 or
+    130, and the previous SIGTERM handler comes back."""
+    import os
+    import signal
+    import time
+
+    from bptdata.cli import resumable
+
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(SystemExit) as stop:
+        with resumable("ingest"):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)
+            raise AssertionError("SIGTERM did not stop the stage")
+    assert stop.value.code == 143
+    assert "ingest terminated: run the same command again to resume" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGTERM) is before
+    with pytest.raises(SystemExit) as stop:
+        with resumable("tokenize"):
+            raise KeyboardInterrupt
+    assert stop.value.code == 130
+    assert "tokenize interrupted" in capsys.readouterr().err

@@ -1,0 +1,70 @@
+"""Sandbox children die with their parent, and only with it (not with the thread that asked)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+from bptdata.sandbox import SandboxPool
+
+from .conftest import ROOT
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] not in ("Z", "X")
+    except FileNotFoundError:
+        return False
+
+
+def test_a_child_dies_with_its_killed_parent(tmp_path):
+    """A parent killed with SIGKILL takes its children at once (before, a child ran its call
+    to the end: a whole unit, writing into a folder a resumed run may have finished)."""
+    script = textwrap.dedent(
+        """
+        import os, sys, time
+        from bptdata.sandbox import Sandbox
+        box = Sandbox()
+        box._start()
+        print(box._proc.pid, flush=True)
+        box.call(time.sleep, (60,), 120)
+        """
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, env=env)
+    child = int(proc.stdout.readline())
+    assert _alive(child)
+    time.sleep(0.3)  # the child is in its call
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(10)
+    deadline = time.monotonic() + 5
+    while _alive(child) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(child)
+
+
+def test_a_child_outlives_the_thread_that_started_it():
+    """The kernel's parent-death signal follows the forking thread: children are forked by one
+    thread that lives as long as the process, so a pool's warm child lent to another thread
+    after its first borrower's thread ended is still the same child."""
+    pool = SandboxPool()
+    pids = []
+
+    def work():
+        with pool.borrow() as box:
+            pids.append(box.call(os.getpid, (), 30).value)
+
+    t = threading.Thread(target=work)
+    t.start()
+    t.join()
+    time.sleep(0.2)
+    with pool.borrow() as box:
+        assert box.call(os.getpid, (), 30).value == pids[0]
+        assert box.restarts == 0
+    pool.close()
