@@ -198,7 +198,69 @@ def _reject(stage: str, reason: str, detail: str, metrics: dict | None = None, t
     }
 
 
-def process_file(path: str, cfg: Pipeline) -> dict:
+def read_input(path: str, root: str | None, max_bytes: int) -> bytes:
+    """The bytes of the input file ``path`` as it is now: the discovery's checks again, on the
+    file opened (it may have been replaced since it was listed).
+
+    With ``root`` (the input folder; None: not checked) the path is resolved and refused if it
+    leads out (a symlink swapped in that points out is never opened), then opened as resolved
+    without following a symlink, and what was opened is checked to be inside again (Linux's
+    ``/proc/self/fd``: a folder swapped meanwhile). Opened without blocking (a FIFO put in its
+    place would block the read until the timeout); then: a regular file, not empty, at most
+    ``max_bytes``, read to one byte past that (a file that grew is refused, not read whole).
+
+    Raises
+    ------
+    LoadError
+        ``not_a_file``, ``unsafe_reference``, ``empty_file``, ``too_large_file`` (each
+        "since it was listed") or ``load_error`` (it cannot be opened or read).
+    """
+    outside = LoadError(
+        path, "unsafe_reference", "resolves outside the input root (replaced since it was listed)"
+    )
+    real, real_root = path, None
+    if root is not None:  # resolved and checked before it is opened, then opened as resolved
+        real, real_root = os.path.realpath(path), os.path.realpath(root)
+        if os.path.commonpath([real, real_root]) != real_root:
+            raise outside
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
+    if root is not None:
+        flags |= getattr(os, "O_NOFOLLOW", 0)  # no symlink swapped in meanwhile
+    try:
+        fd = os.open(real, flags)
+    except OSError as exc:
+        raise LoadError(path, "load_error", f"cannot read: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise LoadError(path, "not_a_file", "not a regular file (replaced since it was listed)")
+        if real_root is not None:  # and what was opened is still inside (a folder swapped)
+            try:
+                opened = os.readlink(f"/proc/self/fd/{fd}")
+            except OSError:
+                opened = real
+            if os.path.commonpath([opened, real_root]) != real_root:
+                raise outside
+        parts, size = [], 0
+        while size <= max_bytes:
+            part = os.read(fd, min(1 << 24, max_bytes + 1 - size))
+            if not part:
+                break
+            parts.append(part)
+            size += len(part)
+    except OSError as exc:
+        raise LoadError(path, "load_error", f"cannot read: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
+    if size == 0:
+        raise LoadError(path, "empty_file", "zero bytes (emptied since it was listed)")
+    if size > max_bytes:
+        detail = f"more than {max_bytes} bytes (grown since it was listed)"
+        raise LoadError(path, "too_large_file", detail)
+    return parts[0] if len(parts) == 1 else b"".join(parts)
+
+
+def process_file(path: str, cfg: Pipeline, root: str | None = None) -> dict:
     """Load, quantize, measure and filter one file (runs in the sandbox child).
 
     Returns ``{"status": "keep", uid, vertices, faces, metrics, t}`` or
@@ -206,15 +268,15 @@ def process_file(path: str, cfg: Pipeline) -> dict:
     stage (CPU, not wall time, so that the figures mean something on a shared machine).
     ``load`` is reading the file (once: the header checks, the hash and trimesh use the same
     bytes), trimesh's own parse (``parse``, also given apart) and flattening the scene.
+    ``root``: the input folder it was found in (:func:`read_input` checks it is still there).
     """
     clock = time.process_time
     t: dict = {}
     start = clock()
     try:
-        with open(path, "rb") as fh:
-            data = fh.read()
-    except OSError as exc:
-        return _reject("load", "load_error", f"cannot read: {exc.strerror or exc}")
+        data = read_input(path, root, cfg.load.max_file_bytes)
+    except LoadError as exc:
+        return _reject("load", exc.reason, exc.detail)
     read = clock() - start
     start = clock()
     try:
@@ -346,7 +408,7 @@ def ingest_unit(
     """Process one unit's files and write them to the staging dataset ``stage`` (engine fn).
 
     The whole unit runs in this thread's sandbox child (:func:`_unit_in_child`): ``work(path,
-    cfg)`` for each file (:func:`process_file`), then the unit's shard and marker, so that no
+    cfg, root)`` for each file (:func:`process_file`; ``root`` its input folder), then the unit's shard and marker, so that no
     mesh crosses a pipe. The child reports each file before starting it; a crash or hang costs
     that file (``crashed``, ``timeout``): the unit runs again in a fresh child with the file
     marked, the others giving the same results. Returns the done marker, plus the kept rows'
@@ -408,7 +470,7 @@ def _unit_in_child(
         memory_budget(cfg.load.max_memory_mb)
         t["sandbox"] += time.process_time() - start  # the child's own cost per file
         try:
-            res = work(os.path.join(roots[root_i], rel), cfg)
+            res = work(os.path.join(roots[root_i], rel), cfg, roots[root_i])
         except MemoryError:  # escaped the per-step handlers
             detail = "MemoryError: over the memory limit"
             rejects.append(Reject(rel, "load", "out_of_memory", detail, root=root_i).as_row())

@@ -676,10 +676,29 @@ class SafeResolver(trimesh.resolvers.FilePathResolver):
 
     def _get(self, name: str) -> bytes:
         real = self.check(name)
-        if not os.path.isfile(real):
-            raise FileNotFoundError(name)
-        with open(real, "rb") as fh:
-            return fh.read()
+        # opened without blocking (a FIFO), then checked again as opened: it may have been
+        # replaced (by a symlink out, say) since check() resolved it
+        flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
+        try:
+            fd = os.open(real, flags | getattr(os, "O_NOFOLLOW", 0))
+        except OSError:
+            raise FileNotFoundError(name) from None
+        try:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                raise FileNotFoundError(f"{name} (not a regular file)")
+            try:
+                opened = os.readlink(f"/proc/self/fd/{fd}")
+            except OSError:  # not Linux
+                opened = os.path.realpath(real)
+            if os.path.commonpath([opened, self.root]) != self.root:
+                self.refused.append(name)
+                raise UnsafeReference(f"refused to read {name!r}: outside the file's folder")
+            parts = []
+            while part := os.read(fd, 1 << 24):
+                parts.append(part)
+            return b"".join(parts)
+        finally:
+            os.close(fd)
 
     def keys(self):  # listing the folder is not needed to load a mesh
         return iter(())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -298,13 +299,13 @@ def test_sandbox_memory_limit():
         box.close()
 
 
-def _greedy_on_huge(path, cfg):
+def _greedy_on_huge(path, cfg, root=None):
     """A per-file step that wants 32 GiB for one input (a real allocation under RLIMIT_AS)."""
     from bptdata.ingest import process_file
 
     if "huge" in os.path.basename(path):
         np.ones((4096, 1024, 1024))
-    return process_file(path, cfg)
+    return process_file(path, cfg, root)
 
 
 def test_memory_exhaustion_costs_one_file(tmp_path):
@@ -325,13 +326,13 @@ def test_memory_exhaustion_costs_one_file(tmp_path):
     assert rej[0]["source"] == "huge.obj" and "MemoryError" in rej[0]["detail"]
 
 
-def _abort_on_bad(path, cfg):
+def _abort_on_bad(path, cfg, root=None):
     """A per-file step whose native code dies on one input (a real SIGABRT in the child)."""
     from bptdata.ingest import process_file
 
     if "bad" in os.path.basename(path):
         os.abort()
-    return process_file(path, cfg)
+    return process_file(path, cfg, root)
 
 
 def test_native_crash_costs_one_file(tmp_path):
@@ -438,12 +439,12 @@ def test_ctrl_c_stops_units_in_flight(tmp_path):
     assert out.split() == ["interrupted"], out
 
 
-def _sleep_then_process(path, cfg):
+def _sleep_then_process(path, cfg, root=None):
     """A per-file step that takes a minute (run in a sandbox child)."""
     from bptdata.ingest import process_file
 
     time.sleep(60)
-    return process_file(path, cfg)
+    return process_file(path, cfg, root)
 
 
 def test_memory_limit_costs_files_not_the_run(tmp_path):
@@ -678,3 +679,52 @@ def test_the_fork_lock_is_reentrant():
     t.join(5)
     b.close()
     assert done.is_set()
+
+
+def test_a_file_replaced_since_it_was_listed_is_checked_again(tmp_path):
+    """Between discovery and loading a file may change: a symlink out swapped in is refused
+    and never opened, a FIFO is ``not_a_file`` at once (it blocked until the timeout), a file
+    grown past the limit ``too_large_file`` read no further than it (it was read whole), an
+    emptied one ``empty_file``; a symlink inside the root still loads."""
+    import stat as stat_mod
+
+    from bptdata.ingest import process_file
+
+    root = tmp_path / "in"
+    root.mkdir()
+    secret = tmp_path / "secret.obj"
+    trimesh.creation.cylinder(1, 3).export(secret)
+    box = trimesh.creation.box().export(file_type="obj")
+    (root / "real.obj").write_text(box)
+    os.symlink(secret, root / "swapped.obj")
+    os.symlink("real.obj", root / "inside.obj")
+    os.mkfifo(root / "fifo.obj")
+    (root / "big.obj").write_text(box + "#" * 10_000)
+    (root / "empty.obj").write_bytes(b"")
+    cfg = load_pipeline()
+    small = dataclasses.replace(cfg, load=dataclasses.replace(cfg.load, max_file_bytes=5000))
+
+    def outcome(name, c=cfg):
+        res = process_file(str(root / name), c, str(root))
+        return res["status"] if res["status"] == "keep" else res["reason"]
+
+    assert outcome("swapped.obj") == "unsafe_reference"
+    code = textwrap.dedent(  # and the file outside was never opened (an audit hook sees)
+        f"""
+        import os, sys
+        from bptdata.ingest import process_file
+        from bptdata.pipeline import load_pipeline
+        opened = []
+        sys.addaudithook(lambda e, a: e == "open" and opened.append(str(a[0])))
+        res = process_file({str(root / "swapped.obj")!r}, load_pipeline(), {str(root)!r})
+        print(res["reason"], any("secret" in p for p in opened))
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert out.stdout.split() == ["unsafe_reference", "False"], out.stderr
+    assert outcome("inside.obj") == outcome("real.obj") == "keep"
+    start = time.monotonic()
+    assert outcome("fifo.obj") == "not_a_file"
+    assert time.monotonic() - start < 5 and stat_mod.S_ISFIFO(os.stat(root / "fifo.obj").st_mode)
+    assert outcome("big.obj", small) == "too_large_file"
+    assert outcome("empty.obj") == "empty_file"
