@@ -15,6 +15,7 @@ Example
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -164,6 +165,33 @@ def find_pipeline(name_or_path: str | os.PathLike) -> Path:
     )
 
 
+#: the values a number may take, by section and key: (low, high, whether low itself is in)
+_RANGES = {
+    ("discover", "files_per_unit"): (1, None, True),
+    ("load", "max_file_bytes"): (1, None, True),
+    ("load", "max_faces"): (1, None, True),
+    ("load", "timeout_s"): (0, None, False),
+    ("load", "max_memory_mb"): (0, None, True),  # 0: no limit
+    ("quantize", "bits"): (1, 15, True),  # vertices are stored as int16
+    ("metrics", "decimate_fraction"): (0, 1, False),
+    ("filters", "max_collapsed_share"): (0, 1, True),
+    ("filters", "max_nonmanifold_edge_share"): (0, 1, True),
+    ("filters", "max_lattice_share"): (0, 1, True),
+    ("filters", "max_components"): (1, None, True),
+}
+
+
+def _check_range(path: Path, section: str, key: str, value) -> None:
+    """A number is finite, whole where the key is, and in the key's range (else >= 0)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise PipelineError(f"{path}: [{section}] {key} must be a finite number, not {value}")
+    low, high, low_in = _RANGES.get((section, key), (0, None, True))
+    ok = (value >= low if low_in else value > low) and (high is None or value <= high)
+    if not ok:
+        want = f"{'>=' if low_in else '>'} {low}" + (f" and <= {high}" if high is not None else "")
+        raise PipelineError(f"{path}: [{section}] {key} must be {want}, not {value}")
+
+
 def _coerce(path: Path, section: str, cls, values: dict):
     fields = {f.name: f for f in dataclasses.fields(cls)}
     out = {}
@@ -174,8 +202,8 @@ def _coerce(path: Path, section: str, cls, values: dict):
             )
         default = getattr(cls(), key)
         if isinstance(default, tuple):
-            if not isinstance(value, list):
-                raise PipelineError(f"{path}: [{section}] {key} must be a list")
+            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+                raise PipelineError(f"{path}: [{section}] {key} must be a list of strings")
             value = tuple(value)
         elif isinstance(default, bool):
             if not isinstance(value, bool):
@@ -183,6 +211,10 @@ def _coerce(path: Path, section: str, cls, values: dict):
         elif isinstance(default, (int, float)):
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise PipelineError(f"{path}: [{section}] {key} must be a number")
+            whole = isinstance(value, int) or (math.isfinite(value) and value == int(value))
+            if isinstance(default, int) and not whole:
+                raise PipelineError(f"{path}: [{section}] {key} must be a whole number")
+            _check_range(path, section, key, value)
             value = type(default)(value)
         elif isinstance(default, str) and not isinstance(value, str):
             raise PipelineError(f"{path}: [{section}] {key} must be a string")
@@ -201,7 +233,7 @@ def load_pipeline(name_or_path: str | os.PathLike = "default") -> Pipeline:
     path = find_pipeline(name_or_path)
     try:
         data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise PipelineError(f"{path}: cannot read pipeline: {exc}") from exc
     name = data.pop("name", path.stem)
     parts = {}
@@ -221,6 +253,10 @@ def load_pipeline(name_or_path: str | os.PathLike = "default") -> Pipeline:
         raise PipelineError(f"{path}: unknown filter rule(s) {unknown}; known: {', '.join(RULES)}")
     if cfg.load.unsafe_reference not in ("reject", "drop"):
         raise PipelineError(f'{path}: [load] unsafe_reference must be "reject" or "drop"')
-    if cfg.discover.files_per_unit < 1:
-        raise PipelineError(f"{path}: [discover] files_per_unit must be >= 1")
+    dotted = [e for e in cfg.discover.extensions if e.startswith(".") or e != e.lower()]
+    if dotted:
+        raise PipelineError(
+            f"{path}: [discover] extensions are lower case, without the dot ({dotted[0]!r}: "
+            f"write {dotted[0].lstrip('.').lower()!r})"
+        )
     return cfg

@@ -55,11 +55,25 @@ def test_path_and_partial_file(tmp_path):
         ("[load]\ntimeout_s = 'x'\n", "must be a number"),
         ("[load]\nunsafe_reference = 'maybe'\n", "reject"),
         ("[dedup\n", "cannot read"),
+        # values out of range were taken: 20 bits wrapped in the int16 vertices, a timeout of
+        # 0 failed the run, nan turned the timeout off
+        ("[quantize]\nbits = 20\n", "bits must be >= 1 and <= 15, not 20"),
+        ("[load]\ntimeout_s = 0\n", "timeout_s must be > 0"),
+        ("[load]\ntimeout_s = nan\n", "timeout_s must be a finite number"),
+        ("[load]\nmax_faces = -1\n", "max_faces must be >= 1"),
+        ("[load]\nmax_memory_mb = -5\n", "max_memory_mb must be >= 0"),
+        ("[load]\nmax_faces = 2.5\n", "max_faces must be a whole number"),
+        ("[metrics]\ndecimate_fraction = 2.0\n", "decimate_fraction must be > 0 and <= 1"),
+        ("[filters]\nmax_lattice_share = 1.5\n", "max_lattice_share must be >= 0 and <= 1"),
+        ("[filters]\nmin_decimation_residual = -0.1\n", "must be >= 0"),
+        ("[discover]\nextensions = [1]\n", "must be a list of strings"),
+        ("[discover]\nextensions = ['.obj']\n", "without the dot .* write 'obj'"),
+        (b"\xff\xfe[load]\n", "cannot read"),
     ],
 )
 def test_bad_files_name_the_problem(tmp_path, text, match):
     p = tmp_path / "bad.toml"
-    p.write_text(text)
+    p.write_bytes(text) if isinstance(text, bytes) else p.write_text(text)
     with pytest.raises(PipelineError, match=match) as exc:
         load_pipeline(p)
     assert str(p) in str(exc.value)
