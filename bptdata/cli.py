@@ -257,7 +257,10 @@ def ingest(sources, out, pipeline, workers, engine, address):
         except (PipelineError, DatasetError, FileNotFoundError, EngineError) as exc:
             raise click.ClickException(str(exc)) from exc
     click.echo(summary_table(manifest))
-    click.echo(f"wrote {out} ({len(manifest['shards'])} shards)")
+    n = len(manifest["shards"])
+    click.echo(f"wrote {out} ({n} shard{'' if n == 1 else 's'})")
+    if manifest["counts"]["discovered"] == 0:
+        click.echo(f"warning: no files under {', '.join(sources)}", err=True)
 
 
 @main.command()

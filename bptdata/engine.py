@@ -50,6 +50,8 @@ def run_units(
     """
     if engine not in ENGINES:
         raise EngineError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
+    if address is not None and engine != "ray":
+        raise EngineError(f"an address ({address}) is for the ray engine (--engine ray)")
     total = total_items if total_items is not None else sum(len(u.items) for u in units)
     bar = tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True, disable=None)
     results: dict[int, dict] = {}

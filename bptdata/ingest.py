@@ -895,6 +895,12 @@ def ingest(
     for s in sources:
         if not os.path.lexists(s):
             raise FileNotFoundError(f"{s}: no such file or folder")
+        try:
+            os.fsdecode(s).encode("utf-8")
+        except UnicodeEncodeError:  # the manifest (JSON) and the shards (UTF-8) name it
+            raise DatasetError(
+                f"{os.fsdecode(s)!r}: the input path is not valid UTF-8; rename it"
+            ) from None
         roots.append(os.path.abspath(s))
     out_real = os.path.realpath(out)
     for s in roots:

@@ -91,3 +91,25 @@ def test_sigterm_and_ctrl_c_stop_a_stage_with_a_way_on(capsys):
             raise KeyboardInterrupt
     assert stop.value.code == 130
     assert "tokenize interrupted" in capsys.readouterr().err
+
+
+def test_ingest_cli_small_things(tmp_path):
+    """``--address`` without the ray engine is an error (it was ignored), one shard is "1
+    shard", an input with no files says so."""
+    from click.testing import CliRunner
+
+    from bptdata.cli import main
+
+    src = tmp_path / "in"
+    src.mkdir()
+    trimesh.creation.box().export(src / "box.obj")
+    runner = CliRunner()
+    res = runner.invoke(
+        main, ["ingest", str(src), "--out", str(tmp_path / "a"), "--address", "auto"]
+    )
+    assert res.exit_code == 1 and "for the ray engine" in res.output, res.output
+    res = runner.invoke(main, ["ingest", str(src), "--out", str(tmp_path / "b")])
+    assert res.exit_code == 0 and "(1 shard)" in res.output, res.output
+    (tmp_path / "none").mkdir()
+    res = runner.invoke(main, ["ingest", str(tmp_path / "none"), "--out", str(tmp_path / "c")])
+    assert res.exit_code == 0 and "warning: no files under" in res.output, res.output

@@ -83,3 +83,15 @@ def test_a_refused_resume_says_what_differs(src, tmp_path):
     with pytest.raises(DatasetError, match="run.json: unreadable"):
         ingest([src], out)
     json.loads((out / "manifest.json").read_text())  # the finished run is left as it was
+
+
+def test_an_input_path_that_is_not_utf8_is_refused(tmp_path):
+    """The manifest (JSON) records the input paths: a lone surrogate there broke strict
+    readers."""
+    import os
+
+    bad = os.fsdecode(bytes(tmp_path) + b"/bad\xffsrc")
+    os.mkdir(bad)
+    trimesh.creation.box().export(os.path.join(bad, "box.obj"))
+    with pytest.raises(DatasetError, match="not valid UTF-8"):
+        ingest([bad], tmp_path / "out")
