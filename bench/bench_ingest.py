@@ -87,7 +87,7 @@ def reference_load(files: list[str]) -> float:
     return time.process_time() - start
 
 
-def _work(files: list[str], pipeline: str, taken) -> None:
+def _work(files: list[tuple[str, str]], pipeline: str, taken) -> None:
     from bptdata.ingest import process_file
     from bptdata.pipeline import load_pipeline
 
@@ -98,21 +98,23 @@ def _work(files: list[str], pipeline: str, taken) -> None:
             taken.value += 1
         if k >= len(files):
             return
-        process_file(files[k], cfg)
+        path, root = files[k]
+        process_file(path, cfg, root)
 
 
-def loaded_files(srcs: list[Path], pipeline: str) -> list[str]:
-    """The files ingest hands to ``process_file`` (discovered, not rejected on discovery)."""
+def loaded_files(srcs: list[Path], pipeline: str) -> list[tuple[str, str]]:
+    """The files ingest hands to ``process_file`` (discovered, not rejected on discovery), each
+    with its input folder (ingest's checks of the file against it, as it is opened, count)."""
     from bptdata.ingest import discover
     from bptdata.pipeline import load_pipeline
 
     cfg = load_pipeline(pipeline)
     roots = [os.path.abspath(s) for s in srcs]
     items, _ = discover(roots, cfg.discover, cfg.load.max_file_bytes)
-    return [os.path.join(roots[ri], rel) for ri, rel, reason, _ in items if not reason]
+    return [(os.path.join(roots[ri], rel), roots[ri]) for ri, rel, reason, _ in items if not reason]
 
 
-def bare_split(files: list[str], parts: int, pipeline: str) -> float:
+def bare_split(files: list[tuple[str, str]], parts: int, pipeline: str) -> float:
     """Wall seconds of ``process_file`` over ``files`` shared by ``parts`` bare forked processes.
 
     No sandbox, no shard, no commit, and balanced file by file (each process takes the next
@@ -120,7 +122,7 @@ def bare_split(files: list[str], parts: int, pipeline: str) -> float:
     the ceiling for ingest's 2 workers / 1.
     """
     ctx = multiprocessing.get_context("fork")
-    files = sorted(files, key=lambda p: -os.path.getsize(p))
+    files = sorted(files, key=lambda f: -os.path.getsize(f[0]))
     taken = ctx.Value("i", 0)
     start = time.perf_counter()
     procs = [ctx.Process(target=_work, args=(files, pipeline, taken)) for _ in range(parts)]
@@ -199,7 +201,7 @@ def main() -> None:
         f"= {(outside + flatten) / r['parse']:.2f}x"
     )
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before trimesh runs here
-    ref = min(reference_load(files) for _ in range(2))
+    ref = min(reference_load([p for p, _ in files]) for _ in range(2))
     total = outside + r["load"]
     print(
         f"  for comparison: the reference's trimesh.load(force='mesh') {1000 * ref / n:.2f} ms a "

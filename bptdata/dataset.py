@@ -389,8 +389,12 @@ _FINGERPRINT_PARTS = {
 }
 
 
-def prepare_output(out: str | os.PathLike, fingerprint: dict) -> Path:
+def prepare_output(out: str | os.PathLike, fingerprint: dict, own: bool = False) -> Path:
     """Create ``out`` or check that it holds a run of the same configuration (for resume).
+
+    ``own``: ``out`` is a folder of the run's own inside one it holds (ingest's stage, which a
+    run killed while it removed it may leave without its run.json): not checked for being new,
+    empty or bptdata's.
 
     Raises
     ------
@@ -399,23 +403,22 @@ def prepare_output(out: str | os.PathLike, fingerprint: dict) -> Path:
         not empty and holds no bptdata run.
     """
     out = Path(out)
-    _check_writable_here(out)
+    if not own:
+        _check_writable_here(out)
     (out / UNITS_DIR).mkdir(parents=True, exist_ok=True)
     fp_path = out / UNITS_DIR / "run.json"
     want = _jsonable(fingerprint)
     if fp_path.exists():
         try:
             have = json.loads(fp_path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            if not isinstance(have, dict):
+                raise ValueError("not a JSON object")
+        except (OSError, UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError too
             raise DatasetError(
                 f"{fp_path}: unreadable ({exc}); delete {out} and run again"
             ) from None
         if have != want:
-            keys = [
-                k
-                for k in {**have, **want}
-                if not isinstance(have, dict) or have.get(k) != want.get(k)
-            ]
+            keys = [k for k in {**have, **want} if have.get(k) != want.get(k)]
             what = ", ".join(_FINGERPRINT_PARTS.get(k, k) for k in keys) or "its fingerprint"
             raise DatasetError(
                 f"{out}: holds a run with another configuration or input: it differs in "

@@ -8,12 +8,14 @@ give identical shards.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
 
 from tqdm import tqdm
 
 from .dataset import Unit
+from .sandbox import die_with_parent
 
 ENGINES = ("local", "ray")
 
@@ -76,7 +78,12 @@ def run_units(
             else:
                 # fork keeps start-up cheap; the workers are non-daemonic, so a unit may run
                 # its own supervised child process
-                pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"))
+                pool = ProcessPoolExecutor(
+                    max_workers=workers,
+                    mp_context=mp.get_context("fork"),
+                    initializer=die_with_parent,  # not left running after a SIGKILL
+                    initargs=(os.getpid(),),
+                )
             with pool:
                 futures = {pool.submit(fn, u, *args): u for u in units}
                 pending = set(futures)

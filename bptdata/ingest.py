@@ -408,8 +408,8 @@ def ingest_unit(
     """Process one unit's files and write them to the staging dataset ``stage`` (engine fn).
 
     The whole unit runs in this thread's sandbox child (:func:`_unit_in_child`): ``work(path,
-    cfg, root)`` for each file (:func:`process_file`; ``root`` its input folder), then the unit's shard and marker, so that no
-    mesh crosses a pipe. The child reports each file before starting it; a crash or hang costs
+    cfg, root)`` for each file (:func:`process_file`; ``root``: its input folder), then the
+    unit's shard and marker, so that no mesh crosses a pipe. The child reports each file before starting it; a crash or hang costs
     that file (``crashed``, ``timeout``): the unit runs again in a fresh child with the file
     marked, the others giving the same results. Returns the done marker, plus the kept rows'
     ``(uid, label)`` pairs (:func:`source_label`) for the commit. The child comes from this
@@ -925,7 +925,7 @@ def ingest(
     }
     with claim_output(out):  # one run at a time writes a folder
         out = prepare_output(out, fingerprint)
-        stage = prepare_output(out / STAGE_DIR, fingerprint)
+        stage = prepare_output(out / STAGE_DIR, fingerprint, own=True)
         final, staged = done_units(out), done_units(stage)
         todo = [u for u in units if u.index not in final and u.index not in staged]
         # largest units first (by bytes to read), so that with several workers no big unit is left

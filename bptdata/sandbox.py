@@ -129,14 +129,15 @@ def _flush_stdio() -> None:
             pass
 
 
-def _die_with(parent: int) -> None:
+def die_with_parent(parent: int) -> None:
     """Have the kernel kill this child when its parent dies (Linux), and exit if it has.
 
     Else a child outlives a parent killed with SIGKILL (or by the OOM killer) until its call
     ends: a whole unit, with no timeout left to stop it, writing into a folder that a resumed
     run may have finished by then. The signal comes when the thread that forked the child ends
-    (not the process): the children are forked by :func:`_spawner`'s thread, which lives as
-    long as the process.
+    (not the process): the sandbox children are forked by :func:`_spawner`'s thread, which
+    lives as long as the process (the engine's worker processes by the thread running the
+    units, for as long as it does).
     """
     try:
         import ctypes
@@ -154,7 +155,7 @@ def _serve(
 ) -> None:
     import importlib
 
-    _die_with(parent)
+    die_with_parent(parent)
     parent_end.close()  # else the pipe never reports EOF when the parent closes or dies
     own = conn.fileno()
     for box in list(_ALL_BOXES):  # nor those of this process's other children
@@ -178,6 +179,9 @@ def _serve(
             pass
     memory_budget(max_memory_mb)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    # and SIGTERM kills (not the CLI's handler, bptdata.cli.resumable): a child sent it dies
+    # and costs its file (``crashed``), as any killed child
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     import faulthandler
 
     faulthandler.disable()  # a native crash is reported by the parent as `crashed`, once
@@ -446,9 +450,9 @@ _SPAWNER: tuple[int, Any] | None = None  # (pid, the executor) of _spawner
 def _spawner():
     """This process's one thread that forks the sandbox children (made on first use).
 
-    A child asks the kernel for SIGKILL when its parent dies (:func:`_die_with`), which Linux
-    sends when the forking *thread* ends: forked from a worker thread, a child would die when
-    that thread did, though the pool lends it to others. This thread lives until the process
+    A child asks the kernel for SIGKILL when its parent dies (:func:`die_with_parent`), which
+    Linux sends when the forking *thread* ends: forked from a worker thread, a child would die
+    when that thread did, though the pool lends it to others. This thread lives until the process
     ends. It takes ``_START_LOCK`` itself, so that a pipe closed by a garbage collection
     during its fork (:func:`_close_conn`) re-enters the lock instead of waiting for a caller.
     """

@@ -338,6 +338,12 @@ def tokenize_dataset(
         raise TokenizeError("shard_rows and row_group_rows must be >= 1")
     config = TokenizeConfig(max_len, num_points, shard_rows, row_group_rows, seed)
     meshes_dir = Path(meshes_dir)
+    out_real = os.path.realpath(out)
+    if os.path.commonpath([os.path.realpath(meshes_dir), out_real]) == out_real:
+        raise TokenizeError(
+            f"--out {out} is the meshes dataset or holds it ({meshes_dir}): give another "
+            "folder (one inside the meshes dataset is fine)"
+        )
     src = load_manifest(meshes_dir)
     src_sha = manifest_sha256(meshes_dir)
     shards = [InputShard(str(meshes_dir / s["path"]), int(s["rows"])) for s in src["shards"]]

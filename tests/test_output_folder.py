@@ -95,3 +95,35 @@ def test_an_input_path_that_is_not_utf8_is_refused(tmp_path):
     trimesh.creation.box().export(os.path.join(bad, "box.obj"))
     with pytest.raises(DatasetError, match="not valid UTF-8"):
         ingest([bad], tmp_path / "out")
+
+
+def test_a_stage_cut_short_while_removed_resumes(src, tmp_path):
+    """A run killed while it removed its finished stage leaves it without run.json: the same
+    command finishes (it was refused as a foreign folder for good)."""
+    out = tmp_path / "out"
+    ingest([src], out)
+    before = _files(out)
+    stage = out / "_stage"
+    (stage / "_units").mkdir(parents=True)
+    (stage / "_units" / "00000.json").write_text("{}")
+    (stage / "shard-00000.parquet").write_bytes(b"half")
+    ingest([src], out)
+    assert _files(out) == before and not stage.exists()
+
+
+def test_a_fingerprint_that_is_not_an_object_is_unreadable(src, tmp_path):
+    out = tmp_path / "out"
+    ingest([src], out)
+    (out / "_units" / "run.json").write_text("[]")
+    with pytest.raises(DatasetError, match="run.json: unreadable"):
+        ingest([src], out)
+
+
+def test_tokenize_never_writes_into_its_meshes_dataset(src, tmp_path):
+    from bptdata.tokenize_stage import TokenizeError, tokenize_dataset
+
+    meshes = tmp_path / "meshes"
+    ingest([src], meshes)
+    for out in (meshes, tmp_path):
+        with pytest.raises(TokenizeError, match="is the meshes dataset or holds it"):
+            tokenize_dataset(meshes, out)

@@ -68,3 +68,43 @@ def test_a_child_outlives_the_thread_that_started_it():
         assert box.call(os.getpid, (), 30).value == pids[0]
         assert box.restarts == 0
     pool.close()
+
+
+def test_sigterm_to_a_child_costs_its_call_not_the_run():
+    """The CLI turns SIGTERM into an exception (bptdata.cli.resumable); a child must not
+    inherit that: killed, its call is ``crashed`` and the next call gets a fresh child."""
+    from bptdata.sandbox import Sandbox
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        box = Sandbox()
+        box._start()
+        pid = box._proc.pid
+        threading.Timer(0.5, os.kill, (pid, signal.SIGTERM)).start()
+        out = box.call(time.sleep, (30,), 60)
+        assert out.status == "crashed" and "SIGTERM" in out.detail, out
+        assert box.call(os.getpid, (), 30).value != pid
+        box.close()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _death_signal(unit, *args):
+    import ctypes
+
+    got = ctypes.c_int(0)
+    ctypes.CDLL(None).prctl(2, ctypes.byref(got))  # PR_GET_PDEATHSIG
+    return {"unit": unit.index, "signal": got.value}
+
+
+def test_engine_worker_processes_die_with_their_parent():
+    """tokenize's worker processes (the local engine's pool) were left running after a
+    SIGKILL of the run, writing into a folder a resumed run then held."""
+    from bptdata.dataset import Unit
+    from bptdata.engine import run_units
+
+    got = run_units(_death_signal, [Unit(0, [0]), Unit(1, [1])], workers=2)
+    assert [m["signal"] for m in got] == [signal.SIGKILL, signal.SIGKILL]
