@@ -135,9 +135,9 @@ def die_with_parent(parent: int) -> None:
     Else a child outlives a parent killed with SIGKILL (or by the OOM killer) until its call
     ends: a whole unit, with no timeout left to stop it, writing into a folder that a resumed
     run may have finished by then. The signal comes when the thread that forked the child ends
-    (not the process): the sandbox children are forked by :func:`_spawner`'s thread, which
-    lives as long as the process (the engine's worker processes by the thread running the
-    units, for as long as it does).
+    (not the process): a pool lends a child only while the thread that forked it lives
+    (:meth:`SandboxPool.borrow`), and the engine's worker processes are forked by the thread
+    that runs the units, for as long as it does.
     """
     try:
         import ctypes
@@ -254,13 +254,10 @@ class Sandbox:
         self._conn = None
         self._shared = None
         self.restarts = 0
+        self.forked_by: threading.Thread | None = None  # the thread that forked the child
         _ALL_BOXES.add(self)
 
     def _start(self) -> None:
-        _spawner().submit(self._fork).result()
-
-    def _fork(self) -> None:
-        """Fork the child (in :func:`_spawner`'s thread: see there)."""
         ctx = mp.get_context("fork")
         # one start at a time: a fork from another thread between making these pipes and
         # closing the child's ends here would leak them into that child, and then neither
@@ -275,6 +272,8 @@ class Sandbox:
             proc.start()
             child.close()
             self._proc, self._conn, self._shared = proc, parent, shared
+            # the kernel kills the child when this thread ends (die_with_parent)
+            self.forked_by = threading.current_thread()
 
     def _kill(self) -> None:
         if self._proc is not None:
@@ -444,25 +443,6 @@ def no_forks() -> Iterator[None]:
 
 
 _POOLS_LOCK = threading.Lock()
-_SPAWNER: tuple[int, Any] | None = None  # (pid, the executor) of _spawner
-
-
-def _spawner():
-    """This process's one thread that forks the sandbox children (made on first use).
-
-    A child asks the kernel for SIGKILL when its parent dies (:func:`die_with_parent`), which
-    Linux sends when the forking *thread* ends: forked from a worker thread, a child would die
-    when that thread did, though the pool lends it to others. This thread lives until the process
-    ends. It takes ``_START_LOCK`` itself, so that a pipe closed by a garbage collection
-    during its fork (:func:`_close_conn`) re-enters the lock instead of waiting for a caller.
-    """
-    global _SPAWNER
-    with _POOLS_LOCK:
-        if _SPAWNER is None or _SPAWNER[0] != os.getpid():  # a fork gets its own
-            from concurrent.futures import ThreadPoolExecutor
-
-            _SPAWNER = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="bptdata-fork"))
-        return _SPAWNER[1]
 
 
 def get_sandbox(max_memory_mb: int = 0, preload: tuple[str, ...] = ()) -> Sandbox:
@@ -503,6 +483,11 @@ class SandboxPool:
             if box is None:
                 box = Sandbox(self.max_memory_mb, self.preload, self._stopping)
                 self._all.append(box)
+        forker = box.forked_by
+        if box._proc is not None and forker is not None and not forker.is_alive():
+            # the kernel kills a child when the thread that forked it ends (die_with_parent):
+            # one of a finished thread (ingest's units, lent to its commit) may be dying now
+            box._kill()
         try:
             yield box
         finally:

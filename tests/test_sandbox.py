@@ -49,24 +49,29 @@ def test_a_child_dies_with_its_killed_parent(tmp_path):
     assert not _alive(child)
 
 
-def test_a_child_outlives_the_thread_that_started_it():
-    """The kernel's parent-death signal follows the forking thread: children are forked by one
-    thread that lives as long as the process, so a pool's warm child lent to another thread
-    after its first borrower's thread ended is still the same child."""
+def test_a_pool_never_lends_a_child_of_a_finished_thread():
+    """The kernel's parent-death signal follows the forking thread: a child of a thread that
+    has ended is being killed, so the pool replaces it when it lends it (ingest's unit threads
+    end before its commit borrows children for rewrites), and a pool child otherwise stays."""
     pool = SandboxPool()
     pids = []
 
     def work():
         with pool.borrow() as box:
             pids.append(box.call(os.getpid, (), 30).value)
+            pids.append(box.call(os.getpid, (), 30).value)  # the same child, warm
 
     t = threading.Thread(target=work)
     t.start()
     t.join()
-    time.sleep(0.2)
+    assert pids[0] == pids[1]
     with pool.borrow() as box:
-        assert box.call(os.getpid, (), 30).value == pids[0]
-        assert box.restarts == 0
+        fresh = box.call(os.getpid, (), 30).value
+        assert fresh != pids[0] and box.call(os.getpid, (), 30).value == fresh
+    deadline = time.monotonic() + 5
+    while _alive(pids[0]) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(pids[0])  # the old one died with its thread
     pool.close()
 
 
