@@ -332,8 +332,10 @@ LOCK = "lock"
 
 @contextmanager
 def claim_output(out: str | os.PathLike) -> Iterator[Path]:
-    """Hold ``out`` for one run: a missing, empty or bptdata folder, locked (``flock``) for
-    the ``with`` block, so that a second run on it is refused instead of mixing the two.
+    """Hold ``out`` for one run: a missing, empty or bptdata folder, locked for the ``with``
+    block (a POSIX lock on ``OUT/_units/lock``, and within this process a set of the folders
+    held), so that a second run on it is refused instead of mixing the two; a lock file a
+    killed run left is free again (the kernel drops the lock with the process).
 
     Raises
     ------
