@@ -36,19 +36,21 @@ class Terminated(KeyboardInterrupt):
 def resumable(stage: str) -> Iterator[None]:
     """Run a resumable stage: Ctrl-C or SIGTERM stops it (its children killed, what is done
     kept), says how to go on, and exits 130 or 143 as shells expect."""
-    previous = None
+    previous, termed = None, []
     if threading.current_thread() is threading.main_thread():
 
         def stop(signum, frame):
+            termed.append(signum)  # Ray turns the exception into a KeyboardInterrupt
             raise Terminated()
 
         previous = signal.signal(signal.SIGTERM, stop)
     try:
         yield
     except KeyboardInterrupt as exc:
-        what = "terminated" if isinstance(exc, Terminated) else "interrupted"
+        term = isinstance(exc, Terminated) or bool(termed)
+        what = "terminated" if term else "interrupted"
         click.echo(f"\n{stage} {what}: run the same command again to resume", err=True)
-        sys.exit(143 if isinstance(exc, Terminated) else 130)
+        sys.exit(143 if term else 130)
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

@@ -17,7 +17,9 @@ import contextlib
 import logging
 import os
 import shutil
+import signal
 import tempfile
+import threading
 from collections.abc import Callable, Iterator, Sequence
 
 from .dataset import Unit
@@ -121,6 +123,20 @@ def _loopback_only():
             constants.ENABLE_RAY_CLUSTER = saved
 
 
+def _init(ray, **kwargs) -> None:
+    """``ray.init``, keeping this process's own SIGTERM handler where it has one.
+
+    Ray installs its own in the driver; ``bptdata ingest`` and ``tokenize`` have theirs
+    (:func:`bptdata.cli.resumable`: stop the run, say how to resume, exit 143), which Ray's
+    replaced (a dump of Ray's, exit 15). Without one of ours, Ray's stays.
+    """
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.getsignal(signal.SIGTERM) if main else None
+    ray.init(**kwargs)
+    if callable(previous):
+        signal.signal(signal.SIGTERM, previous)
+
+
 def start_local_ray(workers: int) -> str:
     """Start a Ray instance on this machine with ``workers`` CPUs; return its temporary folder.
 
@@ -134,7 +150,8 @@ def start_local_ray(workers: int) -> str:
     tmp = tempfile.mkdtemp(prefix="bptray-", dir="/tmp" if os.path.isdir("/tmp") else None)
     try:
         with _loopback_only():
-            ray.init(
+            _init(
+                ray,
                 num_cpus=workers,
                 include_dashboard=False,
                 log_to_driver=False,
@@ -202,7 +219,7 @@ def run_units_ray(
     else:
         undo_auth = _token_auth_env()
         try:
-            ray.init(address=address, log_to_driver=False, logging_level=logging.ERROR)
+            _init(ray, address=address, log_to_driver=False, logging_level=logging.ERROR)
         except BaseException:
             undo_auth()
             raise

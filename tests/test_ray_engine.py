@@ -339,3 +339,25 @@ def test_a_crashing_or_hanging_file_costs_one_file_under_ray(ray_session):
     got = {u.index: m for u, m in run_units_ray(sandboxed_unit, units, (), workers=2)}
     # the call after a crash or a timeout gets a fresh child
     assert got == {0: {"status": ["ok", "crashed", "ok"]}, 1: {"status": ["timeout", "ok"]}}
+
+
+def test_ray_keeps_the_commands_sigterm_handler():
+    """``ray.init`` replaced the CLI's SIGTERM handler (stop, say how to resume, exit 143) with
+    its own (a dump, exit 15)."""
+    code = textwrap.dedent(
+        """
+        import signal, ray
+        from bptdata.ray_engine import remove_temp_dir, start_local_ray
+        def mine(signum, frame):
+            raise KeyboardInterrupt
+        signal.signal(signal.SIGTERM, mine)
+        tmp = start_local_ray(1)
+        print(signal.getsignal(signal.SIGTERM) is mine, flush=True)
+        ray.shutdown()
+        remove_temp_dir(tmp)
+        """
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+    assert out.stdout.split() == ["True"], out.stderr[-3000:]
