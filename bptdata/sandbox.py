@@ -135,9 +135,9 @@ def die_with_parent(parent: int) -> None:
     Else a child outlives a parent killed with SIGKILL (or by the OOM killer) until its call
     ends: a whole unit, with no timeout left to stop it, writing into a folder that a resumed
     run may have finished by then. The signal comes when the thread that forked the child ends
-    (not the process): a pool lends a child only while the thread that forked it lives
-    (:meth:`SandboxPool.borrow`), and the engine's worker processes are forked by the thread
-    that runs the units, for as long as it does.
+    (not the process): a sandbox replaces a child whose forking thread has ended before its
+    next call (:meth:`Sandbox._drop_orphan`), and the engine's worker processes are forked by
+    the thread that runs the units, for as long as it does.
     """
     try:
         import ctypes
@@ -275,6 +275,14 @@ class Sandbox:
             # the kernel kills the child when this thread ends (die_with_parent)
             self.forked_by = threading.current_thread()
 
+    def _drop_orphan(self) -> None:
+        """Replace a child whose forking thread has ended: the kernel kills it then
+        (:func:`die_with_parent`), maybe while a call is under way (ingest's commit borrows
+        the children its unit threads forked)."""
+        forker = self.forked_by
+        if self._proc is not None and forker is not None and not forker.is_alive():
+            self._kill()
+
     def _kill(self) -> None:
         if self._proc is not None:
             if self._proc.is_alive():
@@ -315,6 +323,7 @@ class Sandbox:
         fresh child.
         """
         pending = list(batch)
+        self._drop_orphan()
         try:
             yield from self._stream(fn, pending, timeout)
         finally:
@@ -372,6 +381,7 @@ class Sandbox:
         limit = timeout if callable(timeout) else (lambda _step: timeout)
         if check_every is None:
             check_every = limit(None)
+        self._drop_orphan()
         if self._proc is None or not self._proc.is_alive():
             if self._proc is not None:
                 self._kill()
@@ -483,11 +493,6 @@ class SandboxPool:
             if box is None:
                 box = Sandbox(self.max_memory_mb, self.preload, self._stopping)
                 self._all.append(box)
-        forker = box.forked_by
-        if box._proc is not None and forker is not None and not forker.is_alive():
-            # the kernel kills a child when the thread that forked it ends (die_with_parent):
-            # one of a finished thread (ingest's units, lent to its commit) may be dying now
-            box._kill()
         try:
             yield box
         finally:

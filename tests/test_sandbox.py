@@ -10,7 +10,7 @@ import textwrap
 import threading
 import time
 
-from bptdata.sandbox import SandboxPool
+from bptdata.sandbox import Sandbox, SandboxPool
 
 from .conftest import ROOT
 
@@ -49,10 +49,11 @@ def test_a_child_dies_with_its_killed_parent(tmp_path):
     assert not _alive(child)
 
 
-def test_a_pool_never_lends_a_child_of_a_finished_thread():
+def test_a_child_of_a_finished_thread_is_replaced_before_the_next_call():
     """The kernel's parent-death signal follows the forking thread: a child of a thread that
-    has ended is being killed, so the pool replaces it when it lends it (ingest's unit threads
-    end before its commit borrows children for rewrites), and a pool child otherwise stays."""
+    has ended is being killed, so a sandbox replaces it before its next call (ingest's unit
+    threads end before its commit borrows their children for rewrites: the first call found
+    it dead), and a child otherwise stays, warm."""
     pool = SandboxPool()
     pids = []
 
@@ -73,6 +74,12 @@ def test_a_pool_never_lends_a_child_of_a_finished_thread():
         time.sleep(0.05)
     assert not _alive(pids[0])  # the old one died with its thread
     pool.close()
+    box = Sandbox()  # not from a pool: the same
+    t = threading.Thread(target=lambda: pids.append(box.call(os.getpid, (), 30).value))
+    t.start()
+    t.join()
+    assert box.call(os.getpid, (), 30).value not in (None, pids[-1])
+    box.close()
 
 
 def test_sigterm_to_a_child_costs_its_call_not_the_run():
