@@ -186,12 +186,7 @@ def _serve(
 
     faulthandler.disable()  # a native crash is reported by the parent as `crashed`, once
 
-    def progress(step: int) -> None:  # shared memory, not the pipe: no syscall, no wake-up
-        # the time first: a parent reading between the two stores sees the new time with the
-        # old step, never a new step (maybe of a shorter timeout) with an old time
-        shared[1] = time.monotonic()
-        shared[0] = step
-
+    progress = _Reporter(conn, shared)
     while True:
         try:
             kind, fn, batch = conn.recv()
@@ -214,6 +209,28 @@ def _serve(
                     conn.send(("error", f"result not sendable: {type(exc).__name__}: {exc}"))
                 except OSError:
                     return
+
+
+class _Reporter:
+    """The ``progress`` a supervised call gets (:meth:`Sandbox.supervise`), in the child.
+
+    ``progress(step)`` reports a step through shared memory (no syscall, no wake-up);
+    ``progress.ask(question)`` sends a question up the pipe and waits for the parent's answer
+    (None where the parent has no ``answer`` for it).
+    """
+
+    def __init__(self, conn, shared):
+        self._conn, self._shared = conn, shared
+
+    def __call__(self, step: int) -> None:
+        # the time first: a parent reading between the two stores sees the new time with the
+        # old step, never a new step (maybe of a shorter timeout) with an old time
+        self._shared[1] = time.monotonic()
+        self._shared[0] = step
+
+    def ask(self, question):
+        self._conn.send(("ask", question))
+        return self._conn.recv()
 
 
 def _signal_name(code: int | None) -> str:
@@ -366,7 +383,7 @@ class Sandbox:
                     yield Outcome("error", detail=value)
 
     def supervise(
-        self, fn, args: tuple, timeout, check_every: float | None = None
+        self, fn, args: tuple, timeout, check_every: float | None = None, answer=None
     ) -> tuple[Outcome, int | None]:
         """Run ``fn(*args, progress)`` in the child; return its Outcome and the last progress.
 
@@ -376,7 +393,8 @@ class Sandbox:
         before any). The parent looks at the progress at least every ``check_every`` seconds
         (default: ``timeout``, or its value before any step): with a step-dependent timeout,
         pass the shortest. The second value returned is the last step reported (None before
-        any): where a call that timed out or crashed was.
+        any): where a call that timed out or crashed was. ``progress.ask(question)`` in the
+        child gets ``answer(question)``, called in this thread (None without ``answer``).
         """
         limit = timeout if callable(timeout) else (lambda _step: timeout)
         if check_every is None:
@@ -415,6 +433,16 @@ class Sandbox:
                 code = self._proc.exitcode
                 self._kill()
                 return Outcome("crashed", detail=f"worker child {_signal_name(code)}"), step()
+            if status == "ask":
+                try:
+                    reply = answer(value) if answer is not None else None
+                except Exception:  # the child goes on without an answer
+                    reply = None
+                try:
+                    self._conn.send(reply)
+                except (OSError, BrokenPipeError):
+                    pass  # the child is gone: the next recv says so
+                continue
             if status == "ok":
                 return Outcome("ok", value), step()
             return Outcome("error", detail=value), step()

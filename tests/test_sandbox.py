@@ -120,3 +120,41 @@ def test_engine_worker_processes_die_with_their_parent():
 
     got = run_units(_death_signal, [Unit(0, [0]), Unit(1, [1])], workers=2)
     assert [m["signal"] for m in got] == [signal.SIGKILL, signal.SIGKILL]
+
+
+def _asks(questions, progress):
+    """A supervised call that asks its parent each question in turn, reporting a step first."""
+    answers = []
+    for k, q in enumerate(questions):
+        progress(k)
+        answers.append(progress.ask(q))
+    return answers
+
+
+def test_a_supervised_call_asks_its_parent():
+    """``progress.ask`` reaches the parent's ``answer`` in the supervising thread and waits for
+    its reply; without ``answer``, or when ``answer`` raises, the child gets None and goes on."""
+    box = Sandbox()
+    try:
+        seen = []
+
+        def answer(q):
+            seen.append((q, threading.current_thread() is threading.main_thread()))
+            if q == "boom":
+                raise ValueError(q)
+            return {"got": q, "pid": os.getpid()}
+
+        out, step = box.supervise(_asks, (["a", "boom", [1, 2]],), 30, answer=answer)
+        assert out.status == "ok", out.detail
+        assert out.value == [
+            {"got": "a", "pid": os.getpid()},
+            None,
+            {"got": [1, 2], "pid": os.getpid()},
+        ]
+        assert seen == [("a", True), ("boom", True), ([1, 2], True)] and step == 2
+        out, _ = box.supervise(_asks, (["a"],), 30)
+        assert out.status == "ok" and out.value == [None]
+        slow = box.supervise(_asks, (["late"],), 0.5, answer=lambda q: time.sleep(2))
+        assert slow[0].status == "timeout"  # an answer counts against the call's clock
+    finally:
+        box.close()
