@@ -9,12 +9,16 @@ Two passes keep the output deterministic for any worker count and across a kill 
 1. every unit (``files_per_unit`` consecutive discovered entries) is processed independently, in
    a sandbox child that also rejects the repeats inside the unit and writes it, atomically, to
    ``OUT/_stage`` (rows carry their uid); with several workers, one thread per worker
-   supervises a child (the local engine) or a Ray task does (the Ray engine);
+   supervises a child (the local engine) or a Ray task does (the Ray engine). Units run in
+   index order (:func:`_schedule`), and before it writes, a unit's child asks which of its rows
+   finished units of lower index hold: it drops those itself (a copy in a unit of lower index
+   makes a row a duplicate whatever the rest holds);
 2. the main process walks the units in order, keeps the first row of each uid and rejects later
    ones as ``duplicate``; a unit without such rows is hard-linked into ``OUT`` as it is, the
    others are rewritten. Most rewrites are done before this pass, while other units still run
-   (:class:`EarlyDedup`: a copy in a unit of lower index makes a row a duplicate whatever the
-   rest holds); the pass rewrites the others (side by side, in the sandbox children). Then
+   (:class:`EarlyDedup`); the pass rewrites the others (side by side, in the sandbox
+   children). A row dropped by its unit's child and one dropped by a rewrite give the same
+   bytes, and every duplicate's detail names the first copy in discovery order. Then
    :func:`bptdata.dataset.finalize` writes the manifest and ``_stage`` is removed.
 
 Example
@@ -27,6 +31,7 @@ Example
 from __future__ import annotations
 
 import errno
+import functools
 import hashlib
 import importlib
 import json
@@ -77,6 +82,8 @@ MESHES_SCHEMA = pa.schema(MESH_FIELDS + METRIC_FIELDS + SOURCE_FIELDS)
 STAGE_DIR = "_stage"
 #: per-file timing counters (seconds), summed over a unit; ``parse`` is a part of ``load``
 STAGES = ("precheck", "load", "parse", "quantize", "metrics", "filter", "hash", "write", "sandbox")
+#: the EarlyDedup of each ingest() run in this process, by its sandbox pool's name
+_EARLY: dict = {}
 
 
 def mesh_uid(vertices: np.ndarray, faces: np.ndarray) -> str:
@@ -413,7 +420,10 @@ def ingest_unit(
     that file (``crashed``, ``timeout``): the unit runs again in a fresh child with the file
     marked, the others giving the same results. Returns the done marker, plus the kept rows'
     ``(uid, label)`` pairs (:func:`source_label`) for the commit. The child comes from this
-    process's sandbox pool ``run`` (:func:`bptdata.sandbox.sandbox_pool`).
+    process's sandbox pool ``run`` (:func:`bptdata.sandbox.sandbox_pool`). Before it writes,
+    the child asks which of its rows a finished unit of lower index holds (the run's
+    :class:`EarlyDedup`, where ``ingest`` runs in this process) and drops them as duplicates,
+    as a rewrite would, so that the unit needs none for them.
 
     Raises
     ------
@@ -430,8 +440,12 @@ def ingest_unit(
         args = (unit, stage, roots, cfg, work, failed)
         # the run's pool where ingest() made one here; else (a Ray worker) the process's own
         pool = _pool(cfg, run, create=False) or _pool(cfg)
+        early = _EARLY.get(run)  # where ingest() runs here: the copies units below hold
+        answer = None if early is None else functools.partial(early.held, unit.index)
         with pool.borrow() as box:
-            out, step = box.supervise(_unit_in_child, args, timeout, cfg.load.timeout_s)
+            out, step = box.supervise(
+                _unit_in_child, args, timeout, cfg.load.timeout_s, answer=answer
+            )
         if out.status == "ok":
             return out.value
         writing = step == len(unit.items)
@@ -449,7 +463,10 @@ def _unit_in_child(
     """The body of :func:`ingest_unit`, in the sandbox child; ``failed`` files are not run.
 
     Each file gets ``load.max_memory_mb`` beyond what the child holds when it starts; the
-    unit's write, bptdata's own work, runs without that limit.
+    unit's write, bptdata's own work, runs without that limit. ``progress.ask`` (where the
+    parent answers) gives the uids of the unit's rows that finished units below it hold, with
+    the source of that copy: those rows are duplicates whatever runs later, and are written
+    as :func:`_rewrite_unit` would write them.
     """
     records: list[MeshRecord] = []
     rejects: list[dict] = []
@@ -501,11 +518,17 @@ def _unit_in_child(
                 dups.append((j, f"same quantized mesh as {first[r.uid]} (kept)"))
             else:
                 first[r.uid] = source_label(r.source, r.root, len(roots))
-        if dups:  # their metrics as the shard would store them (float32), then gone from it
-            picked = records_table([records[j] for j, _ in dups])
-            rejects.extend(_duplicate_rejects(picked, [d for _, d in dups]))
-            drop = {j for j, _ in dups}
-            records = [r for j, r in enumerate(records) if j not in drop]
+        records = _drop_duplicates(records, dups, rejects)
+        ask = getattr(progress, "ask", None)
+        held = ask([r.uid for r in records]) if ask is not None and records else None
+        if held:  # copies that finished units below this one hold (EarlyDedup.held)
+            dups = [
+                (j, f"same quantized mesh as {held[r.uid]} (kept)")
+                for j, r in enumerate(records)
+                if r.uid in held
+            ]
+            records = _drop_duplicates(records, dups, rejects)
+    rejects.sort(key=_reject_order)
     table = records_table(records)
     t["write"] += time.process_time() - start
     counters = {k: float(v) for k, v in sorted(t.items())}
@@ -515,6 +538,38 @@ def _unit_in_child(
     # them), so that it need not read them back from the shard
     labels = [source_label(r.source, r.root, len(roots)) for r in records]
     return {**marker, "rows": [(r.uid, label) for r, label in zip(records, labels)]}
+
+
+def _drop_duplicates(records: list[MeshRecord], dups: list[tuple], rejects: list) -> list:
+    """``records`` without the rows ``dups`` names (``(row, detail)``), which are added to
+    ``rejects`` with their metrics as the shard would store them (float32)."""
+    if not dups:
+        return records
+    picked = records_table([records[j] for j, _ in dups])
+    rejects.extend(_duplicate_rejects(picked, [d for _, d in dups]))
+    drop = {j for j, _ in dups}
+    return [r for j, r in enumerate(records) if j not in drop]
+
+
+def _as_written(table: pa.Table) -> pa.Table:
+    """A shard read back, in one chunk, with the types :func:`records_table` gives, so that a
+    rewrite writes the bytes a unit's child writes for the same rows.
+
+    Parquet reads the list columns back with their items named ``element``, not ``item``;
+    the layout is the same, so a view renames them without a copy.
+    """
+    cols = []
+    for col, field in zip(table.columns, MESHES_SCHEMA):
+        if col.type != field.type:
+            col = pa.chunked_array([c.view(field.type) for c in col.chunks], field.type)
+        cols.append(col)
+    return pa.Table.from_arrays(cols, schema=MESHES_SCHEMA)
+
+
+def _reject_order(row: dict) -> tuple:
+    """A unit's reject rows are stored in this order (input root, then source): the same
+    whichever way a duplicate was found (by the unit's child, or by a rewrite)."""
+    return (row.get("root", 0), row["source"], row["stage"], row["reason"])
 
 
 #: the columns a duplicate's reject row keeps as its metrics
@@ -642,6 +697,17 @@ class EarlyDedup:
         for u in sorted(submit):
             self.jobs[u] = self.executor.submit(self._rewrite, u)
 
+    def held(self, i: int, uids: list[str]) -> dict[str, str]:
+        """uid -> the source of its copy, for those of ``uids`` that a finished unit below
+        ``i`` holds (the question a unit's child asks before it writes)."""
+        with self.lock:
+            found = {}
+            for uid in uids:
+                prev = self.first.get(uid)
+                if prev is not None and prev[0] < i:
+                    found[uid] = prev[2]
+            return found
+
     def _rewrite(self, i: int) -> tuple[frozenset, dict, Path]:
         with self.lock:
             self.queued.discard(i)
@@ -739,8 +805,12 @@ def commit_units(
         if not dup_rows:
             if marker["shard"]:
                 _link(stage / shard_name(i), out / shard_name(i))
-            _link(stage / UNITS_DIR / f"{i:05d}.json", out / UNITS_DIR / f"{i:05d}.json")
-            final[i] = marker
+            fixed = _with_details(marker, seen) if dedup else marker
+            if fixed["rejects"] == marker["rejects"]:
+                _link(stage / UNITS_DIR / f"{i:05d}.json", out / UNITS_DIR / f"{i:05d}.json")
+            else:  # its child dropped copies of a source that an earlier unit's copy precedes
+                write_marker(out, fixed)
+            final[i] = fixed
             continue
         got = early.take(i, {j for j, _ in dup_rows}) if early is not None else None
         if got is not None:  # rewritten while the units ran: the same bytes
@@ -830,8 +900,9 @@ def _rewrite_unit(
     # rows picked by slicing, not with pyarrow.compute (whose first use costs ~0.2 s)
     picked = pa.concat_tables([table.slice(j, 1) for j, _ in dup_rows])
     rejects += _duplicate_rejects(picked, [d for _, d in dup_rows])
+    rejects.sort(key=_reject_order)
     kept = [table.slice(j, 1) for j in range(n) if j not in drop]
-    kept = pa.concat_tables(kept).combine_chunks() if kept else None  # one chunk: faster write
+    kept = _as_written(pa.concat_tables(kept).combine_chunks()) if kept else None
     counters = dict(marker["counters"])  # the rewrite's CPU time is part of the commit's
     counters["commit"] = counters.get("commit", 0.0) + time.process_time() - start
     result = UnitResult(kept, rejects, counters, marker["discovered"])
@@ -852,6 +923,24 @@ def _unit_bytes(unit: Unit, roots: list[str]) -> int:
             except OSError:
                 pass
     return total
+
+
+def _schedule(todo: list[Unit], roots: list[str], workers: int) -> list[Unit]:
+    """The order to run units in (the output does not depend on it).
+
+    Index order, so that a unit's child finds the copies that units below it hold already
+    done, and drops them itself (:meth:`EarlyDedup.held`); a unit that finishes before a lower
+    one holding a copy of its rows has to be rewritten. With several workers, the units over a
+    quarter of one worker's share of the bytes to read run first, largest first: started
+    late, such a unit would be left running alone at the end.
+    """
+    ordered = sorted(todo, key=lambda u: u.index)
+    if workers <= 1:
+        return ordered
+    size = {u.index: _unit_bytes(u, roots) for u in todo}
+    cut = sum(size.values()) / (4 * workers)
+    big = sorted((u for u in ordered if size[u.index] > cut), key=lambda u: -size[u.index])
+    return big + [u for u in ordered if size[u.index] <= cut]
 
 
 def ingest(
@@ -928,9 +1017,7 @@ def ingest(
         stage = prepare_output(out / STAGE_DIR, fingerprint, own=True)
         final, staged = done_units(out), done_units(stage)
         todo = [u for u in units if u.index not in final and u.index not in staged]
-        # largest units first (by bytes to read), so that with several workers no big unit is left
-        # to run alone at the end; the output does not depend on the order
-        todo.sort(key=lambda u: -_unit_bytes(u, roots))
+        todo = _schedule(todo, roots, workers)  # the output does not depend on the order
         for name in _preload(cfg):  # once here, so every forked worker and child has them
             importlib.import_module(name)
         run = f"ingest-{uuid.uuid4().hex}"  # this call's sandbox pool: other runs keep theirs
@@ -938,6 +1025,8 @@ def ingest(
         folders = [r if os.path.isdir(r) else os.path.dirname(r) for r in roots]
         dedup = cfg.dedup.enabled
         early = EarlyDedup(stage, [u.index for u in todo]) if dedup else None
+        if early is not None:
+            _EARLY[run] = early
         start, cpu = time.perf_counter(), time.process_time()
         try:
             markers = run_units(
@@ -964,11 +1053,13 @@ def ingest(
                 out, stage, units, dedup, rows, final, staged, cfg, workers, run, early, len(roots)
             )
         except BaseException:  # Ctrl-C or an error: the children at work die now
+            _EARLY.pop(run, None)
             pool.stop()
             if early is not None:
                 early.close()
             close_pool(pool)
             raise
+        _EARLY.pop(run, None)
         if early is not None:
             early.close()
         close_pool(pool, wait=False)  # idle: they exit on their own

@@ -42,6 +42,17 @@ def small_input(tmp_path_factory):
     return src, pipe, reference
 
 
+def run_in_order(monkeypatch, order: list[int]) -> None:
+    """Make ingest run its units in ``order`` (unit indices), whatever the worker count."""
+    import bptdata.ingest as I
+
+    monkeypatch.setattr(
+        I,
+        "_schedule",
+        lambda todo, roots, workers: sorted(todo, key=lambda u: order.index(u.index)),
+    )
+
+
 def dataset_bytes(out: Path) -> dict[str, bytes]:
     """Every final file of a dataset folder (shards, rejects, manifest) by name."""
     files = sorted(out.glob("shard-*.parquet")) + [out / "rejects.parquet", out / "manifest.json"]
@@ -216,8 +227,8 @@ def test_two_roots_holding_the_same_paths(tmp_path):
 
 
 def test_rewrites_ahead_of_the_commit_give_the_same_bytes(tmp_path, monkeypatch):
-    """Units of 2: u0a u0b | u1a u1b | u2a u2b with u0a = u1a = u2a, u0b = u2b; sizes make one
-    worker run them u2, u1, u0.
+    """Units of 2: u0a u0b | u1a u1b | u2a u2b with u0a = u1a = u2a, u0b = u2b, run in the
+    order u2, u1, u0.
 
     When u1 finishes, u2a is a duplicate (unit 2 rewritten ahead, naming u1a); when u0 does,
     u2b is one too and u1a (units 2 and 1 rewritten again). The commit must take those
@@ -232,12 +243,12 @@ def test_rewrites_ahead_of_the_commit_give_the_same_bytes(tmp_path, monkeypatch)
     src.mkdir()
     x, y = trimesh.creation.box(extents=[1, 2, 3]), trimesh.creation.icosphere(1)
     z = trimesh.creation.cylinder(radius=1, height=2)
-    for unit, pad, (m0, m1) in [(0, 0, (x, y)), (1, 20_000, (x, z)), (2, 40_000, (x, y))]:
-        for part, mesh in zip("ab", (m0, m1)):  # an OBJ comment pads the file, not the mesh
-            text = "#" * pad + "\n" + mesh.export(file_type="obj")
-            (src / f"u{unit}{part}.obj").write_text(text)
+    for unit, (m0, m1) in enumerate([(x, y), (x, z), (x, y)]):
+        for part, mesh in zip("ab", (m0, m1)):
+            mesh.export(src / f"u{unit}{part}.obj")
     pipe = tmp_path / "p.toml"
     pipe.write_text(PIPELINE)
+    run_in_order(monkeypatch, [2, 1, 0])
 
     commit_rewrites, taken = [], []
     real_job, real_take = I._rewrite_job, I.EarlyDedup.take
@@ -274,6 +285,99 @@ def test_rewrites_ahead_of_the_commit_give_the_same_bytes(tmp_path, monkeypatch)
     monkeypatch.setattr(I.EarlyDedup, "take", real_take)
     ingest([src], tmp_path / "two", pipe, workers=2)
     assert dataset_bytes(tmp_path / "two") == ahead
+
+
+def test_a_child_drops_copies_that_finished_units_below_hold(tmp_path, monkeypatch):
+    """Units of 2: u0a u0b | u1a u1b | u2a u2b | u3a u3b holding x y | x z | y x | x w, run in
+    the order u1, u2, u3, u0.
+
+    Units 2 and 3 ask before they write: unit 1 (done) holds x, so each drops its x itself,
+    naming u1a. Then u0 makes u1a and u2a duplicates (rewrites). The bytes must be those of a
+    run where no child drops anything (every duplicate found by a rewrite), every detail must
+    name the first copy (u3's too, a unit the commit links as it is), the rejects of unit 2,
+    found one by its child and one by a rewrite, come in the same order, and a run whose units
+    run in index order needs no rewrite at all.
+    """
+    import trimesh
+
+    import bptdata.ingest as I
+
+    src = tmp_path / "in"
+    src.mkdir()
+    x, y = trimesh.creation.box(extents=[1, 2, 3]), trimesh.creation.icosphere(1)
+    z = trimesh.creation.cylinder(radius=1, height=2)
+    w = trimesh.creation.torus(1.0, 0.35, 24, 12)
+    for unit, (m0, m1) in enumerate([(x, y), (x, z), (y, x), (x, w)]):
+        for part, mesh in zip("ab", (m0, m1)):
+            mesh.export(src / f"u{unit}{part}.obj")
+    pipe = tmp_path / "p.toml"
+    pipe.write_text(PIPELINE)
+    real_schedule = I._schedule
+    run_in_order(monkeypatch, [1, 2, 3, 0])
+    asked, rewrites = [], []
+    real_held, real_rewrite = I.EarlyDedup.held, I._rewrite_unit
+
+    def held(self, i, uids):
+        got = real_held(self, i, uids)
+        asked.append((i, sorted(got.values())))
+        return got
+
+    def rewrite(out, stage, i, marker, dup_rows, seen):
+        rewrites.append((i, [j for j, _ in dup_rows]))
+        return real_rewrite(out, stage, i, marker, dup_rows, seen)
+
+    monkeypatch.setattr(I.EarlyDedup, "held", held)
+    monkeypatch.setattr(I, "_rewrite_unit", rewrite)
+    ingest([src], tmp_path / "asked", pipe, workers=1)
+    assert asked == [(1, []), (2, ["u1a.obj"]), (3, ["u1a.obj"]), (0, [])]
+    assert sorted(rewrites) == [(1, [0]), (2, [0])]  # u1a; u2a, all that unit 2 wrote
+    rejects = read_rejects(tmp_path / "asked").to_pylist()
+    assert [(r["source"], r["detail"]) for r in rejects] == [
+        ("u1a.obj", "same quantized mesh as u0a.obj (kept)"),
+        ("u2a.obj", "same quantized mesh as u0b.obj (kept)"),
+        ("u2b.obj", "same quantized mesh as u0a.obj (kept)"),
+        ("u3a.obj", "same quantized mesh as u0a.obj (kept)"),
+    ]
+    kept = [r["source"] for r in iter_records(tmp_path / "asked", ["source"])]
+    assert kept == ["u0a.obj", "u0b.obj", "u1b.obj", "u3b.obj"]
+    asked_bytes = dataset_bytes(tmp_path / "asked")
+
+    monkeypatch.setattr(I.EarlyDedup, "held", lambda self, i, uids: {})  # rewrites find all
+    rewrites.clear()
+    ingest([src], tmp_path / "rewritten", pipe, workers=1)
+    assert {i for i, _ in rewrites} == {1, 2, 3}
+    assert dataset_bytes(tmp_path / "rewritten") == asked_bytes
+    monkeypatch.setattr(I.EarlyDedup, "held", held)
+    ingest([src], tmp_path / "two", pipe, workers=2)
+    assert dataset_bytes(tmp_path / "two") == asked_bytes
+
+    monkeypatch.setattr(I, "_schedule", real_schedule)  # one worker: index order
+    rewrites.clear()
+    ingest([src], tmp_path / "ordered", pipe, workers=1)
+    assert rewrites == []  # every copy dropped by the child of its unit
+    assert dataset_bytes(tmp_path / "ordered") == asked_bytes
+
+
+def test_units_run_in_index_order_and_big_ones_first(tmp_path):
+    """One worker: index order. Several: the units over a quarter of a worker's share of the
+    bytes first, largest first, then the others in index order (a discovery reject reads
+    nothing)."""
+    from bptdata.dataset import Unit
+    from bptdata.ingest import _schedule
+
+    units = []
+    for i, kb in enumerate([10, 10, 60, 10, 20, 10, 100, 10]):
+        (tmp_path / f"{i}.obj").write_bytes(b"#" * kb * 1024)
+        items = [(0, f"{i}.obj", "", "")]
+        if i == 4:  # a big file that discovery rejected costs nothing
+            (tmp_path / "big.obj").write_bytes(b"#" * 200 * 1024)
+            items.append((0, "big.obj", "too_large_file", ""))
+        units.append(Unit(i, items))
+    shuffled = units[::-1]
+    order = lambda w: [u.index for u in _schedule(shuffled, [str(tmp_path)], w)]  # noqa: E731
+    assert order(1) == [0, 1, 2, 3, 4, 5, 6, 7]
+    assert order(2) == [6, 2, 0, 1, 3, 4, 5, 7]  # 100 and 60 KB: over 230 KB / 8
+    assert order(4) == [6, 2, 4, 0, 1, 3, 5, 7]  # and 20 KB: over 230 KB / 16
 
 
 def test_rows_that_grow_before_a_rewrite_starts_are_rewritten_once(tmp_path, monkeypatch):
@@ -323,11 +427,12 @@ def test_timings_of_a_slow_rewrite_ahead_add_up(tmp_path, monkeypatch):
     import trimesh
 
     x = trimesh.creation.box(extents=[1, 2, 3])
-    for unit, pad in [(0, 0), (1, 20_000)]:  # unit 1 runs first; unit 0 then makes its dup
+    for unit in (0, 1):
         for part, mesh in zip("ab", (x, trimesh.creation.icosphere(unit + 1))):
-            (src / f"u{unit}{part}.obj").write_text("#" * pad + "\n" + mesh.export(file_type="obj"))
+            mesh.export(src / f"u{unit}{part}.obj")
     pipe = tmp_path / "p.toml"
     pipe.write_text(PIPELINE)
+    run_in_order(monkeypatch, [1, 0])  # unit 0 then makes unit 1's u1a a duplicate
     real = I._rewrite_unit
 
     def slow(*args):
