@@ -170,6 +170,8 @@ def main() -> None:
                 kids_rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
             for w in (1, 2):  # and the host's ceiling, in the same minutes
                 bare[w].append(bare_split(files, w, args.pipeline))
+        own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before trimesh here
+        ref = min(reference_load([p for p, _ in files]) for _ in range(2))  # the copies exist
     finally:
         shutil.rmtree(copies, ignore_errors=True)
     n = best[1]["files"]
@@ -200,8 +202,6 @@ def main() -> None:
         f"scene flattening included, {1000 * (outside + flatten) / n:.2f} ms "
         f"= {(outside + flatten) / r['parse']:.2f}x"
     )
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before trimesh runs here
-    ref = min(reference_load([p for p, _ in files]) for _ in range(2))
     total = outside + r["load"]
     print(
         f"  for comparison: the reference's trimesh.load(force='mesh') {1000 * ref / n:.2f} ms a "
