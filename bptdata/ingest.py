@@ -364,21 +364,28 @@ def process_file(path: str, cfg: Pipeline, root: str | None = None) -> dict:
     }
 
 
-def records_table(records: list[MeshRecord]) -> pa.Table | None:
-    """Kept records as a table of :data:`MESHES_SCHEMA` (None when empty)."""
+def records_table(records: list[MeshRecord], meshes: bool = True) -> pa.Table | None:
+    """Kept records as a table of :data:`MESHES_SCHEMA` (None when empty).
+
+    ``meshes=False``: without the ``vertices`` and ``faces`` columns (a duplicate's reject
+    keeps only the others).
+    """
     if not records:
         return None
     cols = {
         "uid": pa.array([r.uid for r in records], pa.string()),
         "source": pa.array([r.source for r in records], pa.string()),
         "root": pa.array([r.root for r in records], pa.int32()),
-        "vertices": triples_column([r.vertices for r in records], TRIPLE_I16),
-        "faces": triples_column([r.faces for r in records], TRIPLE_I32),
-        "num_vertices": pa.array([len(r.vertices) for r in records], pa.int32()),
-        "num_faces": pa.array([len(r.faces) for r in records], pa.int32()),
     }
+    if meshes:
+        cols["vertices"] = triples_column([r.vertices for r in records], TRIPLE_I16)
+        cols["faces"] = triples_column([r.faces for r in records], TRIPLE_I32)
+    cols["num_vertices"] = pa.array([len(r.vertices) for r in records], pa.int32())
+    cols["num_faces"] = pa.array([len(r.faces) for r in records], pa.int32())
     for f in METRIC_FIELDS + SOURCE_FIELDS:
         cols[f.name] = pa.array([r.metrics[f.name] for r in records], f.type, from_pandas=True)
+    if not meshes:
+        return pa.table(cols)
     return pa.table(cols, schema=MESHES_SCHEMA)
 
 
@@ -545,7 +552,7 @@ def _drop_duplicates(records: list[MeshRecord], dups: list[tuple], rejects: list
     ``rejects`` with their metrics as the shard would store them (float32)."""
     if not dups:
         return records
-    picked = records_table([records[j] for j, _ in dups])
+    picked = records_table([records[j] for j, _ in dups], meshes=False)
     rejects.extend(_duplicate_rejects(picked, [d for _, d in dups]))
     drop = {j for j, _ in dups}
     return [r for j, r in enumerate(records) if j not in drop]
