@@ -416,36 +416,42 @@ class Sandbox:
             code = self._proc.exitcode
             self._kill()
             return Outcome("crashed", detail=f"child gone ({exc}; {_signal_name(code)})"), step()
-        while True:
-            seconds = limit(step())
-            deadline = shared[1] + seconds  # the last report restarts the clock
-            wait = deadline - time.monotonic()
-            if wait <= 0:
-                self._kill()
-                detail = f"no progress within {seconds:g} s; child killed"
-                return Outcome("timeout", detail=detail), step()
-            if not self._conn.poll(min(wait, check_every)):
-                continue
-            try:
-                status, value = self._conn.recv()
-            except (EOFError, OSError):
-                self._proc.join(5)
-                code = self._proc.exitcode
-                self._kill()
-                return Outcome("crashed", detail=f"worker child {_signal_name(code)}"), step()
-            if status == "ask":
+        try:
+            while True:
+                seconds = limit(step())
+                deadline = shared[1] + seconds  # the last report restarts the clock
+                wait = deadline - time.monotonic()
+                if wait <= 0:
+                    self._kill()
+                    detail = f"no progress within {seconds:g} s; child killed"
+                    return Outcome("timeout", detail=detail), step()
+                if not self._conn.poll(min(wait, check_every)):
+                    continue
                 try:
-                    reply = answer(value) if answer is not None else None
-                except Exception:  # the child goes on without an answer
-                    reply = None
-                try:
-                    self._conn.send(reply)
-                except (OSError, BrokenPipeError):
-                    pass  # the child is gone: the next recv says so
-                continue
-            if status == "ok":
-                return Outcome("ok", value), step()
-            return Outcome("error", detail=value), step()
+                    status, value = self._conn.recv()
+                except (EOFError, OSError):
+                    self._proc.join(5)
+                    code = self._proc.exitcode
+                    self._kill()
+                    return Outcome("crashed", detail=f"worker child {_signal_name(code)}"), step()
+                if status == "ask":
+                    try:
+                        reply = answer(value) if answer is not None else None
+                    except Exception:  # the child goes on without an answer
+                        reply = None
+                    try:
+                        self._conn.send(reply)
+                    except (OSError, BrokenPipeError):
+                        pass  # the child is gone: the next recv says so
+                    except Exception:  # not picklable: nothing was sent
+                        self._conn.send(None)
+                    continue
+                if status == "ok":
+                    return Outcome("ok", value), step()
+                return Outcome("error", detail=value), step()
+        except BaseException:  # Ctrl-C, or an answer that failed: the child, still in this call,
+            self._kill()  # would take the next call's message for its answer
+            raise
 
 
 def _close_conn(conn) -> None:

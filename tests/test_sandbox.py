@@ -158,3 +158,31 @@ def test_a_supervised_call_asks_its_parent():
         assert slow[0].status == "timeout"  # an answer counts against the call's clock
     finally:
         box.close()
+
+
+def _echo(x, progress):
+    progress(0)
+    return ("echo", x)
+
+
+def test_a_failed_answer_never_answers_the_next_call():
+    """An answer that cannot be sent reaches the child as None; one that interrupts the parent
+    (Ctrl-C) takes the child with it: the next call runs in a fresh child and gets its own
+    result, not the message of its call read as the old one's answer."""
+    box = Sandbox()
+    try:
+        out, _ = box.supervise(_asks, (["q"],), 30, answer=lambda q: threading.Lock())
+        assert out.status == "ok" and out.value == [None]
+
+        def interrupt(q):
+            raise KeyboardInterrupt
+
+        try:
+            box.supervise(_asks, (["q"],), 30, answer=interrupt)
+        except KeyboardInterrupt:
+            pass
+        else:
+            raise AssertionError("the interrupt did not reach the caller")
+        assert box.supervise(_echo, (42,), 30)[0].value == ("echo", 42)
+    finally:
+        box.close()
