@@ -10,9 +10,10 @@ Two passes keep the output deterministic for any worker count and across a kill 
    a sandbox child that also rejects the repeats inside the unit and writes it, atomically, to
    ``OUT/_stage`` (rows carry their uid); with several workers, one thread per worker
    supervises a child (the local engine) or a Ray task does (the Ray engine). Units run in
-   index order (:func:`_schedule`), and before it writes, a unit's child asks which of its rows
-   finished units of lower index hold: it drops those itself (a copy in a unit of lower index
-   makes a row a duplicate whatever the rest holds);
+   index order, big ones first with several workers (:func:`_schedule`), and with the local
+   engine, before it writes, a unit's child asks which of its rows finished units of lower
+   index hold: it drops those itself (a copy in a unit of lower index makes a row a duplicate
+   whatever the rest holds); Ray tasks do not ask (their copies are found by rewrites);
 2. the main process walks the units in order, keeps the first row of each uid and rejects later
    ones as ``duplicate``; a unit without such rows is hard-linked into ``OUT`` as it is, the
    others are rewritten. Most rewrites are done before this pass, while other units still run
@@ -939,7 +940,8 @@ def _schedule(todo: list[Unit], roots: list[str], workers: int) -> list[Unit]:
     done, and drops them itself (:meth:`EarlyDedup.held`); a unit that finishes before a lower
     one holding a copy of its rows has to be rewritten. With several workers, the units over a
     quarter of one worker's share of the bytes to read run first, largest first: started
-    late, such a unit would be left running alone at the end.
+    late, such a unit would be left running alone at the end. With under four units per
+    worker that is most of them: the order is then largest first, where balance matters most.
     """
     ordered = sorted(todo, key=lambda u: u.index)
     if workers <= 1:
