@@ -19,7 +19,8 @@ not of SRC.
 
 Each repeat also runs the same per-file work (``process_file`` on every file) in 1 and in 2
 bare forked processes sharing the files one by one: the host's own ceiling for 2 workers / 1,
-measured in the same minutes (this machine's cores are shared with other jobs).
+measured in the same minutes (this machine's cores are shared with other jobs), and a pure-Python
+busy loop in 1 and 2 processes: what the host gives work that shares nothing.
 
 Usage: python bench/bench_ingest.py [SRC] [--repeat N] [--copies K] [--pipeline NAME|FILE]
 """
@@ -133,6 +134,25 @@ def bare_split(files: list[tuple[str, str]], parts: int, pipeline: str) -> float
     return time.perf_counter() - start
 
 
+def _spin(n: int) -> None:
+    x = 0
+    for i in range(n):
+        x += i * i
+
+
+def spin_split(parts: int, n: int = 4_000_000) -> float:
+    """Wall seconds of a pure-Python busy loop of ``n`` steps split over ``parts`` forked
+    processes: what this host gives two processes that share nothing (no memory traffic)."""
+    ctx = multiprocessing.get_context("fork")
+    start = time.perf_counter()
+    procs = [ctx.Process(target=_spin, args=(n // parts,)) for _ in range(parts)]
+    for pr in procs:
+        pr.start()
+    for pr in procs:
+        pr.join()
+    return time.perf_counter() - start
+
+
 def _cpu() -> float:
     """CPU seconds of this process and every finished descendant (workers, sandbox children)."""
     own = resource.getrusage(resource.RUSAGE_SELF)
@@ -158,7 +178,7 @@ def main() -> None:
             srcs = [shutil.copytree(src, copies / f"copy-{k}") for k in range(args.copies)]
         run(srcs, 1, args.pipeline)  # warm the page cache and the imports
         files = loaded_files(srcs, args.pipeline)
-        best, walls, bare = {}, {1: [], 2: []}, {1: [], 2: []}
+        best, walls, bare, spin = {}, {1: [], 2: []}, {1: [], 2: []}, {1: [], 2: []}
         kids_rss = None
         for _ in range(args.repeat):
             for w in (1, 2):  # alternated, so both see the same load from other jobs
@@ -170,6 +190,8 @@ def main() -> None:
                 kids_rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
             for w in (1, 2):  # and the host's ceiling, in the same minutes
                 bare[w].append(bare_split(files, w, args.pipeline))
+            for w in (1, 2):
+                spin[w].append(spin_split(w))
         own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before trimesh here
         ref = min(reference_load([p for p, _ in files]) for _ in range(2))  # the copies exist
     finally:
@@ -222,6 +244,12 @@ def main() -> None:
         f"and 2 bare forked processes, no sandbox, shard or commit: best {min(bare[1]) / min(bare[2]):.2f}x, "
         f"median {statistics.median(bare[1]) / statistics.median(bare[2]):.2f}x, run by run "
         f"{bare_paired:.2f}x"
+    )
+    spin_paired = [a / b for a, b in zip(spin[1], spin[2])]
+    print(
+        f"  and a pure-Python busy loop in 1 and 2 processes (no memory traffic), same runs: best "
+        f"{min(spin[1]) / min(spin[2]):.2f}x, run by run {statistics.median(spin_paired):.2f}x "
+        f"(from {min(spin_paired):.2f}x to {max(spin_paired):.2f}x)"
     )
     spread = ", ".join(
         f"{what} {w}: {min(v):.3f} to {max(v):.3f} s"
