@@ -13,6 +13,7 @@ without the results of the others crossing the pipe.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import signal
@@ -394,7 +395,9 @@ class Sandbox:
         (default: ``timeout``, or its value before any step): with a step-dependent timeout,
         pass the shortest. The second value returned is the last step reported (None before
         any): where a call that timed out or crashed was. ``progress.ask(question)`` in the
-        child gets ``answer(question)``, called in this thread (None without ``answer``).
+        child gets ``answer(question)``, called in this thread (None without ``answer``, or
+        when it raises an Exception or its value cannot be pickled). An exception out of this
+        call (Ctrl-C) kills the child first.
         """
         limit = timeout if callable(timeout) else (lambda _step: timeout)
         if check_every is None:
@@ -410,48 +413,59 @@ class Sandbox:
         def step() -> int | None:
             return None if shared[0] < 0 else int(shared[0])
 
+        try:  # a Ctrl-C anywhere in the call (a helper's frame: a signal taken at a loop's
+            # back-edge escapes a try around the loop itself on Python 3.11, cpython#108214)
+            return self._supervised(fn, args, limit, check_every, answer, shared, step)
+        except BaseException:  # the child, still in the call, would take the next call's
+            self._kill()  # message for an answer or send this call's result to it
+            raise
+
+    def _supervised(self, fn, args, limit, check_every, answer, shared, step):
+        """The body of :meth:`supervise` once the child is up: send the call, then wait."""
         try:
             self._conn.send(("supervise", fn, args))
         except (OSError, BrokenPipeError) as exc:
             code = self._proc.exitcode
             self._kill()
             return Outcome("crashed", detail=f"child gone ({exc}; {_signal_name(code)})"), step()
+        while True:
+            seconds = limit(step())
+            deadline = shared[1] + seconds  # the last report restarts the clock
+            wait = deadline - time.monotonic()
+            if wait <= 0:
+                self._kill()
+                detail = f"no progress within {seconds:g} s; child killed"
+                return Outcome("timeout", detail=detail), step()
+            if not self._conn.poll(min(wait, check_every)):
+                continue
+            try:
+                status, value = self._conn.recv()
+            except (EOFError, OSError):
+                self._proc.join(5)
+                code = self._proc.exitcode
+                self._kill()
+                return Outcome("crashed", detail=f"worker child {_signal_name(code)}"), step()
+            if status == "ask":
+                self._answer(answer, value)
+                continue
+            if status == "ok":
+                return Outcome("ok", value), step()
+            return Outcome("error", detail=value), step()
+
+    def _answer(self, answer, question) -> None:
+        """Send the child ``answer(question)``: None without ``answer``, when it raises an
+        Exception, or when its value cannot be pickled (then nothing else was sent)."""
         try:
-            while True:
-                seconds = limit(step())
-                deadline = shared[1] + seconds  # the last report restarts the clock
-                wait = deadline - time.monotonic()
-                if wait <= 0:
-                    self._kill()
-                    detail = f"no progress within {seconds:g} s; child killed"
-                    return Outcome("timeout", detail=detail), step()
-                if not self._conn.poll(min(wait, check_every)):
-                    continue
-                try:
-                    status, value = self._conn.recv()
-                except (EOFError, OSError):
-                    self._proc.join(5)
-                    code = self._proc.exitcode
-                    self._kill()
-                    return Outcome("crashed", detail=f"worker child {_signal_name(code)}"), step()
-                if status == "ask":
-                    try:
-                        reply = answer(value) if answer is not None else None
-                    except Exception:  # the child goes on without an answer
-                        reply = None
-                    try:
-                        self._conn.send(reply)
-                    except (OSError, BrokenPipeError):
-                        pass  # the child is gone: the next recv says so
-                    except Exception:  # not picklable: nothing was sent
-                        self._conn.send(None)
-                    continue
-                if status == "ok":
-                    return Outcome("ok", value), step()
-                return Outcome("error", detail=value), step()
-        except BaseException:  # Ctrl-C, or an answer that failed: the child, still in this call,
-            self._kill()  # would take the next call's message for its answer
-            raise
+            reply = answer(question) if answer is not None else None
+        except Exception:
+            reply = None
+        try:
+            self._conn.send(reply)
+        except OSError:
+            return  # the child is gone: the next recv says so
+        except Exception:
+            with contextlib.suppress(OSError):
+                self._conn.send(None)
 
 
 def _close_conn(conn) -> None:

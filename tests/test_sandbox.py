@@ -186,3 +186,34 @@ def test_a_failed_answer_never_answers_the_next_call():
         assert box.supervise(_echo, (42,), 30)[0].value == ("echo", 42)
     finally:
         box.close()
+
+
+def test_an_interrupt_while_waiting_kills_the_child(monkeypatch):
+    """A Ctrl-C while the parent waits for a supervised call (here: its second poll, after an
+    answer) takes the child with it, so that its result never answers a later call."""
+    from multiprocessing.connection import Connection
+
+    box = Sandbox()
+    real_poll, polls = Connection.poll, []
+
+    def poll(self, timeout=0.0):
+        polls.append(timeout)
+        if len(polls) == 2:
+            raise KeyboardInterrupt
+        return real_poll(self, timeout)
+
+    try:
+        box.supervise(_echo, (0,), 30)  # the child is up
+        pid = box._proc.pid
+        monkeypatch.setattr(Connection, "poll", poll)
+        try:
+            box.supervise(_asks, (["q", "r"],), 30, answer=lambda q: q)
+        except KeyboardInterrupt:
+            pass
+        else:
+            raise AssertionError("the interrupt did not reach the caller")
+        monkeypatch.setattr(Connection, "poll", real_poll)
+        assert box._proc is None and not _alive(pid)
+        assert box.supervise(_echo, (7,), 30)[0].value == ("echo", 7)
+    finally:
+        box.close()
