@@ -13,10 +13,13 @@ Two passes keep the output deterministic for any worker count and across a kill 
    index order, big ones first with several workers (:func:`_schedule`), and with the local
    engine, before it writes, a unit's child asks which of its rows finished units of lower
    index hold: it drops those itself (a copy in a unit of lower index makes a row a duplicate
-   whatever the rest holds); Ray tasks do not ask (their copies are found by rewrites);
+   whatever the rest holds). Only units this run finished are asked about (those a resumed
+   run finds done are read at the commit), and Ray tasks do not ask: their copies are found
+   by rewrites;
 2. the main process walks the units in order, keeps the first row of each uid and rejects later
-   ones as ``duplicate``; a unit without such rows is hard-linked into ``OUT`` as it is, the
-   others are rewritten. Most rewrites are done before this pass, while other units still run
+   ones as ``duplicate``; a unit without such rows is hard-linked into ``OUT`` as it is (its
+   marker rewritten where a duplicate's detail must name an earlier copy), the others are
+   rewritten. Most rewrites are done before this pass, while other units still run
    (:class:`EarlyDedup`); the pass rewrites the others (side by side, in the sandbox
    children). A row dropped by its unit's child and one dropped by a rewrite give the same
    bytes, and every duplicate's detail names the first copy in discovery order. Then
@@ -470,7 +473,7 @@ def _unit_in_child(
 ) -> dict:
     """The body of :func:`ingest_unit`, in the sandbox child; ``failed`` files are not run.
 
-    Each file gets ``load.max_memory_mb`` beyond what the child holds when it starts; the
+    Each file gets ``load.max_memory_mb`` beyond what the child holds when the file starts; the
     unit's write, bptdata's own work, runs without that limit. ``progress.ask`` (where the
     parent answers) gives the uids of the unit's rows that finished units below it hold, with
     the source of that copy: those rows are duplicates whatever runs later, and are written
@@ -518,7 +521,7 @@ def _unit_in_child(
     memory_budget(0)
     arrow_without_pandas()
     start = time.process_time()
-    if cfg.dedup.enabled:  # repeats inside the unit; those of earlier units are found at commit
+    if cfg.dedup.enabled:  # repeats inside the unit, then copies that finished lower units hold
         first: dict[str, str] = {}
         dups = []
         for j, r in enumerate(records):
@@ -706,8 +709,8 @@ class EarlyDedup:
             self.jobs[u] = self.executor.submit(self._rewrite, u)
 
     def held(self, i: int, uids: list[str]) -> dict[str, str]:
-        """uid -> the source of its copy, for those of ``uids`` that a finished unit below
-        ``i`` holds (the question a unit's child asks before it writes)."""
+        """uid -> the source of its copy, for those of ``uids`` that a unit below ``i`` holds,
+        of those this run finished (the question a unit's child asks before it writes)."""
         with self.lock:
             found = {}
             for uid in uids:
@@ -941,7 +944,8 @@ def _schedule(todo: list[Unit], roots: list[str], workers: int) -> list[Unit]:
     one holding a copy of its rows has to be rewritten. With several workers, the units over a
     quarter of one worker's share of the bytes to read run first, largest first: started
     late, such a unit would be left running alone at the end. With under four units per
-    worker that is most of them: the order is then largest first, where balance matters most.
+    worker a unit of average size is over that: the order then tends to largest first, where
+    balance matters most.
     """
     ordered = sorted(todo, key=lambda u: u.index)
     if workers <= 1:
