@@ -7,11 +7,17 @@
 
 Without a C compiler the install still succeeds and bptdata runs its pure-Python/numpy
 implementations (same tokens, same rows, slower).
+
+The ingest presets stay in the top-level ``pipelines/`` folder and ship inside the package as
+``bptdata.pipelines`` (read with importlib.resources), as do the training configs.
 """
 
-from setuptools import Extension, setup
+from setuptools import Extension, find_packages, setup
 
 setup(
+    packages=[*find_packages(include=["bptdata", "bptdata.*"]), "bptdata.pipelines"],
+    package_dir={"bptdata.pipelines": "pipelines"},
+    package_data={"bptdata": ["configs/*.toml"], "bptdata.pipelines": ["*.toml"]},
     ext_modules=[
         Extension("bptdata._bpt", ["bptdata/_bpt.c"], optional=True),
         Extension(

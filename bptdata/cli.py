@@ -28,6 +28,34 @@ def main():
     """
 
 
+@contextmanager
+def held_sigint() -> Iterator[None]:
+    """Hold Ctrl-C while the block runs, then deliver it: trimesh's imports catch BaseException
+    (an optional part that fails becomes a placeholder), so a Ctrl-C during them was lost and
+    left part of trimesh broken. Python runs handlers in the main thread, so only there."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: held.append(frame))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_DFL if previous is None else previous)
+        if held:
+            if callable(previous):  # Python's default raises KeyboardInterrupt here
+                previous(signal.SIGINT, held[0])
+            elif previous in (signal.SIG_DFL, None):
+                signal.raise_signal(signal.SIGINT)
+
+
+def run() -> None:
+    """The ``bptdata`` console script: import trimesh with Ctrl-C held, then run the command."""
+    with held_sigint():
+        import trimesh  # noqa: F401  (imported once here; the commands find it loaded)
+    main()
+
+
 class Terminated(KeyboardInterrupt):
     """SIGTERM (``kill``, ``timeout``, a scheduler ending a job), stopped as Ctrl-C is."""
 

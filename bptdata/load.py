@@ -15,6 +15,8 @@ import stat
 import threading
 import time
 import urllib.parse
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,13 +28,15 @@ try:
 except ImportError:  # built without a C compiler: json.loads does it
     _mesh = None
 
-# trimesh names the frames of a glTF mesh's extra primitives with a random 6-hex-digit id
-# (``util.unique_id``, 24 bits of ``random``) and never checks it: when two ids of one file
-# repeat, one primitive's frame replaces the other's and its geometry is lost from the scene
-# (seen once in a test run, on a 14-primitive corpus file). Within bptdata's loads, ids are
-# drawn again until new; elsewhere trimesh's function behaves as it did.
+# trimesh up to 5.2.4 names the frames of a glTF mesh's extra primitives with a random
+# 6-hex-digit id (``util.unique_id``, 24 bits of ``random``) and never checks it: when two ids
+# of one file repeat, one primitive's frame replaces the other's and its geometry is lost (seen
+# once in a test run, on a 14-primitive corpus file). While bptdata loads a file, ids are drawn
+# again until new; the patch is in place only during bptdata's own loads.
 _LOADING = threading.local()
 _trimesh_unique_id = trimesh.util.unique_id
+_PATCH_LOCK = threading.Lock()
+_patch_users = 0
 
 
 def _unique_id(length: int = 12) -> str:
@@ -46,7 +50,25 @@ def _unique_id(length: int = 12) -> str:
     return uid
 
 
-trimesh.util.unique_id = _unique_id
+@contextmanager
+def _fresh_ids() -> Iterator[None]:
+    """Within the block, this thread's trimesh ids never repeat; trimesh's own function is
+    restored when the last thread inside leaves (other threads see ids as trimesh draws them)."""
+    global _patch_users
+    with _PATCH_LOCK:
+        if _patch_users == 0:
+            trimesh.util.unique_id = _unique_id
+        _patch_users += 1
+    _LOADING.ids = set()
+    try:
+        yield
+    finally:
+        _LOADING.ids = None
+        with _PATCH_LOCK:
+            _patch_users -= 1
+            if _patch_users == 0:
+                trimesh.util.unique_id = _trimesh_unique_id
+
 
 _IDENTITY4 = np.eye(4)
 #: formats trimesh unpacks (zip, bz2, tar.gz, tar.bz2): read from the path, not from bytes
@@ -589,23 +611,22 @@ def load_mesh(
     """
     path = os.fspath(path)
     start = time.process_time()
-    _LOADING.ids = set()
     try:
         kind = file_type(path)
-        if kind in _ARCHIVES:  # members typed by their names, none dropped silently
-            refused = getattr(resolver, "refused", None)
-            scene = load_archive(path, kind, max_faces, refused, max_bytes)
-        elif data is None:
-            scene = trimesh.load_scene(path, resolver=resolver, process=False)
-        else:
-            source = io.BytesIO(data)
-            scene = trimesh.load_scene(source, file_type=kind, resolver=resolver, process=False)
+        with _fresh_ids():
+            if kind in _ARCHIVES:  # members typed by their names, none dropped silently
+                refused = getattr(resolver, "refused", None)
+                scene = load_archive(path, kind, max_faces, refused, max_bytes)
+            elif data is None:
+                scene = trimesh.load_scene(path, resolver=resolver, process=False)
+            else:
+                source = io.BytesIO(data)
+                scene = trimesh.load_scene(source, file_type=kind, resolver=resolver, process=False)
     except LoadError:
         raise
     except Exception as exc:  # trimesh raises many types on bad input
         raise LoadError(path, "load_error", f"{type(exc).__name__}: {exc}") from exc
     finally:
-        _LOADING.ids = None
         if times is not None:
             times["parse"] = times.get("parse", 0.0) + time.process_time() - start
     try:

@@ -1,8 +1,9 @@
 """Ingest pipeline configuration: a preset TOML file resolved into one frozen dataclass.
 
-Presets live in the top-level ``pipelines/`` folder (``default.toml``, ``reference.toml``); any
-other TOML file with the same sections can be passed by path. Every key has a default here, so a
-file may set only what it changes; an unknown key is an error naming the file and the key.
+Presets live in the top-level ``pipelines/`` folder (``default.toml``, ``reference.toml``), which
+the wheel ships as the package ``bptdata.pipelines``; any other TOML file with the same sections
+can be passed by path. Every key has a default here, so a file may set only what it changes; an
+unknown key is an error naming the file and the key.
 
 Example
 -------
@@ -19,14 +20,18 @@ import math
 import os
 import tomllib
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 
-#: where the presets are found: the project's top-level pipelines/ (editable install),
-#: then a copy packaged beside the module
-PRESET_DIRS = (
-    Path(__file__).resolve().parent.parent / "pipelines",
-    Path(__file__).resolve().parent / "pipelines",
-)
+
+def preset_dir() -> Path:
+    """The shipped presets: the top-level ``pipelines/`` folder, installed as the package
+    ``bptdata.pipelines`` (a source tree that is not installed: that folder itself)."""
+    try:
+        return Path(str(resources.files("bptdata.pipelines")))
+    except ModuleNotFoundError:
+        return Path(__file__).resolve().parent.parent / "pipelines"
+
 
 #: file extensions handed to trimesh (lower case; compressed archives included)
 MESH_EXTENSIONS = (
@@ -140,12 +145,8 @@ _SECTIONS = {
 
 
 def preset_names() -> list[str]:
-    """Names of the presets shipped in ``pipelines/``."""
-    names = set()
-    for d in PRESET_DIRS:
-        if d.is_dir():
-            names.update(p.stem for p in d.glob("*.toml"))
-    return sorted(names)
+    """Names of the shipped presets (``default``, ``reference``)."""
+    return sorted(p.stem for p in preset_dir().glob("*.toml"))
 
 
 def find_pipeline(name_or_path: str | os.PathLike) -> Path:
@@ -155,10 +156,9 @@ def find_pipeline(name_or_path: str | os.PathLike) -> Path:
         if not p.is_file():
             raise PipelineError(f"{p}: no such pipeline file")
         return p
-    for d in PRESET_DIRS:
-        cand = d / f"{name_or_path}.toml"
-        if cand.is_file():
-            return cand
+    cand = preset_dir() / f"{name_or_path}.toml"
+    if cand.is_file():
+        return cand
     raise PipelineError(
         f"unknown pipeline {str(name_or_path)!r}; presets: {', '.join(preset_names())} "
         "(or pass a path to a .toml file)"

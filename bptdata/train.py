@@ -29,6 +29,7 @@ import time
 import tomllib
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, fields
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +47,8 @@ from .points import uid_seed
 from .quantize import dequantize, preprocess
 from .schema import column_to_arrays
 
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+#: the bundled training configs (tiny, paper), inside the installed package
+CONFIG_DIR = Path(str(resources.files("bptdata") / "configs"))
 
 
 @dataclass

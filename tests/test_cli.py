@@ -42,8 +42,8 @@ def test_engine_ray_without_ray_is_a_clear_error(tmp_path):
     ids=["one thread", "other threads"],
 )
 def test_ctrl_c_while_trimesh_imports_is_not_lost(tmp_path, before):
-    """trimesh's imports catch BaseException: a SIGINT while they run was swallowed. Importing
-    bptdata holds it until they are done, then it arrives (a KeyboardInterrupt), also when the
+    """trimesh's imports catch BaseException: a SIGINT while they run was swallowed. The CLI's
+    runner holds it until they are done, then it arrives (a KeyboardInterrupt), also when the
     process has other threads (numpy's BLAS pool, a thread of the caller's) the signal may reach."""
     script = tmp_path / "kick.py"
     script.write_text(
@@ -55,8 +55,10 @@ def test_ctrl_c_while_trimesh_imports_is_not_lost(tmp_path, before):
         "            os.kill(os.getpid(), signal.SIGINT)\n"
         "        return None\n"
         "sys.meta_path.insert(0, Kick())\n"
+        "from bptdata.cli import run\n"
+        "sys.argv = ['bptdata', '--version']\n"
         "try:\n"
-        "    import bptdata\n"
+        "    run()\n"
         "except KeyboardInterrupt:\n"
         "    import trimesh\n"
         "    print('interrupted', type(trimesh.path).__name__)\n"
@@ -65,6 +67,32 @@ def test_ctrl_c_while_trimesh_imports_is_not_lost(tmp_path, before):
     )
     out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
     assert (out.returncode, out.stdout.strip()) == (3, "interrupted module"), out.stderr
+
+
+def test_importing_bptdata_changes_nothing_in_the_process(tmp_path):
+    """A library import leaves the caller's process alone: Python's own SIGINT handler and
+    trimesh's own unique_id, after ``import bptdata`` and after using what it exports."""
+    box = tmp_path / "box.glb"
+    trimesh.creation.box().export(box)
+    code = (
+        "import signal, sys, bptdata\n"
+        "assert signal.getsignal(signal.SIGINT) is signal.default_int_handler\n"
+        "assert 'trimesh' not in sys.modules\n"
+        "from bptdata import encode, load_mesh, preprocess\n"
+        "import trimesh\n"
+        "assert signal.getsignal(signal.SIGINT) is signal.default_int_handler\n"
+        "assert trimesh.util.unique_id.__module__ == 'trimesh.util'\n"
+        "raw = load_mesh(sys.argv[1])\n"
+        "q = preprocess(raw.vertices, raw.faces)\n"
+        "assert trimesh.util.unique_id.__module__ == 'trimesh.util'\n"
+        "assert signal.getsignal(signal.SIGINT) is signal.default_int_handler\n"
+        "print(len(encode(q.vertices, q.faces)))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(box)], capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert int(out.stdout) > 0
 
 
 def test_sigterm_and_ctrl_c_stop_a_stage_with_a_way_on(capsys):

@@ -240,18 +240,20 @@ def test_broken_node_graph_is_a_load_error_past_the_header(tmp_path):
     assert exc.value.reason in ("load_error", "too_many_faces") and str(p) in str(exc.value)
 
 
-def test_primitive_frames_never_share_a_name(tmp_path, monkeypatch):
-    """trimesh names a mesh's extra primitives with a random 24-bit id and does not check it;
-    a repeat lost a primitive (once in a test run). Here every id trimesh draws repeats at
-    first: all primitives must still be there."""
+def test_every_primitive_of_a_many_primitive_gltf_is_loaded(tmp_path, monkeypatch):
+    """No glTF primitive is lost: trimesh up to 5.2.4 named extra primitives' frames with a
+    random 24-bit id and never checked it, so a repeat lost one primitive's geometry (once in
+    a test run). Here each id trimesh may draw repeats at first; all 40 primitives, each its
+    own triangle, must be in the loaded mesh on every trimesh the ranges admit."""
     import random
 
     doc, b = _triangle_doc()
-    doc["meshes"] = [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1}] * 3}]
-    doc["nodes"], doc["scenes"] = [{"mesh": 0}], [{"nodes": [0]}]
+    doc["meshes"] = [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1}] * 40}]
+    doc["nodes"] = [{"mesh": 0, "translation": [3.0 * k, 0.0, 0.0]} for k in range(3)]
+    doc["scenes"] = [{"nodes": [0, 1, 2]}]
     p = tmp_path / "prims.glb"
     _glb(p, doc, b)
-    assert load_mesh(p).faces.shape == (3, 3)
+    assert load_mesh(p).faces.shape == (120, 3)
     real = random.getrandbits
     draws = []
 
@@ -260,8 +262,29 @@ def test_primitive_frames_never_share_a_name(tmp_path, monkeypatch):
         return (12345 + len(draws) // 2) << 100 if k == 128 else real(k)  # the id's bits
 
     monkeypatch.setattr(random, "getrandbits", repeating)
-    assert load_mesh(p).faces.shape == (3, 3)
-    assert len(draws) > 2  # ids were drawn again
+    raw = load_mesh(p)
+    assert raw.faces.shape == (120, 3)
+    # each node's 40 primitives, one triangle each, at that node's offset
+    per_node = np.bincount((raw.vertices[raw.faces[:, 0], 0] // 3).astype(int))
+    assert per_node.tolist() == [40, 40, 40]
+
+
+def test_trimesh_ids_are_patched_only_during_bptdatas_loads(tmp_path):
+    """The guard against repeated ids is bptdata's, not the process's: outside load_mesh,
+    trimesh's own unique_id is in place, also after a load that failed."""
+    own = trimesh.util.unique_id
+    assert own.__module__ == "trimesh.util"
+    with load_mod._fresh_ids():
+        assert trimesh.util.unique_id is not own
+    assert trimesh.util.unique_id is own
+    doc, b = _triangle_doc()
+    doc["nodes"], doc["scenes"] = [{"mesh": 0}], [{"nodes": [0]}]
+    _glb(tmp_path / "one.glb", doc, b)
+    load_mesh(tmp_path / "one.glb")
+    (tmp_path / "bad.glb").write_bytes(b"glTF" + bytes(40))
+    with pytest.raises(LoadError):
+        load_mesh(tmp_path / "bad.glb")
+    assert trimesh.util.unique_id is own
 
 
 def _zip(path, members: dict) -> None:

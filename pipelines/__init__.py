@@ -1,0 +1,1 @@
+"""The ingest presets (``default.toml``, ``reference.toml``), installed as ``bptdata.pipelines``."""
