@@ -17,7 +17,7 @@ from setuptools import Extension, find_packages, setup
 setup(
     packages=[*find_packages(include=["bptdata", "bptdata.*"]), "bptdata.pipelines"],
     package_dir={"bptdata.pipelines": "pipelines"},
-    package_data={"bptdata": ["configs/*.toml"], "bptdata.pipelines": ["*.toml"]},
+    package_data={"bptdata.train": ["configs/*.toml"], "bptdata.pipelines": ["*.toml"]},
     ext_modules=[
         Extension("bptdata._bpt", ["bptdata/_bpt.c"], optional=True),
         Extension(

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from bptdata.codec import HAVE_C, decode, encode
-from bptdata.load import LoadError, load_mesh
+from bptdata.io.load import LoadError, load_mesh
 from bptdata.quantize import preprocess
 
 ROOT = Path(__file__).resolve().parent.parent

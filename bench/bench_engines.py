@@ -58,10 +58,10 @@ def shard_bytes(d: Path) -> dict[str, bytes]:
 
 def run_stage(stage: str, src: Path, out: Path, engine: str, workers: int, points: int) -> dict:
     if stage == "ingest":
-        from bptdata.ingest import ingest
+        from bptdata.ingest.stage import ingest
 
         return ingest([src], out, workers=workers, engine=engine)
-    from bptdata.tokenize_stage import tokenize_dataset
+    from bptdata.tokenize import tokenize_dataset
 
     return tokenize_dataset(
         src, out, num_points=points, workers=workers, engine=engine, shard_rows=8
@@ -78,7 +78,7 @@ def main() -> None:
 
     import ray
 
-    from bptdata.ray_engine import remove_temp_dir, start_local_ray
+    from bptdata.run.ray import remove_temp_dir, start_local_ray
 
     configs = [("local", 1), ("local", 2), ("ray", 1), ("ray", 2)]
     tmp = Path(tempfile.mkdtemp(prefix="bench-engines-"))

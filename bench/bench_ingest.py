@@ -38,7 +38,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bptdata.ingest import ingest
+from bptdata.ingest.stage import ingest
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SRC = ROOT.parent / "shared" / "corpus" / "artist"
@@ -89,8 +89,8 @@ def reference_load(files: list[str]) -> float:
 
 
 def _work(files: list[tuple[str, str]], pipeline: str, taken) -> None:
-    from bptdata.ingest import process_file
-    from bptdata.pipeline import load_pipeline
+    from bptdata.ingest.config import load_pipeline
+    from bptdata.ingest.stage import process_file
 
     cfg = load_pipeline(pipeline)
     while True:
@@ -106,8 +106,8 @@ def _work(files: list[tuple[str, str]], pipeline: str, taken) -> None:
 def loaded_files(srcs: list[Path], pipeline: str) -> list[tuple[str, str]]:
     """The files ingest hands to ``process_file`` (discovered, not rejected on discovery), each
     with its input folder (ingest's checks of the file against it, as it is opened, count)."""
-    from bptdata.ingest import discover
-    from bptdata.pipeline import load_pipeline
+    from bptdata.ingest.config import load_pipeline
+    from bptdata.ingest.stage import discover
 
     cfg = load_pipeline(pipeline)
     roots = [os.path.abspath(s) for s in srcs]

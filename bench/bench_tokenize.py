@@ -32,7 +32,7 @@ CORPUS = ROOT.parent / "shared" / "corpus"
 
 CHILD = r"""
 import json, resource, sys, time
-from bptdata.tokenize_stage import tokenize_dataset
+from bptdata.tokenize import tokenize_dataset
 meshes, out, points, shard_rows, workers = sys.argv[1:6]
 t = time.perf_counter()
 m = tokenize_dataset(meshes, out, max_len=0, num_points=int(points),
@@ -47,14 +47,14 @@ print(json.dumps({"seconds": dt, "kept": m["counts"]["kept"], "self_mb": self_kb
 
 BASELINE = r"""
 import resource
-import bptdata.tokenize_stage
+import bptdata.tokenize
 print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 """
 
 
 def corpus_items(n: int):
     """``n`` (source, quantized mesh) pairs: the artist corpus repeated, or synthetic meshes."""
-    from bptdata.load import load_mesh
+    from bptdata.io.load import load_mesh
     from bptdata.quantize import preprocess
 
     files = sorted((CORPUS / "artist").rglob("*.glb")) if CORPUS.is_dir() else []
@@ -161,8 +161,7 @@ def main():
             [sys.executable, "-c", BASELINE], check=True, capture_output=True, text=True
         )
         print(
-            f"(a process that only imports bptdata.tokenize_stage peaks at "
-            f"{float(base.stdout):.0f} MB)"
+            f"(a process that only imports bptdata.tokenize peaks at {float(base.stdout):.0f} MB)"
         )
         r1, out1 = results[("N", 1)]
         r2, _ = results[("2N", 1)]

@@ -1,7 +1,7 @@
 """Training throughput of the paper-size model on one GPU: tokens/s, peak memory, MFU.
 
 Synthetic tokens and points (no dataset needed), bf16 autocast, fused AdamW, the same
-forward/backward/step as ``bptdata.train``. Also times KV-cache decoding (the sampler's loop
+forward/backward/step as ``bptdata.train.loop``. Also times KV-cache decoding (the sampler's loop
 without the grammar). Run on the GPU machine:
 
     python bench/gpu_train.py                          # paper config, batch 2 x 9600 tokens
@@ -22,8 +22,8 @@ import time
 
 import torch
 
-from bptdata.model import BOS, MeshTransformer
-from bptdata.train import load_config
+from bptdata.train.loop import load_config
+from bptdata.train.model import BOS, MeshTransformer
 
 PEAK_BF16_TFLOPS = {
     "H100": 989.4,

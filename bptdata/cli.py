@@ -117,7 +117,7 @@ def encode(files, tokens_out):
       bptdata encode chair.glb --tokens chair.npy
     """
     from .codec import encode as bpt_encode
-    from .load import LoadError, load_mesh
+    from .io.load import LoadError, load_mesh
     from .quantize import preprocess
 
     failed = 0
@@ -232,8 +232,8 @@ def tokenize(meshes_dir, out, max_len, num_points, workers, engine, address, sha
       bptdata tokenize data/meshes --out data/train --max-len 9600 --workers 4
     """
     from .dataset import DatasetError
-    from .engine import EngineError
-    from .tokenize_stage import TokenizeError, summary, tokenize_dataset
+    from .run.engine import EngineError
+    from .tokenize import TokenizeError, summary, tokenize_dataset
 
     with resumable("tokenize"):
         try:
@@ -275,10 +275,10 @@ def ingest(sources, out, pipeline, workers, engine, address):
       bptdata ingest assets/ --out data/meshes-ref --pipeline reference
     """
     from .dataset import DatasetError, arrow_without_pandas
-    from .engine import EngineError
-    from .ingest import ingest as run_ingest
-    from .ingest import summary_table
-    from .pipeline import PipelineError
+    from .ingest.config import PipelineError
+    from .ingest.stage import ingest as run_ingest
+    from .ingest.stage import summary_table
+    from .run.engine import EngineError
 
     arrow_without_pandas()  # this process is the command's: no pandas needed
     with resumable("ingest"):
@@ -330,7 +330,7 @@ def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed, worker
       bptdata stats data/train --report report/    # then open report/index.html
     """
     from .dataset import DatasetError
-    from .stats import compute_stats, render_terminal, to_json
+    from .stats.compute import compute_stats, render_terminal, to_json
 
     try:
         result = compute_stats(
@@ -345,7 +345,7 @@ def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed, worker
         raise click.ClickException(str(exc)) from exc
     index = None
     if report_dir:
-        from .report import write_report
+        from .stats.report import write_report
 
         index = write_report(result, report_dir)
     click.echo(to_json(result) if as_json else render_terminal(result), nl=not as_json)
@@ -431,7 +431,7 @@ def train(data, out, config, max_steps, resume, device):
     import os
 
     from .dataset import DatasetError
-    from .train import train as run_train
+    from .train.loop import train as run_train
 
     try:
         r = run_train(data, out, config=config, max_steps=max_steps, resume=resume, device=device)
@@ -470,7 +470,7 @@ def sample(run, inputs, out, temperature, top_k, top_p, max_tokens, seed, step, 
     Example:
       bptdata sample runs/tiny --input chair.glb --input scan.npy --out samples/
     """
-    from .sample import sample as run_sample
+    from .train.sampler import sample as run_sample
 
     try:
         rows = run_sample(
@@ -508,7 +508,7 @@ def eval_cmd(generated_dir, reference_dir, num_points, seed, as_json):
     """
     import json
 
-    from .evaluate import evaluate
+    from .train.eval import evaluate
 
     res = evaluate(generated_dir, reference_dir, num_points=num_points, seed=seed)
     click.echo(f"{'name':<40} {'chamfer':>9} {'hausdorff':>9}")

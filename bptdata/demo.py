@@ -517,7 +517,7 @@ def _need(module: str, hint: str):
 
 def _max_len_for(config: str) -> int:
     """Longest token stream the model of ``config`` trains on (BOS and EOS take two places)."""
-    train = _need("train", "training needs the train extra: pip install 'bptdata[train]'")
+    train = _need("train.loop", "training needs the train extra: pip install 'bptdata[train]'")
     mcfg, _ = train.load_config(config)
     return int(mcfg.block_size) - 2
 
@@ -629,7 +629,7 @@ def run_demo(
         )
 
     def ingest_stage():
-        ingest = _need("ingest", "bptdata ingest is not in this version")
+        ingest = _need("ingest.stage", "bptdata ingest is not in this version")
         m = ingest.ingest([corpus_dir], meshes, workers=workers, engine=engine, address=address)
         c = m["counts"]
         reasons = ", ".join(f"{k} {v}" for k, v in c["reasons"].items())
@@ -639,7 +639,7 @@ def run_demo(
         )
 
     def tokenize_stage():
-        from .tokenize_stage import tokenize_dataset
+        from .tokenize import tokenize_dataset
 
         try:
             max_len = _max_len_for(DEMO_CONFIG)
@@ -661,14 +661,14 @@ def run_demo(
         )
 
     def stats_stage(dataset: Path, report: Path):
-        stats = _need("stats", "bptdata stats is not in this version")
-        reporting = _need("report", "the stats HTML report is not in this version")
+        stats = _need("stats.compute", "bptdata stats is not in this version")
+        reporting = _need("stats.report", "the stats HTML report is not in this version")
         result = stats.compute_stats(dataset, samples=12, seed=seed)
         index = reporting.write_report(result, report)
         return report, f"report {index}"
 
     def train_stage():
-        train = _need("train", "training needs the train extra: pip install 'bptdata[train]'")
+        train = _need("train.loop", "training needs the train extra: pip install 'bptdata[train]'")
         config = _demo_config(train)
         r = train.train(
             train_dir,
@@ -683,7 +683,9 @@ def run_demo(
         return run_dir, f"{r['step']} steps, loss {first:.2f} -> {last:.2f}, {r['checkpoint']}"
 
     def sample_stage():
-        sampling = _need("sample", "sampling needs the train extra: pip install 'bptdata[train]'")
+        sampling = _need(
+            "train.sampler", "sampling needs the train extra: pip install 'bptdata[train]'"
+        )
         inputs = [corpus_dir / p for p in state["corpus"].artist[:samples]]
         rows = sampling.sample(
             run_dir,
@@ -698,7 +700,7 @@ def run_demo(
         return samples_dir, f"{len(ok)} of {len(rows)} sampled meshes decoded (faces: {faces})"
 
     def eval_stage():
-        evaluate = _need("evaluate", "bptdata eval is not in this version")
+        evaluate = _need("train.eval", "bptdata eval is not in this version")
         ref = out / "samples-reference"
         ref.mkdir(exist_ok=True)
         for p in state["corpus"].artist[:samples]:

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 from bptdata.cli import main
 from bptdata.codec import encode, face_set, mesh_triangles
 from bptdata.constants import DEFAULT_VOCAB
-from bptdata.load import load_mesh
+from bptdata.io.load import load_mesh
 from bptdata.quantize import discretize, preprocess
 
 

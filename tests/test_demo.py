@@ -9,7 +9,7 @@ import pytest
 import trimesh
 
 from bptdata.demo import BUILDERS, generate_corpus, lattice_surface, noisy_scan
-from bptdata.load import LoadError, load_mesh
+from bptdata.io.load import LoadError, load_mesh
 from bptdata.quantize import preprocess
 
 
@@ -98,7 +98,7 @@ def test_same_seed_same_bytes_other_seed_other_shapes(tmp_path, corpus):
 
 def test_ingest_default_preset_sorts_the_demo_corpus(corpus, tmp_path):
     """Every artist-like asset kept, every scan-like and broken file rejected, the copy deduped."""
-    ingest = pytest.importorskip("bptdata.ingest")
+    ingest = pytest.importorskip("bptdata.ingest.stage")
     import pyarrow.parquet as pq
 
     from bptdata.dataset import iter_records

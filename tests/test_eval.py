@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from bptdata.evaluate import chamfer_hausdorff, evaluate
+from bptdata.train.eval import chamfer_hausdorff, evaluate
 
 sys.path.insert(0, str(Path(__file__).parent))
 from train_helpers import small_meshes, write_meshes  # noqa: E402

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from bptdata import filters
-from bptdata.filters import RULES, apply_filters
-from bptdata.load import load_mesh
+from bptdata.ingest.config import FilterConfig
+from bptdata.ingest.filters import RULES, apply_filters
+from bptdata.ingest import filters
+from bptdata.io.load import load_mesh
 from bptdata.metrics import measure
-from bptdata.pipeline import FilterConfig
 from bptdata.quantize import preprocess
 
 from .conftest import CORPUS, corpus_labels, need_shared

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bptdata.codec import decode, encode, face_set, mesh_triangles
-from bptdata.load import load_mesh
+from bptdata.io.load import load_mesh
 from bptdata.quantize import preprocess
 
 from .conftest import CORPUS, GOLDEN, golden_paths, need_shared

@@ -9,7 +9,7 @@ import pytest
 from click.testing import CliRunner
 
 from bptdata.cli import main
-from bptdata.pipeline import Pipeline, PipelineError, load_pipeline, preset_names
+from bptdata.ingest.config import Pipeline, PipelineError, load_pipeline, preset_names
 
 
 def test_presets():
@@ -27,7 +27,7 @@ def test_presets():
 
 
 def test_every_key_of_the_presets_is_commented():
-    from bptdata.pipeline import find_pipeline
+    from bptdata.ingest.config import find_pipeline
 
     for name in ["default", "reference"]:
         lines = find_pipeline(name).read_text().splitlines()
@@ -106,7 +106,7 @@ def test_single_files_as_sources(tmp_path):
     import trimesh
 
     from bptdata.dataset import iter_records
-    from bptdata.ingest import ingest
+    from bptdata.ingest.stage import ingest
 
     trimesh.creation.box().export(tmp_path / "a.obj")
     trimesh.creation.icosphere(subdivisions=1).export(tmp_path / "b.ply")

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from bptdata.dataset import DatasetError, iter_records, read_rejects
-from bptdata.ingest import ingest
+from bptdata.ingest.stage import ingest
 
 from .conftest import CORPUS, ROOT, need_shared
 
@@ -44,7 +44,7 @@ def small_input(tmp_path_factory):
 
 def run_in_order(monkeypatch, order: list[int]) -> None:
     """Make ingest run its units in ``order`` (unit indices), whatever the worker count."""
-    import bptdata.ingest as I
+    import bptdata.ingest.stage as I
 
     monkeypatch.setattr(
         I,
@@ -112,7 +112,7 @@ def test_sigkill_midway_then_resume(small_input, tmp_path):
     src, pipe, reference = small_input
     out = tmp_path / "killed"
     code = (
-        "import sys; from bptdata.ingest import ingest; "
+        "import sys; from bptdata.ingest.stage import ingest; "
         "ingest([sys.argv[1]], sys.argv[2], sys.argv[3], workers=1)"
     )
     proc = subprocess.Popen(
@@ -180,8 +180,8 @@ def test_two_roots_holding_the_same_paths(tmp_path):
     import trimesh
 
     from bptdata.quantize import preprocess
-    from bptdata.report import find_reject_geometry
-    from bptdata.tokenize_stage import tokenize_dataset
+    from bptdata.stats.report import find_reject_geometry
+    from bptdata.tokenize import tokenize_dataset
 
     x, y = trimesh.creation.box(extents=[1, 2, 3]), trimesh.creation.icosphere(1)
     z = trimesh.creation.torus(1.0, 0.35, 24, 12)
@@ -219,8 +219,8 @@ def test_two_roots_holding_the_same_paths(tmp_path):
     rows = [(r["source"], r["root"]) for r in iter_records(train, ["source", "root"])]
     assert rows == [("a.obj", 0), ("b.obj", 0), ("c.obj", 1)]
     # the report's captions say which input a sample is from
-    from bptdata.report import write_report
-    from bptdata.stats import compute_stats
+    from bptdata.stats.compute import compute_stats
+    from bptdata.stats.report import write_report
 
     page = write_report(compute_stats(out, compare=False), tmp_path / "report").read_text()
     assert "c.obj (input 1)<br>" in page and "a.obj (input 1)<br>dedup: " in page
@@ -237,7 +237,7 @@ def test_rewrites_ahead_of_the_commit_give_the_same_bytes(tmp_path, monkeypatch)
     """
     import trimesh
 
-    import bptdata.ingest as I
+    import bptdata.ingest.stage as I
 
     src = tmp_path / "in"
     src.mkdir()
@@ -300,7 +300,7 @@ def test_a_child_drops_copies_that_finished_units_below_hold(tmp_path, monkeypat
     """
     import trimesh
 
-    import bptdata.ingest as I
+    import bptdata.ingest.stage as I
 
     src = tmp_path / "in"
     src.mkdir()
@@ -363,7 +363,7 @@ def test_units_run_in_index_order_and_big_ones_first(tmp_path):
     bytes first, largest first, then the others in index order (a discovery reject reads
     nothing)."""
     from bptdata.dataset import Unit
-    from bptdata.ingest import _schedule
+    from bptdata.ingest.stage import _schedule
 
     units = []
     for i, kb in enumerate([10, 10, 60, 10, 20, 10, 100, 10]):
@@ -385,7 +385,7 @@ def test_rows_that_grow_before_a_rewrite_starts_are_rewritten_once(tmp_path, mon
     units finish: the queued rewrite takes all their rows at once (two rewrites, not four)."""
     import threading
 
-    import bptdata.ingest as I
+    import bptdata.ingest.stage as I
 
     calls, gate = [], threading.Event()
 
@@ -420,7 +420,7 @@ def test_rows_that_grow_before_a_rewrite_starts_are_rewritten_once(tmp_path, mon
 
 def test_timings_of_a_slow_rewrite_ahead_add_up(tmp_path, monkeypatch):
     """A rewrite ahead that runs past the units: its CPU counted once, in ``commit``."""
-    import bptdata.ingest as I
+    import bptdata.ingest.stage as I
 
     src = tmp_path / "in"
     src.mkdir()
@@ -454,7 +454,7 @@ def test_timings_of_a_slow_rewrite_ahead_add_up(tmp_path, monkeypatch):
 def test_rewrites_ahead_are_capped_while_lower_units_run(tmp_path, monkeypatch):
     """Unit 9's rows grow four times while unit 1 (below it) still runs: two rewrites ahead,
     then one when unit 1 is done, with all four rows."""
-    import bptdata.ingest as I
+    import bptdata.ingest.stage as I
 
     calls = []
 
@@ -479,8 +479,8 @@ def test_rewrites_ahead_are_capped_while_lower_units_run(tmp_path, monkeypatch):
 def test_rewrites_ahead_hold_off_forks_and_count_their_cpu(tmp_path, monkeypatch):
     import threading
 
-    import bptdata.ingest as I
-    from bptdata import sandbox as S
+    import bptdata.ingest.stage as I
+    from bptdata.run import sandbox as S
 
     held = []
 

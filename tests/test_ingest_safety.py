@@ -16,9 +16,9 @@ import numpy as np
 import trimesh
 
 from bptdata.dataset import iter_records, read_rejects
-from bptdata.ingest import ingest
-from bptdata.pipeline import load_pipeline
-from bptdata.sandbox import Sandbox
+from bptdata.ingest.config import load_pipeline
+from bptdata.ingest.stage import ingest
+from bptdata.run.sandbox import Sandbox
 
 from .conftest import CORPUS, ROOT, need_shared
 
@@ -81,7 +81,7 @@ AUDIT = textwrap.dedent(
             os.write(log, (str(os.getpid()) + "\\t" + os.path.abspath(path) + "\\n").encode())
 
     sys.addaudithook(hook)  # inherited by the forked sandbox children
-    from bptdata.ingest import ingest
+    from bptdata.ingest.stage import ingest
     roots = sys.argv[1].split(os.pathsep)
     ingest(roots, sys.argv[2], "default", workers=2)
     """
@@ -259,7 +259,7 @@ def test_pipe_ends_close_under_the_fork_lock(monkeypatch):
     import threading
     from multiprocessing.connection import Connection
 
-    from bptdata import sandbox as S
+    from bptdata.run import sandbox as S
 
     held = []
     real_close = Connection.close
@@ -301,7 +301,7 @@ def test_sandbox_memory_limit():
 
 def _greedy_on_huge(path, cfg, root=None):
     """A per-file step that wants 32 GiB for one input (a real allocation under RLIMIT_AS)."""
-    from bptdata.ingest import process_file
+    from bptdata.ingest.stage import process_file
 
     if "huge" in os.path.basename(path):
         np.ones((4096, 1024, 1024))
@@ -310,7 +310,7 @@ def _greedy_on_huge(path, cfg, root=None):
 
 def test_memory_exhaustion_costs_one_file(tmp_path):
     from bptdata.dataset import Unit
-    from bptdata.ingest import ingest_unit
+    from bptdata.ingest.stage import ingest_unit
 
     root = tmp_path / "in"
     root.mkdir()
@@ -328,7 +328,7 @@ def test_memory_exhaustion_costs_one_file(tmp_path):
 
 def _abort_on_bad(path, cfg, root=None):
     """A per-file step whose native code dies on one input (a real SIGABRT in the child)."""
-    from bptdata.ingest import process_file
+    from bptdata.ingest.stage import process_file
 
     if "bad" in os.path.basename(path):
         os.abort()
@@ -337,8 +337,8 @@ def _abort_on_bad(path, cfg, root=None):
 
 def test_native_crash_costs_one_file(tmp_path):
     from bptdata.dataset import Unit
-    from bptdata.ingest import ingest_unit
-    from bptdata.pipeline import load_pipeline
+    from bptdata.ingest.config import load_pipeline
+    from bptdata.ingest.stage import ingest_unit
 
     root = tmp_path / "in"
     root.mkdir()
@@ -355,7 +355,7 @@ def test_sandbox_child_exits_with_its_parent(tmp_path):
     code = textwrap.dedent(
         """
         import os, sys, time
-        from bptdata.sandbox import Sandbox
+        from bptdata.run.sandbox import Sandbox
         box = Sandbox()
         print(box.call(os.getpid, (), 30).value, flush=True)
         time.sleep(60)
@@ -398,11 +398,11 @@ def test_ctrl_c_stops_units_in_flight(tmp_path):
     code = textwrap.dedent(
         f"""
         import os, sys, time
-        from bptdata import ingest as I
+        from bptdata.ingest import stage as I
         from bptdata.dataset import Unit
-        from bptdata.engine import run_units
-        from bptdata.pipeline import load_pipeline
-        from bptdata.sandbox import close_pool
+        from bptdata.run.engine import run_units
+        from bptdata.ingest.config import load_pipeline
+        from bptdata.run.sandbox import close_pool
         from tests.test_ingest_safety import _sleep_then_process
 
         cfg = load_pipeline()
@@ -441,7 +441,7 @@ def test_ctrl_c_stops_units_in_flight(tmp_path):
 
 def _sleep_then_process(path, cfg, root=None):
     """A per-file step that takes a minute (run in a sandbox child)."""
-    from bptdata.ingest import process_file
+    from bptdata.ingest.stage import process_file
 
     time.sleep(60)
     return process_file(path, cfg, root)
@@ -469,10 +469,10 @@ def test_memory_limit_costs_files_not_the_run(tmp_path):
 
 def test_a_slow_unit_write_is_not_a_timeout(tmp_path, monkeypatch):
     """load.timeout_s is a budget per file; writing the unit may take longer (up to
-    bptdata.ingest.write_timeout)."""
-    from bptdata import ingest as I
+    bptdata.ingest.stage.write_timeout)."""
     from bptdata.dataset import Unit
-    from bptdata.sandbox import close_pool
+    from bptdata.ingest import stage as I
+    from bptdata.run.sandbox import close_pool
 
     root = tmp_path / "in"
     root.mkdir()
@@ -549,7 +549,7 @@ def test_child_output_follows_the_parents_streams(tmp_path):
     redirected = _run_py(
         f"""
         import sys
-        from bptdata.sandbox import Sandbox
+        from bptdata.run.sandbox import Sandbox
         sys.stdout = open({str(log)!r}, "w")
         Sandbox().call(print, ("from the child",), 30)
         # there when the call returns, not when the child exits (which the parent's exit
@@ -565,7 +565,7 @@ def test_child_output_follows_the_parents_streams(tmp_path):
             sys.executable,
             "-c",
             f"f = open({str(other)!r}, 'w')\n"
-            "from bptdata.sandbox import Sandbox\n"
+            "from bptdata.run.sandbox import Sandbox\n"
             "Sandbox().call(print, ('from the child',), 30)\n"
             "f.write('parent\\n'); f.close()\n",
         ],
@@ -581,7 +581,7 @@ def test_child_output_follows_the_parents_streams(tmp_path):
     assert other.read_text() == "parent\n"
     encoded = _run_py(
         """
-        from bptdata.sandbox import Sandbox
+        from bptdata.run.sandbox import Sandbox
         out = Sandbox().call(print, ("caf\\u00e9",), 30)
         assert out.status == "ok", out
         """,
@@ -595,7 +595,7 @@ def test_child_output_follows_the_parents_streams(tmp_path):
 
 
 def test_address_space_survives_a_stale_descriptor():
-    from bptdata import sandbox as S
+    from bptdata.run import sandbox as S
 
     assert S._address_space() > 10 << 20
     os.close(S._STATM[1])
@@ -607,9 +607,9 @@ def test_a_childs_start_is_not_a_files_timeout(tmp_path, monkeypatch):
     """The child's start-up (forking, importing its native modules) happens before the first
     file's clock starts: a child whose imports take 1 s still processes a file under a 0.5 s
     timeout_s."""
-    from bptdata import ingest as I
     from bptdata.dataset import Unit
-    from bptdata.sandbox import close_pool
+    from bptdata.ingest import stage as I
+    from bptdata.run.sandbox import close_pool
 
     (tmp_path / "slow_native_module.py").write_text("import time\ntime.sleep(1.0)\n")
     monkeypatch.syspath_prepend(str(tmp_path))
@@ -634,7 +634,7 @@ def test_a_child_start_waits_for_a_no_forks_block():
     could inherit the allocator's locks taken, and hang."""
     import threading
 
-    from bptdata import sandbox as S
+    from bptdata.run import sandbox as S
 
     inside, release = threading.Event(), threading.Event()
 
@@ -664,7 +664,7 @@ def test_the_fork_lock_is_reentrant():
     import multiprocessing as mp
     import threading
 
-    from bptdata import sandbox as S
+    from bptdata.run import sandbox as S
 
     a, b = mp.Pipe()
     done = threading.Event()
@@ -688,7 +688,7 @@ def test_a_file_replaced_since_it_was_listed_is_checked_again(tmp_path):
     emptied one ``empty_file``; a symlink inside the root still loads."""
     import stat as stat_mod
 
-    from bptdata.ingest import process_file
+    from bptdata.ingest.stage import process_file
 
     root = tmp_path / "in"
     root.mkdir()
@@ -712,8 +712,8 @@ def test_a_file_replaced_since_it_was_listed_is_checked_again(tmp_path):
     code = textwrap.dedent(  # and the file outside was never opened (an audit hook sees)
         f"""
         import os, sys
-        from bptdata.ingest import process_file
-        from bptdata.pipeline import load_pipeline
+        from bptdata.ingest.stage import process_file
+        from bptdata.ingest.config import load_pipeline
         opened = []
         sys.addaudithook(lambda e, a: e == "open" and opened.append(str(a[0])))
         res = process_file({str(root / "swapped.obj")!r}, load_pipeline(), {str(root)!r})

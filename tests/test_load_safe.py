@@ -1,4 +1,4 @@
-"""The safe resolver, header prechecks and array checks of bptdata.load."""
+"""The safe resolver, header prechecks and array checks of bptdata.io.load."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from bptdata import load as load_mod
-from bptdata.load import (
+from bptdata.io import load as load_mod
+from bptdata.io.load import (
     LoadError,
     SafeResolver,
     UnsafeReference,

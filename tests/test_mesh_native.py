@@ -160,7 +160,7 @@ def test_input_the_c_path_does_not_take_goes_to_numpy():
 
 @needs_c
 def test_whole_corpus_matches():
-    from bptdata.load import load_mesh
+    from bptdata.io.load import load_mesh
 
     need_shared()
     n = 0
@@ -184,7 +184,7 @@ def test_whole_corpus_matches():
 
 # ---------------------------------------------------------------- the glTF header index
 
-READ = {  # the fields bptdata.load._gltf_faces reads, by object kind
+READ = {  # the fields bptdata.io.load._gltf_faces reads, by object kind
     "top": {"accessors": "accessor", "meshes": "mesh", "nodes": "node", "scenes": "scene"},
     "accessor": {"count": "int"},
     "mesh": {"primitives": "primitive"},

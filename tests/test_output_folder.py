@@ -9,7 +9,7 @@ import pytest
 import trimesh
 
 from bptdata.dataset import DatasetError, claim_output
-from bptdata.ingest import ingest
+from bptdata.ingest.stage import ingest
 
 
 @pytest.fixture
@@ -120,7 +120,7 @@ def test_a_fingerprint_that_is_not_an_object_is_unreadable(src, tmp_path):
 
 
 def test_tokenize_never_writes_into_its_meshes_dataset(src, tmp_path):
-    from bptdata.tokenize_stage import TokenizeError, tokenize_dataset
+    from bptdata.tokenize import TokenizeError, tokenize_dataset
 
     meshes = tmp_path / "meshes"
     ingest([src], meshes)

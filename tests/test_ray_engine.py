@@ -15,8 +15,8 @@ import trimesh
 
 from bptdata.codec import encode
 from bptdata.dataset import Unit, UnitResult, finalize, prepare_output, write_unit
-from bptdata.engine import run_units
 from bptdata.quantize import preprocess
+from bptdata.run.engine import run_units
 from bptdata.schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
 
 ray = pytest.importorskip("ray")
@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 @pytest.fixture(scope="session")
 def ray_session():
     """One local Ray instance for the whole test session (start-up takes seconds)."""
-    from bptdata.ray_engine import remove_temp_dir, start_local_ray
+    from bptdata.run.ray import remove_temp_dir, start_local_ray
 
     if ray.is_initialized():
         yield ray.get_runtime_context().gcs_address
@@ -103,7 +103,7 @@ def _hang() -> None:
 
 def sandboxed_unit(unit: Unit) -> dict:
     """What ingest does per file inside a task: a supervised child that may crash or hang."""
-    from bptdata.sandbox import get_sandbox
+    from bptdata.run.sandbox import get_sandbox
 
     box = get_sandbox()
     fns = {"abort": _abort, "hang": _hang, "ok": int}
@@ -157,7 +157,7 @@ def test_ray_unit_error_keeps_its_type_and_message(tmp_path, ray_session):
 
 
 def test_ray_address_while_connected_is_refused(ray_session):
-    from bptdata.ray_engine import run_units_ray
+    from bptdata.run.ray import run_units_ray
 
     with pytest.raises(RuntimeError, match="already connected"):
         list(run_units_ray(tiny_unit, [], (), workers=1, address="127.0.0.1:1"))
@@ -168,7 +168,7 @@ _SCRIPT = textwrap.dedent(
     import os, sys, json, glob
     sys.path.insert(0, {root!r})
     import ray
-    from bptdata.engine import run_units
+    from bptdata.run.engine import run_units
     from bptdata.dataset import Unit, prepare_output, finalize
     from tests.test_ray_engine import tiny_unit
     out, address = sys.argv[1], (sys.argv[2] if len(sys.argv) > 2 else None)
@@ -217,7 +217,7 @@ def _dataset_files(d: Path) -> dict[str, bytes]:
 
 
 def test_tokenize_ray_equals_local(tmp_path, ray_session):
-    from bptdata.tokenize_stage import tokenize_dataset
+    from bptdata.tokenize import tokenize_dataset
 
     from .mesh_fixtures import synthetic_dataset
 
@@ -259,8 +259,8 @@ def _corpus_subset(dst: Path) -> Path:
 
 @pytest.mark.slow
 def test_ingest_and_tokenize_ray_equal_local_on_a_corpus_subset(tmp_path, ray_session):
-    ingest = pytest.importorskip("bptdata.ingest")
-    from bptdata.tokenize_stage import tokenize_dataset
+    ingest = pytest.importorskip("bptdata.ingest.stage")
+    from bptdata.tokenize import tokenize_dataset
 
     src = _corpus_subset(tmp_path / "src")
     local = ingest.ingest([src], tmp_path / "m-local", workers=2)
@@ -288,7 +288,7 @@ def test_ray_joins_a_cluster_started_with_ray_start(tmp_path, ray_session):
     import tempfile
     import time
 
-    from bptdata.ray_engine import remove_temp_dir
+    from bptdata.run.ray import remove_temp_dir
 
     run_tiny(tmp_path / "local", "local", 1)
     env = {k: v for k, v in os.environ.items() if k != "RAY_AUTH_MODE"}
@@ -333,7 +333,7 @@ def test_ray_joins_a_cluster_started_with_ray_start(tmp_path, ray_session):
 
 def test_a_crashing_or_hanging_file_costs_one_file_under_ray(ray_session):
     """Ingest's sandbox child works inside a Ray task: abort -> crashed, hang -> timeout."""
-    from bptdata.ray_engine import run_units_ray
+    from bptdata.run.ray import run_units_ray
 
     units = [Unit(0, ["ok", "abort", "ok"]), Unit(1, ["hang", "ok"])]
     got = {u.index: m for u, m in run_units_ray(sandboxed_unit, units, (), workers=2)}
@@ -347,7 +347,7 @@ def test_ray_keeps_the_commands_sigterm_handler():
     code = textwrap.dedent(
         """
         import signal, ray
-        from bptdata.ray_engine import remove_temp_dir, start_local_ray
+        from bptdata.run.ray import remove_temp_dir, start_local_ray
         def mine(signum, frame):
             raise KeyboardInterrupt
         signal.signal(signal.SIGTERM, mine)

@@ -7,7 +7,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from bptdata.dataset import iter_records, shard_paths
-from bptdata.tokenize_stage import tokenize_dataset
+from bptdata.tokenize import tokenize_dataset
 
 from .mesh_fixtures import synthetic_dataset
 

@@ -13,11 +13,11 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from bptdata.codec import decode, encode, face_set, mesh_triangles  # noqa: E402
-from bptdata.evaluate import evaluate  # noqa: E402
-from bptdata.model import EOS, ModelConfig  # noqa: E402
 from bptdata.quantize import preprocess  # noqa: E402
-from bptdata.sample import Grammar, generate, input_points, sample  # noqa: E402
-from bptdata.train import train  # noqa: E402
+from bptdata.train.eval import evaluate  # noqa: E402
+from bptdata.train.loop import train  # noqa: E402
+from bptdata.train.model import EOS, ModelConfig  # noqa: E402
+from bptdata.train.sampler import Grammar, generate, input_points, sample  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from train_helpers import (  # noqa: E402

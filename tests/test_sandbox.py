@@ -10,7 +10,7 @@ import textwrap
 import threading
 import time
 
-from bptdata.sandbox import Sandbox, SandboxPool
+from bptdata.run.sandbox import Sandbox, SandboxPool
 
 from .conftest import ROOT
 
@@ -29,7 +29,7 @@ def test_a_child_dies_with_its_killed_parent(tmp_path):
     script = textwrap.dedent(
         """
         import os, sys, time
-        from bptdata.sandbox import Sandbox
+        from bptdata.run.sandbox import Sandbox
         box = Sandbox()
         box._start()
         print(box._proc.pid, flush=True)
@@ -85,7 +85,7 @@ def test_a_child_of_a_finished_thread_is_replaced_before_the_next_call():
 def test_sigterm_to_a_child_costs_its_call_not_the_run():
     """The CLI turns SIGTERM into an exception (bptdata.cli.resumable); a child must not
     inherit that: killed, its call is ``crashed`` and the next call gets a fresh child."""
-    from bptdata.sandbox import Sandbox
+    from bptdata.run.sandbox import Sandbox
 
     def stop(signum, frame):
         raise KeyboardInterrupt
@@ -116,7 +116,7 @@ def test_engine_worker_processes_die_with_their_parent():
     """tokenize's worker processes (the local engine's pool) were left running after a
     SIGKILL of the run, writing into a folder a resumed run then held."""
     from bptdata.dataset import Unit
-    from bptdata.engine import run_units
+    from bptdata.run.engine import run_units
 
     got = run_units(_death_signal, [Unit(0, [0]), Unit(1, [1])], workers=2)
     assert [m["signal"] for m in got] == [signal.SIGKILL, signal.SIGKILL]

@@ -28,7 +28,7 @@ from bptdata.dataset import (
 from bptdata.points import sample_surface, uid_seed
 from bptdata.quantize import Quantized
 from bptdata.schema import TRAIN_FIELDS
-from bptdata.tokenize_stage import TRAIN_SCHEMA, TokenizeError, tokenize_dataset
+from bptdata.tokenize import TRAIN_SCHEMA, TokenizeError, tokenize_dataset
 
 from .mesh_fixtures import synthetic_dataset, synthetic_meshes, write_meshes_dataset
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from bptdata.dataset import iter_records, read_rejects
-from bptdata.load import load_mesh
+from bptdata.io.load import load_mesh
 from bptdata.quantize import preprocess
-from bptdata.tokenize_stage import tokenize_dataset
+from bptdata.tokenize import tokenize_dataset
 
 from .conftest import CORPUS, GOLDEN, golden_paths, need_shared
 from .mesh_fixtures import write_meshes_dataset
@@ -50,11 +50,11 @@ def test_golden_tokens_through_tokenize(tmp_path):
 def test_golden_tokens_from_ingest_to_tokenize(tmp_path):
     """``bptdata ingest`` (reference preset) then ``bptdata tokenize --max-len 0``."""
     need_shared()
-    if importlib.util.find_spec("bptdata.ingest") is None:
+    if importlib.util.find_spec("bptdata.ingest.stage") is None:
         pytest.skip(
-            "bptdata.ingest (issue 3) is not in this checkout yet: ingest end-to-end skipped"
+            "bptdata.ingest.stage (issue 3) is not in this checkout yet: ingest end-to-end skipped"
         )
-    from bptdata.ingest import ingest
+    from bptdata.ingest.stage import ingest
 
     ingest([CORPUS / "artist"], tmp_path / "meshes", pipeline="reference", workers=2)
     m = tokenize_dataset(tmp_path / "meshes", tmp_path / "train", max_len=0, num_points=64)

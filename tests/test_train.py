@@ -17,9 +17,8 @@ from torch.utils.data import DataLoader  # noqa: E402
 
 from bptdata.codec import decode, triangles_to_mesh  # noqa: E402
 from bptdata.dataset import iter_records  # noqa: E402
-from bptdata.model import BOS, EOS, IGNORE, PAD  # noqa: E402
 from bptdata.quantize import dequantize  # noqa: E402
-from bptdata.train import (  # noqa: E402
+from bptdata.train.loop import (  # noqa: E402
     TokenStream,
     TrainConfig,
     augment_scale,
@@ -28,6 +27,7 @@ from bptdata.train import (  # noqa: E402
     lr_at,
     train,
 )
+from bptdata.train.model import BOS, EOS, IGNORE, PAD  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from train_helpers import (  # noqa: E402
@@ -208,7 +208,7 @@ def test_rows_too_long_for_the_context_fail_instead_of_spinning(data):
 
 
 def test_non_finite_steps_are_skipped(data, tmp_path, monkeypatch):
-    import bptdata.train as tr
+    import bptdata.train.loop as tr
 
     real = tr.MeshTransformer.forward
     calls = {"n": 0}

@@ -15,8 +15,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from .load import load_mesh
-from .quantize import normalize
+from ..io.load import load_mesh
+from ..quantize import normalize
 
 #: file types a reference may have (the first match by stem wins, in this order)
 MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off", ".npy")

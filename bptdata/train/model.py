@@ -21,7 +21,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import torch.utils.checkpoint
 
-from .constants import VOCAB_SIZE
+from ..constants import VOCAB_SIZE
 
 EOS = VOCAB_SIZE  # 5120, as in DESIGN.md section 3
 BOS = VOCAB_SIZE + 1

@@ -30,7 +30,7 @@ def preset_dir() -> Path:
     try:
         return Path(str(resources.files("bptdata.pipelines")))
     except ModuleNotFoundError:
-        return Path(__file__).resolve().parent.parent / "pipelines"
+        return Path(__file__).resolve().parents[2] / "pipelines"
 
 
 #: file extensions handed to trimesh (lower case; compressed archives included)

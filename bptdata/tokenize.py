@@ -47,8 +47,8 @@ from .dataset import (
     read_rows,
     write_unit,
 )
-from .engine import run_units
 from .points import NoSurface, sample_surface, uid_seed
+from .run.engine import run_units
 from .schema import (
     TRAIN_FIELDS,
     TRIPLE_F16,

@@ -14,7 +14,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolE
 
 from tqdm import tqdm
 
-from .dataset import Unit
+from ..dataset import Unit
 from .sandbox import die_with_parent
 
 ENGINES = ("local", "ray")
@@ -59,7 +59,7 @@ def run_units(
     results: dict[int, dict] = {}
     try:
         if engine == "ray":
-            from .ray_engine import run_units_ray
+            from .ray import run_units_ray
 
             for u, marker in run_units_ray(fn, units, args, workers=workers, address=address):
                 results[u.index] = marker

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-from .pipeline import FilterConfig
+from .config import FilterConfig
 
 
 def _lt(x: float, t: float) -> bool:

@@ -21,10 +21,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from . import tokenizers as tk
-from .codec import encode
-from .dataset import REJECTS, DatasetError, load_manifest, shard_paths
-from .schema import column_to_arrays
+from .. import tokenizers as tk
+from ..codec import encode
+from ..dataset import REJECTS, DatasetError, load_manifest, shard_paths
+from ..schema import column_to_arrays
 
 #: token budgets whose share of meshes is reported: the paper's 4k/8k windows, its 9600 context,
 #: and 16k

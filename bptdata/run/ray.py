@@ -22,7 +22,7 @@ import tempfile
 import threading
 from collections.abc import Callable, Iterator, Sequence
 
-from .dataset import Unit
+from ..dataset import Unit
 
 #: object store of a Ray instance started here: tasks pass only unit lists and small markers
 LOCAL_OBJECT_STORE_BYTES = 128 << 20

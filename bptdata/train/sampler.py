@@ -24,12 +24,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .codec import decode, triangles_to_mesh
-from .constants import DEFAULT_VOCAB, NUM_POINTS
-from .load import load_mesh
+from ..codec import decode, triangles_to_mesh
+from ..constants import DEFAULT_VOCAB, NUM_POINTS
+from ..io.load import load_mesh
+from ..points import sample_surface
+from ..quantize import dequantize, normalize, preprocess
 from .model import BOS, EOS, PAD
-from .points import sample_surface
-from .quantize import dequantize, normalize, preprocess
 
 _NB = DEFAULT_VOCAB.num_blocks  # 512
 _OFF = DEFAULT_VOCAB.offset_start  # 512
@@ -294,7 +294,7 @@ def sample(
     One dict per input: ``input``, ``output`` (path or None), ``faces``, ``tokens``, ``error``.
     A failing input is reported there (and on ``log``) and never stops the others.
     """
-    from .train import load_checkpoint
+    from .loop import load_checkpoint
 
     say = log or (lambda s: print(s, file=sys.stderr, flush=True))
     if device is None:

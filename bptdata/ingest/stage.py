@@ -53,8 +53,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from . import __version__
-from .dataset import (
+from .. import __version__
+from ..dataset import (
     UNITS_DIR,
     DatasetError,
     Unit,
@@ -69,15 +69,15 @@ from .dataset import (
     write_marker,
     write_unit,
 )
-from .engine import run_units
+from ..io.load import LoadError, load_mesh_safe, precheck
+from ..metrics import METRIC_FIELDS, METRIC_NAMES, measure
+from ..quantize import preprocess
+from ..record import MeshRecord, Reject
+from ..run.engine import run_units
+from ..run.sandbox import close_pool, memory_budget, no_forks, sandbox_pool
+from ..schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
+from .config import DiscoverConfig, Pipeline, load_pipeline
 from .filters import apply_filters
-from .load import LoadError, load_mesh_safe, precheck
-from .metrics import METRIC_FIELDS, METRIC_NAMES, measure
-from .pipeline import DiscoverConfig, Pipeline, load_pipeline
-from .quantize import preprocess
-from .record import MeshRecord, Reject
-from .sandbox import close_pool, memory_budget, no_forks, sandbox_pool
-from .schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
 
 #: provenance columns after the metrics
 SOURCE_FIELDS = [pa.field("file_sha256", pa.string())]  # sha256 of the input file's bytes

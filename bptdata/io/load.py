@@ -24,7 +24,7 @@ import trimesh
 from trimesh import transformations
 
 try:
-    from . import _mesh  # the C fast path of the glTF header's face count
+    from .. import _mesh  # the C fast path of the glTF header's face count
 except ImportError:  # built without a C compiler: json.loads does it
     _mesh = None
 

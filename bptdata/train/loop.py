@@ -38,17 +38,17 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from . import __version__
-from .codec import encode
-from .constants import BLOCK_SIZE, OFFSET_SIZE, VOCAB_SIZE
-from .dataset import DatasetError, load_manifest, manifest_sha256, shard_paths
+from .. import __version__
+from ..codec import encode
+from ..constants import BLOCK_SIZE, OFFSET_SIZE, VOCAB_SIZE
+from ..dataset import DatasetError, load_manifest, manifest_sha256, shard_paths
+from ..points import uid_seed
+from ..quantize import dequantize, preprocess
+from ..schema import column_to_arrays
 from .model import BOS, EOS, IGNORE, NUM_IDS, PAD, MeshTransformer, ModelConfig
-from .points import uid_seed
-from .quantize import dequantize, preprocess
-from .schema import column_to_arrays
 
 #: the bundled training configs (tiny, paper), inside the installed package
-CONFIG_DIR = Path(str(resources.files("bptdata") / "configs"))
+CONFIG_DIR = Path(str(resources.files("bptdata.train") / "configs"))
 
 
 @dataclass

@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from .dataset import MANIFEST, load_manifest, shard_paths
+from ..dataset import MANIFEST, load_manifest, shard_paths
+from ..schema import column_to_arrays
+from .compute import LABELS, TOKEN_LIMITS, render_terminal
 from .render import save_thumbnail
-from .schema import column_to_arrays
-from .stats import LABELS, TOKEN_LIMITS, render_terminal
 
 IMG = "img"
 
@@ -117,8 +117,8 @@ def find_reject_geometry(
     -------
     ((V, 3) vertices, (F, 3) faces) or ``(None, why)`` with a short reason for the page.
     """
-    from .load import load_mesh_safe
-    from .quantize import preprocess
+    from ..io.load import load_mesh_safe
+    from ..quantize import preprocess
 
     if stage in NOT_RELOADED:
         return None, f"rejected at {stage}: not re-loaded"
