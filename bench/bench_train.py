@@ -4,7 +4,7 @@
     python bench/bench_train.py --steps 50 --threads 1
 
 Prints tokens/s (scored tokens, BOS-to-EOS) for (a) forward + backward + AdamW on a synthetic
-batch at the config's token budget, (b) ``bptdata.train.loop.train`` on a small generated dataset with
+batch at the config's token budget, (b) ``bptdata.train.train`` on a small generated dataset with
 its Parquet stream, point picking and batching, with and without online augmentation (per-axis
 scale, re-quantize, re-tokenize), measured side by side in one run.
 """
@@ -25,7 +25,7 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from train_helpers import make_train_dataset  # noqa: E402
 
-from bptdata.train.loop import load_config, train  # noqa: E402
+from bptdata.train import load_config, train  # noqa: E402
 from bptdata.train.model import BOS, MeshTransformer  # noqa: E402
 
 

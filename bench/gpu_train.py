@@ -22,7 +22,7 @@ import time
 
 import torch
 
-from bptdata.train.loop import load_config
+from bptdata.train.config import load_config
 from bptdata.train.model import BOS, MeshTransformer
 
 PEAK_BF16_TFLOPS = {

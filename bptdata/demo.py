@@ -517,16 +517,18 @@ def _need(module: str, hint: str):
 
 def _max_len_for(config: str) -> int:
     """Longest token stream the model of ``config`` trains on (BOS and EOS take two places)."""
-    train = _need("train.loop", "training needs the train extra: pip install 'bptdata[train]'")
+    train = _need("train.config", "training needs the train extra: pip install 'bptdata[train]'")
     mcfg, _ = train.load_config(config)
     return int(mcfg.block_size) - 2
 
 
-def _demo_config(train) -> dict:
+def _demo_config() -> dict:
     """The tiny config as a dict, with :data:`DEMO_TRAIN` applied."""
     import tomllib
 
-    with open(train.CONFIG_DIR / f"{DEMO_CONFIG}.toml", "rb") as fh:
+    from .train.config import CONFIG_DIR
+
+    with open(CONFIG_DIR / f"{DEMO_CONFIG}.toml", "rb") as fh:
         config = tomllib.load(fh)
     config.setdefault("train", {}).update(DEMO_TRAIN)
     return config
@@ -669,7 +671,7 @@ def run_demo(
 
     def train_stage():
         train = _need("train.loop", "training needs the train extra: pip install 'bptdata[train]'")
-        config = _demo_config(train)
+        config = _demo_config()
         r = train.train(
             train_dir,
             run_dir,

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from bptdata.ingest import filters
 from bptdata.ingest.config import FilterConfig
 from bptdata.ingest.filters import RULES, apply_filters
-from bptdata.ingest import filters
 from bptdata.io.load import load_mesh
 from bptdata.metrics import measure
 from bptdata.quantize import preprocess

@@ -7,7 +7,7 @@ import pytest
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)  # CI's 2 shared cores: two torch threads contend
 
-from bptdata.train.loop import load_config  # noqa: E402
+from bptdata.train.config import load_config  # noqa: E402
 from bptdata.train.model import BOS, EOS, IGNORE, PAD, MeshTransformer, ModelConfig  # noqa: E402
 
 SMALL = ModelConfig(

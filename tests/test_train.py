@@ -18,15 +18,10 @@ from torch.utils.data import DataLoader  # noqa: E402
 from bptdata.codec import decode, triangles_to_mesh  # noqa: E402
 from bptdata.dataset import iter_records  # noqa: E402
 from bptdata.quantize import dequantize  # noqa: E402
-from bptdata.train.loop import (  # noqa: E402
-    TokenStream,
-    TrainConfig,
-    augment_scale,
-    is_val,
-    load_checkpoint,
-    lr_at,
-    train,
-)
+from bptdata.train.checkpoint import load_checkpoint  # noqa: E402
+from bptdata.train.config import TrainConfig  # noqa: E402
+from bptdata.train.data import TokenStream, augment_scale, is_val  # noqa: E402
+from bptdata.train.loop import lr_at, train  # noqa: E402
 from bptdata.train.model import BOS, EOS, IGNORE, PAD  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))

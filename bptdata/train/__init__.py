@@ -11,11 +11,11 @@ from importlib import import_module
 #: public name -> the module that defines it
 _EXPORTS = {
     "train": "loop",
-    "TrainConfig": "loop",
-    "load_config": "loop",
-    "load_checkpoint": "loop",
-    "checkpoint_steps": "loop",
-    "TokenStream": "loop",
+    "TrainConfig": "config",
+    "load_config": "config",
+    "load_checkpoint": "checkpoint",
+    "checkpoint_steps": "checkpoint",
+    "TokenStream": "data",
     "MeshTransformer": "model",
     "ModelConfig": "model",
     "sample": "sampler",

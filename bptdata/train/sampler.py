@@ -294,7 +294,7 @@ def sample(
     One dict per input: ``input``, ``output`` (path or None), ``faces``, ``tokens``, ``error``.
     A failing input is reported there (and on ``log``) and never stops the others.
     """
-    from .loop import load_checkpoint
+    from .checkpoint import load_checkpoint
 
     say = log or (lambda s: print(s, file=sys.stderr, flush=True))
     if device is None:

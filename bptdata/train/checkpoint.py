@@ -1,0 +1,148 @@
+"""Checkpoints in a run folder, in nanochat's layout.
+
+``model_<step>.pt`` (weights), ``state_<step>.pt`` (optimizer, skipped steps),
+``rng_<step>_<rank>.pt`` (each rank's RNG) and ``meta_<step>.json`` (model and train config,
+vocabulary, maximum length, the data manifest's sha256), written last: its presence marks the
+checkpoint complete. Everything loads with ``torch.load(weights_only=True)``. Saving, resuming
+and loading for sampling go through :func:`save_checkpoint` and :func:`read_checkpoint`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+
+from ..constants import BLOCK_SIZE, OFFSET_SIZE, VOCAB_SIZE
+from .model import BOS, EOS, NUM_IDS, PAD, MeshTransformer, ModelConfig
+
+
+def vocab_meta() -> dict:
+    """The token ids a checkpoint was trained with (checked on load)."""
+    return {
+        "size": VOCAB_SIZE,
+        "block_size": BLOCK_SIZE,
+        "offset_size": OFFSET_SIZE,
+        "eos": EOS,
+        "bos": BOS,
+        "pad": PAD,
+        "num_ids": NUM_IDS,
+    }
+
+
+def checkpoint_steps(run_dir) -> list[int]:
+    """Steps that have a complete checkpoint (weights and meta) in ``run_dir``, ascending."""
+    run = Path(run_dir)
+    steps = []
+    for meta in run.glob("meta_*.json"):
+        step = int(meta.stem.split("_")[1])
+        if (run / f"model_{step:06d}.pt").exists():
+            steps.append(step)
+    return sorted(steps)
+
+
+def _save(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _rng_state() -> dict:
+    state = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state()
+    return state
+
+
+def save_checkpoint(
+    run_dir,
+    step: int,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    state: dict,
+    meta: dict,
+    rank: int = 0,
+    world: int = 1,
+) -> Path:
+    """Write ``step``'s checkpoint; call it on every rank.
+
+    Rank 0 writes the weights, ``state`` with the optimizer's state added, then ``meta`` (with
+    ``step`` and the vocabulary added) last; every rank writes its RNG state. Returns the
+    weights' path.
+    """
+    out = Path(run_dir)
+    if rank == 0:
+        _save(model.state_dict(), out / f"model_{step:06d}.pt")
+        _save(
+            {**state, "optimizer": optimizer.state_dict(), "step": step},
+            out / f"state_{step:06d}.pt",
+        )
+    if world > 1:
+        dist.barrier()  # the folder exists before other ranks write
+    _save(_rng_state(), out / f"rng_{step:06d}_{rank}.pt")
+    if world > 1:
+        dist.barrier()
+    if rank == 0:
+        tmp = out / f"meta_{step:06d}.json.tmp"
+        tmp.write_text(json.dumps({"step": step, **meta, "vocab": vocab_meta()}, indent=2) + "\n")
+        os.replace(tmp, out / f"meta_{step:06d}.json")  # written last: marks it complete
+    return out / f"model_{step:06d}.pt"
+
+
+@dataclass
+class Checkpoint:
+    """What :func:`read_checkpoint` found: ``state`` and ``rng`` only when asked for a rank."""
+
+    step: int
+    meta: dict
+    weights: dict
+    state: dict | None = None
+    rng: dict | None = None
+
+
+def read_checkpoint(run_dir, step: int | None = None, device="cpu", rank: int | None = None):
+    """Read a run's checkpoint (the latest when ``step`` is None).
+
+    With ``rank`` (resuming), also the optimizer state and that rank's RNG state (None when the
+    run had fewer ranks).
+
+    Raises
+    ------
+    FileNotFoundError
+        When ``run_dir`` holds no complete checkpoint.
+    ValueError
+        When the checkpoint's vocabulary is not this bptdata's.
+    """
+    run = Path(run_dir)
+    steps = checkpoint_steps(run)
+    if not steps:
+        raise FileNotFoundError(f"{run_dir}: no checkpoint (model_<step>.pt + meta_<step>.json)")
+    step = steps[-1] if step is None else step
+    meta = json.loads((run / f"meta_{step:06d}.json").read_text())
+    if meta.get("vocab") != vocab_meta():
+        raise ValueError(
+            f"{run_dir}: checkpoint vocabulary {meta.get('vocab')} is not {vocab_meta()}"
+        )
+
+    def load(name: str):
+        return torch.load(run / name, map_location=device, weights_only=True)
+
+    ck = Checkpoint(step, meta, load(f"model_{step:06d}.pt"))
+    if rank is not None:
+        ck.state = load(f"state_{step:06d}.pt")
+        rng_path = run / f"rng_{step:06d}_{rank}.pt"
+        ck.rng = torch.load(rng_path, weights_only=True) if rng_path.exists() else None
+    return ck
+
+
+def load_checkpoint(run_dir, step: int | None = None, device="cpu") -> tuple[MeshTransformer, dict]:
+    """The model and meta of a run's checkpoint (the latest when ``step`` is None), for sampling
+    or evaluation; raises as :func:`read_checkpoint`."""
+    ck = read_checkpoint(run_dir, step, device)
+    model = MeshTransformer(ModelConfig.from_dict(ck.meta["model"]))
+    model.load_state_dict(ck.weights)
+    return model.to(device), ck.meta
