@@ -48,13 +48,8 @@ smoke-wheel: ## build the wheel, install it outside the checkout, run the chain 
 demo: install ## generate a small corpus and run the whole chain on it
 	$(BIN)/bptdata demo --out demo-out
 
-bench: install ## print the benchmark figures quoted in the README
-	$(PYTHON) bench/bench_codec.py
-	$(PYTHON) bench/bench_ingest.py --repeat 10
-	$(PYTHON) bench/bench_tokenize.py
-	$(PYTHON) bench/bench_stats.py
-	$(PYTHON) bench/bench_train.py
-	$(PYTHON) bench/bench_engines.py
+bench: install ## run the CPU benchmarks and write their figures to docs/performance.md
+	PYTHON=$(PYTHON) bash bench/report.sh
 
 lint: install ## ruff check and format check
 	$(BIN)/ruff check bptdata tests bench

@@ -114,7 +114,11 @@ def main() -> None:
                         sys.exit(f"{stage} {engine} x{workers}: shards differ from the first run")
                     elif out != inputs["tokenize"]:
                         shutil.rmtree(out)
-                    print(f"  {stage:<8} {engine:<5} x{workers} round {r}: {sec:.2f} s", flush=True)
+                    print(
+                        f"  {stage:<8} {engine:<5} x{workers} round {r}: {sec:.2f} s",
+                        file=sys.stderr,
+                        flush=True,
+                    )
         ray.shutdown()
         remove_temp_dir(ray_tmp)
     finally:
