@@ -5,7 +5,7 @@ Loads every artist file of ../shared/corpus once (outside the timing), groups th
 reference, side by side in one run) and ``decode`` separately, best of a few repeats per file.
 A group's figure is its total time over its total faces (input faces for preprocessing,
 quantized faces for the codec). Then the same on a generated mesh of about 100k faces. Prints a
-markdown table for the README. Corpus groups are skipped with a message when ../shared is absent.
+markdown table (docs/performance.md). Corpus groups are skipped with a message when ../shared is absent.
 
 Usage::
 

@@ -1,6 +1,6 @@
 """CPU training throughput of the tiny config: the model step alone, and ``train`` end to end.
 
-    python bench/bench_train.py            # figures quoted in the README
+    python bench/bench_train.py            # the figures of docs/performance.md
     python bench/bench_train.py --steps 50 --threads 1
 
 Prints tokens/s (scored tokens, BOS-to-EOS) for (a) forward + backward + AdamW on a synthetic
