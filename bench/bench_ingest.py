@@ -90,7 +90,7 @@ def reference_load(files: list[str]) -> float:
 
 def _work(files: list[tuple[str, str]], pipeline: str, taken) -> None:
     from bptdata.ingest.config import load_pipeline
-    from bptdata.ingest.stage import process_file
+    from bptdata.ingest.process import process_file
 
     cfg = load_pipeline(pipeline)
     while True:
@@ -107,7 +107,7 @@ def loaded_files(srcs: list[Path], pipeline: str) -> list[tuple[str, str]]:
     """The files ingest hands to ``process_file`` (discovered, not rejected on discovery), each
     with its input folder (ingest's checks of the file against it, as it is opened, count)."""
     from bptdata.ingest.config import load_pipeline
-    from bptdata.ingest.stage import discover
+    from bptdata.ingest.discover import discover
 
     cfg = load_pipeline(pipeline)
     roots = [os.path.abspath(s) for s in srcs]

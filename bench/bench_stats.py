@@ -27,7 +27,7 @@ from bptdata.schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
 MEASURE = textwrap.dedent(
     """
     import json, resource, sys, time
-    from bptdata.stats.compute import compute_stats
+    from bptdata.stats import compute_stats
     t = time.perf_counter()
     s = compute_stats(sys.argv[1], compare=sys.argv[2] == "1")
     print(json.dumps({"rows": s["counts"]["rows_read"], "faces": s["totals"]["faces"],

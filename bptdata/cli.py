@@ -330,7 +330,7 @@ def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed, worker
       bptdata stats data/train --report report/    # then open report/index.html
     """
     from .dataset import DatasetError
-    from .stats.compute import compute_stats, render_terminal, to_json
+    from .stats import compute_stats, render_terminal, to_json
 
     try:
         result = compute_stats(

@@ -3,7 +3,7 @@
 Each function is pure and vectorized over a quantized mesh: ``vertices`` (V, 3) integers in
 ``[0, 2**bits)`` and ``faces`` (F, 3) indices, every vertex referenced (what
 :func:`bptdata.quantize.preprocess` returns). :func:`measure` gathers them into one flat dict whose
-keys are :data:`METRIC_FIELDS`, the metric columns of a meshes dataset (DESIGN.md section 5).
+keys are :data:`~bptdata.schema.METRIC_FIELDS`, the metric columns of a meshes dataset (DESIGN.md section 5).
 """
 
 from __future__ import annotations
@@ -11,41 +11,17 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pyarrow as pa
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
+
+from .schema import METRIC_FIELDS, METRIC_NAMES  # noqa: F401  (the columns measure() fills)
 
 try:  # the C fast path of the core measures (bptdata/_mesh.c): the same values bit for bit
     from . import _mesh
 except ImportError:  # pragma: no cover - built without a C compiler
     _mesh = None
 
-#: the metric columns of a meshes dataset, in order (after schema.MESH_FIELDS)
-METRIC_FIELDS = [
-    pa.field("faces_raw", pa.int32()),  # triangles as loaded (scene flattened)
-    pa.field("vertices_raw", pa.int32()),  # vertices as loaded
-    pa.field("collapsed_faces", pa.int32()),  # faces quantization made degenerate
-    pa.field("collapsed_share", pa.float32()),  # collapsed_faces / faces_raw
-    pa.field("duplicate_faces", pa.int32()),  # faces dropped as repeats after quantization
-    pa.field("num_edges", pa.int32()),  # unique undirected edges
-    pa.field("boundary_edges", pa.int32()),  # edges with one face
-    pa.field("nonmanifold_edges", pa.int32()),  # edges with three or more faces
-    pa.field("nonmanifold_edge_share", pa.float32()),  # nonmanifold_edges / num_edges
-    pa.field("components", pa.int32()),  # connected parts (by shared vertices)
-    pa.field("edge_length_cv", pa.float32()),  # std / mean of edge lengths
-    pa.field("valence_mean", pa.float32()),  # mean vertex valence (edges per vertex)
-    pa.field("valence_std", pa.float32()),  # spread of vertex valence
-    pa.field("valence6_share", pa.float32()),  # share of vertices of valence 6
-    pa.field("flat_vertex_share", pa.float32()),  # interior vertices whose faces are coplanar
-    pa.field("lattice_share", pa.float32()),  # vertices with >= 2 raw coords on a regular grid
-    pa.field("decimation_residual", pa.float32()),  # mean error after decimation / bbox diag
-    pa.field("nonmanifold_vertices", pa.int32()),  # pymeshlab; -1 when not measured
-    pa.field("genus", pa.int32()),  # pymeshlab (-1: not a closed 2-manifold or not measured)
-    pa.field("holes", pa.int32()),  # pymeshlab (-1: not a 2-manifold or not measured)
-    pa.field("refused_references", pa.int32()),  # references outside the folder not read
-]
-METRIC_NAMES = [f.name for f in METRIC_FIELDS]
 
 #: 1 - |sum of unit normals| / count below this: the faces around a vertex are coplanar
 FLAT_TOL = 1e-9

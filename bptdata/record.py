@@ -14,7 +14,7 @@ class MeshRecord:
     Attributes
     ----------
     uid : str
-        Hash of the canonical quantized mesh (:func:`bptdata.ingest.mesh_uid`).
+        Hash of the canonical quantized mesh (:func:`bptdata.schema.mesh_uid`).
     source : str
         Path relative to its input root, POSIX separators.
     vertices : (V, 3) int16

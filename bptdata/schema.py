@@ -1,4 +1,4 @@
-"""Column layouts of bptdata's datasets, in one place (documented in the README).
+"""Column layouts of bptdata's datasets and the mesh uid, in one place.
 
 A *meshes* dataset (``bptdata ingest``) holds quantized meshes and their metrics; a *training*
 dataset (``bptdata tokenize``) adds BPT tokens and surface points. Both have a rejects table with
@@ -7,6 +7,8 @@ the same layout. Nested integer triples are ``list<fixed_size_list<.., 3>>`` so 
 """
 
 from __future__ import annotations
+
+import hashlib
 
 import numpy as np
 import pyarrow as pa
@@ -26,6 +28,36 @@ MESH_FIELDS = [
     pa.field("num_faces", pa.int32()),
 ]
 
+#: the metric columns of a meshes dataset, in order (after MESH_FIELDS): bptdata.metrics.measure
+METRIC_FIELDS = [
+    pa.field("faces_raw", pa.int32()),  # triangles as loaded (scene flattened)
+    pa.field("vertices_raw", pa.int32()),  # vertices as loaded
+    pa.field("collapsed_faces", pa.int32()),  # faces quantization made degenerate
+    pa.field("collapsed_share", pa.float32()),  # collapsed_faces / faces_raw
+    pa.field("duplicate_faces", pa.int32()),  # faces dropped as repeats after quantization
+    pa.field("num_edges", pa.int32()),  # unique undirected edges
+    pa.field("boundary_edges", pa.int32()),  # edges with one face
+    pa.field("nonmanifold_edges", pa.int32()),  # edges with three or more faces
+    pa.field("nonmanifold_edge_share", pa.float32()),  # nonmanifold_edges / num_edges
+    pa.field("components", pa.int32()),  # connected parts (by shared vertices)
+    pa.field("edge_length_cv", pa.float32()),  # std / mean of edge lengths
+    pa.field("valence_mean", pa.float32()),  # mean vertex valence (edges per vertex)
+    pa.field("valence_std", pa.float32()),  # spread of vertex valence
+    pa.field("valence6_share", pa.float32()),  # share of vertices of valence 6
+    pa.field("flat_vertex_share", pa.float32()),  # interior vertices whose faces are coplanar
+    pa.field("lattice_share", pa.float32()),  # vertices with >= 2 raw coords on a regular grid
+    pa.field("decimation_residual", pa.float32()),  # mean error after decimation / bbox diag
+    pa.field("nonmanifold_vertices", pa.int32()),  # pymeshlab; -1 when not measured
+    pa.field("genus", pa.int32()),  # pymeshlab (-1: not a closed 2-manifold or not measured)
+    pa.field("holes", pa.int32()),  # pymeshlab (-1: not a 2-manifold or not measured)
+    pa.field("refused_references", pa.int32()),  # references outside the folder not read
+]
+METRIC_NAMES = [f.name for f in METRIC_FIELDS]
+#: provenance columns after the metrics
+SOURCE_FIELDS = [pa.field("file_sha256", pa.string())]  # sha256 of the input file's bytes
+#: the columns of a meshes-dataset shard: MESH_FIELDS, the metrics, provenance
+MESHES_SCHEMA = pa.schema(MESH_FIELDS + METRIC_FIELDS + SOURCE_FIELDS)
+
 #: columns of a training-dataset row
 TRAIN_FIELDS = [
     pa.field("uid", pa.string()),
@@ -41,6 +73,7 @@ TRAIN_FIELDS = [
     pa.field("points", TRIPLE_F16),  # (N, 3) surface points in [-1, 1]
     pa.field("normals", TRIPLE_F16),  # (N, 3) unit face normals of the points
 ]
+TRAIN_SCHEMA = pa.schema(TRAIN_FIELDS)
 
 REJECT_SCHEMA = pa.schema(
     [
@@ -52,6 +85,23 @@ REJECT_SCHEMA = pa.schema(
         pa.field("metrics", pa.string()),  # JSON object of what was measured, "{}" if nothing
     ]
 )
+
+
+def mesh_uid(vertices: np.ndarray, faces: np.ndarray) -> str:
+    """Hash of the canonical quantized mesh: blake2b-128 of its int16 vertices and int32 faces.
+
+    Parameters
+    ----------
+    vertices : (V, 3) int
+    faces : (F, 3) int
+    """
+    h = hashlib.blake2b(digest_size=16)
+    v = np.ascontiguousarray(vertices, dtype="<i2")
+    f = np.ascontiguousarray(faces, dtype="<i4")
+    h.update(np.array([len(v), len(f)], dtype="<i8").tobytes())
+    h.update(v.tobytes())
+    h.update(f.tobytes())
+    return h.hexdigest()
 
 
 def triples_column(arrays: list[np.ndarray], type_: pa.DataType) -> pa.Array:

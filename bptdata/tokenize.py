@@ -47,10 +47,12 @@ from .dataset import (
     read_rows,
     write_unit,
 )
+from .io.open import inside
 from .points import NoSurface, sample_surface, uid_seed
 from .run.engine import run_units
 from .schema import (
     TRAIN_FIELDS,
+    TRAIN_SCHEMA,
     TRIPLE_F16,
     TRIPLE_I16,
     TRIPLE_I32,
@@ -65,7 +67,6 @@ SHARD_ROWS = 128
 #: rows per Parquet row group of a training shard: reading one mesh at random decodes at most
 #: this many rows (about 5 MB with 50k points)
 TRAIN_ROW_GROUP_ROWS = 8
-TRAIN_SCHEMA = pa.schema(TRAIN_FIELDS)
 _INPUT_COLUMNS = ["uid", "source", "root", "vertices", "faces"]
 
 
@@ -339,7 +340,7 @@ def tokenize_dataset(
     config = TokenizeConfig(max_len, num_points, shard_rows, row_group_rows, seed)
     meshes_dir = Path(meshes_dir)
     out_real = os.path.realpath(out)
-    if os.path.commonpath([os.path.realpath(meshes_dir), out_real]) == out_real:
+    if inside(os.path.realpath(meshes_dir), out_real):
         raise TokenizeError(
             f"--out {out} is the meshes dataset or holds it ({meshes_dir}): give another "
             "folder (one inside the meshes dataset is fine)"

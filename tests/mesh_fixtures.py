@@ -9,13 +9,13 @@ would then shadow Hugging Face ``datasets``.)
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import trimesh
 
+from bptdata import schema
 from bptdata.dataset import UnitResult, finalize, write_unit
 from bptdata.quantize import Quantized, preprocess
 from bptdata.schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
@@ -24,11 +24,8 @@ MESH_SCHEMA = pa.schema([*MESH_FIELDS, pa.field("collapsed", pa.int32())])
 
 
 def mesh_uid(q: Quantized) -> str:
-    """A content hash of a quantized mesh (what ingest's uid stands for)."""
-    h = hashlib.sha256()
-    h.update(np.ascontiguousarray(q.vertices, np.int16).tobytes())
-    h.update(np.ascontiguousarray(q.faces, np.int32).tobytes())
-    return h.hexdigest()[:32]
+    """The uid ingest gives this quantized mesh."""
+    return schema.mesh_uid(q.vertices, q.faces)
 
 
 def primitive(kind: str, i: int) -> trimesh.Trimesh:

@@ -172,7 +172,7 @@ def test_demo_refuses_a_folder_it_did_not_write(tmp_path):
 def test_demo_replaces_its_own_earlier_outputs(tmp_path):
     import json
 
-    from bptdata.demo import DEMO_MARKER, _clear_previous
+    from bptdata.demo.run import DEMO_MARKER, _clear_previous
 
     (tmp_path / "meshes").mkdir()
     (tmp_path / "meshes" / "x").write_text("old")

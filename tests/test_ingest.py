@@ -15,9 +15,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from bptdata.dataset import iter_records, load_manifest, read_rejects, sha256_file
+from bptdata.ingest import ingest
 from bptdata.ingest.config import load_pipeline
-from bptdata.ingest.stage import MESHES_SCHEMA, ingest
-from bptdata.schema import MESH_FIELDS
+from bptdata.schema import MESH_FIELDS, MESHES_SCHEMA
 
 from .conftest import CORPUS, GOLDEN, corpus_labels, golden_paths, need_shared
 

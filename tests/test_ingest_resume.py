@@ -44,10 +44,10 @@ def small_input(tmp_path_factory):
 
 def run_in_order(monkeypatch, order: list[int]) -> None:
     """Make ingest run its units in ``order`` (unit indices), whatever the worker count."""
-    import bptdata.ingest.stage as I
+    import bptdata.ingest.stage as S
 
     monkeypatch.setattr(
-        I,
+        S,
         "_schedule",
         lambda todo, roots, workers: sorted(todo, key=lambda u: order.index(u.index)),
     )
@@ -219,7 +219,7 @@ def test_two_roots_holding_the_same_paths(tmp_path):
     rows = [(r["source"], r["root"]) for r in iter_records(train, ["source", "root"])]
     assert rows == [("a.obj", 0), ("b.obj", 0), ("c.obj", 1)]
     # the report's captions say which input a sample is from
-    from bptdata.stats.compute import compute_stats
+    from bptdata.stats import compute_stats
     from bptdata.stats.report import write_report
 
     page = write_report(compute_stats(out, compare=False), tmp_path / "report").read_text()
@@ -237,7 +237,7 @@ def test_rewrites_ahead_of_the_commit_give_the_same_bytes(tmp_path, monkeypatch)
     """
     import trimesh
 
-    import bptdata.ingest.stage as I
+    import bptdata.ingest.dedup as I
 
     src = tmp_path / "in"
     src.mkdir()
@@ -300,7 +300,8 @@ def test_a_child_drops_copies_that_finished_units_below_hold(tmp_path, monkeypat
     """
     import trimesh
 
-    import bptdata.ingest.stage as I
+    import bptdata.ingest.dedup as I
+    import bptdata.ingest.stage as S
 
     src = tmp_path / "in"
     src.mkdir()
@@ -312,7 +313,7 @@ def test_a_child_drops_copies_that_finished_units_below_hold(tmp_path, monkeypat
             mesh.export(src / f"u{unit}{part}.obj")
     pipe = tmp_path / "p.toml"
     pipe.write_text(PIPELINE)
-    real_schedule = I._schedule
+    real_schedule = S._schedule
     run_in_order(monkeypatch, [1, 2, 3, 0])
     asked, rewrites = [], []
     real_held, real_rewrite = I.EarlyDedup.held, I._rewrite_unit
@@ -351,7 +352,7 @@ def test_a_child_drops_copies_that_finished_units_below_hold(tmp_path, monkeypat
     ingest([src], tmp_path / "two", pipe, workers=2)
     assert dataset_bytes(tmp_path / "two") == asked_bytes
 
-    monkeypatch.setattr(I, "_schedule", real_schedule)  # one worker: index order
+    monkeypatch.setattr(S, "_schedule", real_schedule)  # one worker: index order
     rewrites.clear()
     ingest([src], tmp_path / "ordered", pipe, workers=1)
     assert rewrites == []  # every copy dropped by the child of its unit
@@ -385,7 +386,7 @@ def test_rows_that_grow_before_a_rewrite_starts_are_rewritten_once(tmp_path, mon
     units finish: the queued rewrite takes all their rows at once (two rewrites, not four)."""
     import threading
 
-    import bptdata.ingest.stage as I
+    import bptdata.ingest.dedup as I
 
     calls, gate = [], threading.Event()
 
@@ -420,7 +421,7 @@ def test_rows_that_grow_before_a_rewrite_starts_are_rewritten_once(tmp_path, mon
 
 def test_timings_of_a_slow_rewrite_ahead_add_up(tmp_path, monkeypatch):
     """A rewrite ahead that runs past the units: its CPU counted once, in ``commit``."""
-    import bptdata.ingest.stage as I
+    import bptdata.ingest.dedup as I
 
     src = tmp_path / "in"
     src.mkdir()
@@ -454,7 +455,7 @@ def test_timings_of_a_slow_rewrite_ahead_add_up(tmp_path, monkeypatch):
 def test_rewrites_ahead_are_capped_while_lower_units_run(tmp_path, monkeypatch):
     """Unit 9's rows grow four times while unit 1 (below it) still runs: two rewrites ahead,
     then one when unit 1 is done, with all four rows."""
-    import bptdata.ingest.stage as I
+    import bptdata.ingest.dedup as I
 
     calls = []
 
@@ -479,7 +480,7 @@ def test_rewrites_ahead_are_capped_while_lower_units_run(tmp_path, monkeypatch):
 def test_rewrites_ahead_hold_off_forks_and_count_their_cpu(tmp_path, monkeypatch):
     import threading
 
-    import bptdata.ingest.stage as I
+    import bptdata.ingest.dedup as I
     from bptdata.run import sandbox as S
 
     held = []

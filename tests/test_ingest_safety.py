@@ -17,7 +17,9 @@ import trimesh
 
 from bptdata.dataset import iter_records, read_rejects
 from bptdata.ingest.config import load_pipeline
+from bptdata.ingest.pool import ingest_pool
 from bptdata.ingest.stage import ingest
+from bptdata.record import MeshRecord
 from bptdata.run.sandbox import Sandbox
 
 from .conftest import CORPUS, ROOT, need_shared
@@ -299,13 +301,13 @@ def test_sandbox_memory_limit():
         box.close()
 
 
-def _greedy_on_huge(path, cfg, root=None):
+def _greedy_on_huge(path, cfg, root=None, timer=None):
     """A per-file step that wants 32 GiB for one input (a real allocation under RLIMIT_AS)."""
-    from bptdata.ingest.stage import process_file
+    from bptdata.ingest.process import process_file
 
     if "huge" in os.path.basename(path):
         np.ones((4096, 1024, 1024))
-    return process_file(path, cfg, root)
+    return process_file(path, cfg, root, timer)
 
 
 def test_memory_exhaustion_costs_one_file(tmp_path):
@@ -326,13 +328,13 @@ def test_memory_exhaustion_costs_one_file(tmp_path):
     assert rej[0]["source"] == "huge.obj" and "MemoryError" in rej[0]["detail"]
 
 
-def _abort_on_bad(path, cfg, root=None):
+def _abort_on_bad(path, cfg, root=None, timer=None):
     """A per-file step whose native code dies on one input (a real SIGABRT in the child)."""
-    from bptdata.ingest.stage import process_file
+    from bptdata.ingest.process import process_file
 
     if "bad" in os.path.basename(path):
         os.abort()
-    return process_file(path, cfg, root)
+    return process_file(path, cfg, root, timer)
 
 
 def test_native_crash_costs_one_file(tmp_path):
@@ -402,11 +404,12 @@ def test_ctrl_c_stops_units_in_flight(tmp_path):
         from bptdata.dataset import Unit
         from bptdata.run.engine import run_units
         from bptdata.ingest.config import load_pipeline
+        from bptdata.ingest.pool import ingest_pool
         from bptdata.run.sandbox import close_pool
         from tests.test_ingest_safety import _sleep_then_process
 
         cfg = load_pipeline()
-        pool = I._pool(cfg, "ctrl-c")
+        pool = ingest_pool(cfg, "ctrl-c")
         units = [Unit(k, [[0, f"m{{k}}.obj", "", ""]]) for k in range(4)]
         args = ({str(tmp_path / "stage")!r}, [{str(root)!r}], cfg, _sleep_then_process,
                 "ctrl-c")
@@ -439,12 +442,12 @@ def test_ctrl_c_stops_units_in_flight(tmp_path):
     assert out.split() == ["interrupted"], out
 
 
-def _sleep_then_process(path, cfg, root=None):
+def _sleep_then_process(path, cfg, root=None, timer=None):
     """A per-file step that takes a minute (run in a sandbox child)."""
-    from bptdata.ingest.stage import process_file
+    from bptdata.ingest.process import process_file
 
     time.sleep(60)
-    return process_file(path, cfg, root)
+    return process_file(path, cfg, root, timer)
 
 
 def test_memory_limit_costs_files_not_the_run(tmp_path):
@@ -469,7 +472,7 @@ def test_memory_limit_costs_files_not_the_run(tmp_path):
 
 def test_a_slow_unit_write_is_not_a_timeout(tmp_path, monkeypatch):
     """load.timeout_s is a budget per file; writing the unit may take longer (up to
-    bptdata.ingest.stage.write_timeout)."""
+    bptdata.ingest.pool.write_timeout)."""
     from bptdata.dataset import Unit
     from bptdata.ingest import stage as I
     from bptdata.run.sandbox import close_pool
@@ -488,7 +491,7 @@ def test_a_slow_unit_write_is_not_a_timeout(tmp_path, monkeypatch):
     pipe = tmp_path / "fast.toml"
     pipe.write_text("[load]\ntimeout_s = 0.5\n")
     cfg = load_pipeline(pipe)
-    pool = I._pool(cfg, "slow-write")
+    pool = ingest_pool(cfg, "slow-write")
     try:
         unit = Unit(0, [[0, f"m{k}.obj", "", ""] for k in range(2)])
         marker = I.ingest_unit(unit, str(tmp_path / "stage"), [str(root)], cfg, run="slow-write")
@@ -608,19 +611,20 @@ def test_a_childs_start_is_not_a_files_timeout(tmp_path, monkeypatch):
     file's clock starts: a child whose imports take 1 s still processes a file under a 0.5 s
     timeout_s."""
     from bptdata.dataset import Unit
+    from bptdata.ingest import pool as P
     from bptdata.ingest import stage as I
     from bptdata.run.sandbox import close_pool
 
     (tmp_path / "slow_native_module.py").write_text("import time\ntime.sleep(1.0)\n")
     monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setattr(I, "_preload", lambda cfg: ("slow_native_module",))
+    monkeypatch.setattr(P, "preload", lambda cfg: ("slow_native_module",))
     root = tmp_path / "in"
     root.mkdir()
     trimesh.creation.box().export(root / "box.obj")
     pipe = tmp_path / "tight.toml"
     pipe.write_text("[load]\ntimeout_s = 0.5\n")
     cfg = load_pipeline(pipe)
-    pool = I._pool(cfg, "tight-start")
+    pool = ingest_pool(cfg, "tight-start")
     try:
         unit = Unit(0, [[0, "box.obj", "", ""]])
         marker = I.ingest_unit(unit, str(tmp_path / "stage"), [str(root)], cfg, run="tight-start")
@@ -688,7 +692,7 @@ def test_a_file_replaced_since_it_was_listed_is_checked_again(tmp_path):
     emptied one ``empty_file``; a symlink inside the root still loads."""
     import stat as stat_mod
 
-    from bptdata.ingest.stage import process_file
+    from bptdata.ingest.process import process_file
 
     root = tmp_path / "in"
     root.mkdir()
@@ -706,18 +710,18 @@ def test_a_file_replaced_since_it_was_listed_is_checked_again(tmp_path):
 
     def outcome(name, c=cfg):
         res = process_file(str(root / name), c, str(root))
-        return res["status"] if res["status"] == "keep" else res["reason"]
+        return "keep" if isinstance(res, MeshRecord) else res.reason
 
     assert outcome("swapped.obj") == "unsafe_reference"
     code = textwrap.dedent(  # and the file outside was never opened (an audit hook sees)
         f"""
         import os, sys
-        from bptdata.ingest.stage import process_file
+        from bptdata.ingest.process import process_file
         from bptdata.ingest.config import load_pipeline
         opened = []
         sys.addaudithook(lambda e, a: e == "open" and opened.append(str(a[0])))
         res = process_file({str(root / "swapped.obj")!r}, load_pipeline(), {str(root)!r})
-        print(res["reason"], any("secret" in p for p in opened))
+        print(res.reason, any("secret" in p for p in opened))
         """
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)

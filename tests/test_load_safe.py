@@ -1,4 +1,4 @@
-"""The safe resolver, header prechecks and array checks of bptdata.io.load."""
+"""Safe loading (bptdata.io): the resolvers, header prechecks, archives and array checks."""
 
 from __future__ import annotations
 
@@ -10,15 +10,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from bptdata.io import load as load_mod
-from bptdata.io.load import (
-    LoadError,
-    SafeResolver,
-    UnsafeReference,
-    load_mesh,
-    load_mesh_safe,
-    precheck_faces,
-)
+from bptdata.io import archives, precheck, resolvers, scene
+from bptdata.io.load import LoadError, load_mesh, load_mesh_safe
+from bptdata.io.precheck import precheck_faces
+from bptdata.io.resolvers import SafeResolver, UnsafeReference
 
 from .conftest import CORPUS, golden_paths, need_shared
 
@@ -69,7 +64,7 @@ def test_resolver_reads_inside(folder):
 @pytest.mark.parametrize("native", [True, False])
 def test_precheck_faces(tmp_path, monkeypatch, native):
     if not native:
-        monkeypatch.setattr(load_mod, "_mesh", None)
+        monkeypatch.setattr(precheck, "_mesh", None)
     sphere = trimesh.creation.icosphere(subdivisions=2)  # 320 faces
     for ext in ["stl", "ply", "off", "obj", "glb"]:
         p = tmp_path / f"s.{ext}"
@@ -138,7 +133,7 @@ def test_instances_are_counted_before_the_scene_is_copied(tmp_path, monkeypatch)
         load_mesh_safe(p, max_faces=1000)  # from the header, before parsing
     assert exc.value.reason == "too_many_faces" and "header declares 4000" in exc.value.detail
     copies = []
-    monkeypatch.setattr(load_mod.np, "concatenate", lambda *a, **k: copies.append(1))
+    monkeypatch.setattr(scene.np, "concatenate", lambda *a, **k: copies.append(1))
     with pytest.raises(LoadError) as exc:  # the loader's own count, without the header's
         load_mesh_safe(p, max_faces=1000, check_header=False)
     assert exc.value.reason == "too_many_faces" and "4000 faces > 1000" in exc.value.detail
@@ -223,8 +218,8 @@ def _hostile_graphs(tmp_path) -> dict:
 @pytest.mark.parametrize("native", [True, False])
 def test_hostile_node_graphs_refused_from_the_header(tmp_path, monkeypatch, native):
     if not native:  # the header read by json.loads, as without the C extension
-        monkeypatch.setattr(load_mod, "_mesh", None)
-    elif load_mod._mesh is None:
+        monkeypatch.setattr(precheck, "_mesh", None)
+    elif precheck._mesh is None:
         pytest.skip("C fast path (bptdata._mesh) not built")
     for name, p in _hostile_graphs(tmp_path).items():
         with pytest.raises(LoadError) as exc:
@@ -274,7 +269,7 @@ def test_trimesh_ids_are_patched_only_during_bptdatas_loads(tmp_path):
     trimesh's own unique_id is in place, also after a load that failed."""
     own = trimesh.util.unique_id
     assert own.__module__ == "trimesh.util"
-    with load_mod._fresh_ids():
+    with scene.fresh_ids():
         assert trimesh.util.unique_id is not own
     assert trimesh.util.unique_id is own
     doc, b = _triangle_doc()
@@ -401,10 +396,10 @@ def test_percent_encoded_references_are_decoded(tmp_path):
     raw, _ = load_mesh_safe(disk / "m" / "model.gltf")
     assert np.ptp(raw.vertices, axis=0).tolist() == [0, 0, 0]  # the zeros were read
     # a decoded name is not stripped into another one (" x.bin" is not "x.bin")
-    assert load_mod.ArchiveResolver({"x.bin": b"X"}).get("x.bin") == b"X"
+    assert resolvers.ArchiveResolver({"x.bin": b"X"}).get("x.bin") == b"X"
     for name in ("%20x.bin", "x.bin%20"):
         with pytest.raises(FileNotFoundError):
-            load_mod.ArchiveResolver({"x.bin": b"X"}).get(name)
+            resolvers.ArchiveResolver({"x.bin": b"X"}).get(name)
     # %2e%2e/ is ../: refused, never read
     (tmp_path / "secret.bin").write_bytes(renamed["my buffer 0.bin"])
     gltf["buffers"][0]["uri"] = "%2e%2e/%2e%2e/secret.bin"
@@ -651,7 +646,7 @@ def test_tar_links_are_read_from_the_members_already_read(tmp_path, gzip_backwar
             ("real/ball.stl", "file", ball),
         ],
     )
-    files = load_mod.archive_files(path)
+    files = archives.archive_files(path)
     assert sorted(files) == [
         "hard.stl",
         "hard2.stl",
@@ -700,7 +695,7 @@ def test_tar_link_and_stream_corner_cases(tmp_path, gzip_backward_seeks):
             t.addfile(info)
     path = tmp_path / "later.tar.gz"
     path.write_bytes(gzip.compress(raw.getvalue()))
-    assert load_mod.archive_files(path) == {"a.png": b"x", "L.obj": b"x"}
+    assert archives.archive_files(path) == {"a.png": b"x", "L.obj": b"x"}
 
     def sparse_header(name, realsize):  # stores nothing, maps realsize bytes of data
         info = tarfile.TarInfo(name)
@@ -716,7 +711,7 @@ def test_tar_link_and_stream_corner_cases(tmp_path, gzip_backward_seeks):
     path = tmp_path / "sparse.tar.gz"
     path.write_bytes(gzip.compress(body))
     with pytest.raises(LoadError, match="s0.png reads past its stored data"):
-        load_mod.archive_files(path, max_bytes=10_000_000)
+        archives.archive_files(path, max_bytes=10_000_000)
     assert gzip_backward_seeks == []
 
     path = tmp_path / "cycle.zip"
@@ -744,7 +739,7 @@ def test_tar_stream_gives_the_bytes_at_an_offset():
         [("read", 200_000), ("seek", 250_000), ("read", 700)],
         [("read", 100), ("read", 100_000)],
     ):
-        s = load_mod._TarStream(io.BytesIO(data), None, "x")
+        s = archives._TarStream(io.BytesIO(data), None, "x")
         for what, n in moves:
             s.read(n) if what == "read" else s.seek(n)
         for offset in (0, 1024, 3000, 4096, 150_000, 250_000, 250_700):

@@ -184,7 +184,7 @@ def test_whole_corpus_matches():
 
 # ---------------------------------------------------------------- the glTF header index
 
-READ = {  # the fields bptdata.io.load._gltf_faces reads, by object kind
+READ = {  # the fields bptdata.io.precheck._gltf_faces reads, by object kind
     "top": {"accessors": "accessor", "meshes": "mesh", "nodes": "node", "scenes": "scene"},
     "accessor": {"count": "int"},
     "mesh": {"primitives": "primitive"},

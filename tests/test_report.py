@@ -16,7 +16,7 @@ from PIL import Image
 
 from bptdata.cli import main
 from bptdata.quantize import preprocess
-from bptdata.stats.compute import compute_stats
+from bptdata.stats import compute_stats
 from bptdata.stats.render import SPLAT_FACES, render_mesh
 from bptdata.stats.report import find_reject_geometry, write_report
 

@@ -25,7 +25,7 @@ from bptdata.schema import (
     TRIPLE_I32,
     triples_column,
 )
-from bptdata.stats.compute import compute_stats, render_terminal
+from bptdata.stats import compute_stats, render_terminal
 from bptdata.tokenizers import amt, block_only
 
 from .conftest import GOLDEN, golden_paths, need_shared
@@ -259,7 +259,7 @@ def test_artist_corpus_ratio_equals_golden(tmp_path):
 _MEASURE = textwrap.dedent(
     """
     import resource, sys, json
-    from bptdata.stats.compute import compute_stats
+    from bptdata.stats import compute_stats
     s = compute_stats(sys.argv[1], reservoir=1000)
     print(json.dumps({"rows": s["counts"]["rows_read"],
                       "rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))

@@ -5,14 +5,12 @@
 histograms, per-lag distance sums) or bounded (bottom-k samples by a seeded hash of each row's
 place: per-mesh values, and rows for thumbnails), so its memory does not grow with the dataset,
 and shards can be read by parallel workers with the same result. The result is a plain
-JSON-serializable dict; :func:`render_terminal` prints it as tables and :mod:`bptdata.report`
-turns it into an HTML page.
+JSON-serializable dict; :mod:`bptdata.stats.terminal` prints it as tables and
+:mod:`bptdata.stats.report` turns it into an HTML page.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 from collections import Counter
 from pathlib import Path
@@ -25,6 +23,7 @@ from .. import tokenizers as tk
 from ..codec import encode
 from ..dataset import REJECTS, DatasetError, load_manifest, shard_paths
 from ..schema import column_to_arrays
+from .sketch import BottomK, Hist, sample_key, summarize
 
 #: token budgets whose share of meshes is reported: the paper's 4k/8k windows, its 9600 context,
 #: and 16k
@@ -49,92 +48,6 @@ PAPER_RATIOS = {"vanilla": 1.00, "amt": 0.46, "bpt": 0.26}
 # fixed histogram bins: 4 per octave from 1 to 2**24 for sizes, 0.01 wide for ratios
 _SIZE_EDGES = np.unique(np.round(2.0 ** np.arange(0, 24.01, 0.25)))
 _RATIO_EDGES = np.round(np.linspace(0.0, 1.0, 101), 2)
-_QUANTILES = (0.01, 0.1, 0.25, 0.5, 0.75, 0.9, 0.99)
-
-
-class _Hist:
-    """A histogram with fixed edges plus exact count, sum, min and max (merge by addition)."""
-
-    def __init__(self, edges: np.ndarray):
-        self.edges = np.asarray(edges, dtype=np.float64)
-        self.counts = np.zeros(len(self.edges) - 1, dtype=np.int64)
-        self.n = 0
-        self.total = 0.0
-        self.lo = np.inf
-        self.hi = -np.inf
-
-    def add(self, values) -> None:
-        x = np.asarray(values, dtype=np.float64)
-        if not len(x):
-            return
-        clipped = np.clip(x, self.edges[0], self.edges[-1])
-        self.counts += np.histogram(clipped, self.edges)[0]
-        self.n += len(x)
-        self.total += float(x.sum())
-        self.lo = min(self.lo, float(x.min()))
-        self.hi = max(self.hi, float(x.max()))
-
-    def merge(self, other: _Hist) -> None:
-        self.counts += other.counts
-        self.n += other.n
-        self.total += other.total
-        self.lo = min(self.lo, other.lo)
-        self.hi = max(self.hi, other.hi)
-
-
-def sample_key(seed: int, *parts) -> int:
-    """A 64-bit pseudo-random key for an item, from the seed and the item's identity."""
-    h = hashlib.blake2b(repr((seed, *parts)).encode(), digest_size=8)
-    return int.from_bytes(h.digest(), "little")
-
-
-class _BottomK:
-    """The ``size`` items with the smallest keys: a uniform sample that merges exactly.
-
-    Keys come from :func:`sample_key` of each item's identity, so the sample is the same
-    however the stream is split between workers and in whatever order the parts are merged.
-    """
-
-    def __init__(self, size: int):
-        self.size = size
-        self.items: list[tuple[int, object]] = []
-        self.seen = 0
-
-    def add(self, key: int, item) -> None:
-        self.seen += 1
-        self.items.append((key, item))
-        if len(self.items) >= 2 * self.size + 64:
-            self._prune()
-
-    def _prune(self) -> None:
-        self.items.sort(key=lambda kv: kv[0])
-        del self.items[self.size :]
-
-    def merge(self, other: _BottomK) -> None:
-        self.seen += other.seen
-        self.items.extend(other.items)
-        self._prune()
-
-    def values(self) -> list:
-        """The sample, in key order."""
-        self._prune()
-        return [item for _, item in self.items]
-
-
-def _summary(hist: _Hist, sample: np.ndarray, exact: bool) -> dict:
-    out = {
-        "count": hist.n,
-        "min": hist.lo if hist.n else None,
-        "max": hist.hi if hist.n else None,
-        "mean": hist.total / hist.n if hist.n else None,
-        "quantiles": {
-            f"p{round(q * 100)}": float(np.quantile(sample, q)) if len(sample) else None
-            for q in _QUANTILES
-        },
-        "quantiles_exact": exact,
-        "hist": {"edges": hist.edges.tolist(), "counts": hist.counts.tolist()},
-    }
-    return out
 
 
 def _list_column(col: pa.Array) -> list[np.ndarray]:
@@ -198,13 +111,13 @@ class _State:
 
     def __init__(self, max_t: int, reservoir: int, samples: int):
         self.hists = {
-            "faces": _Hist(_SIZE_EDGES),
-            "vertices": _Hist(_SIZE_EDGES),
-            "tokens": _Hist(_SIZE_EDGES),
-            "ratio": _Hist(_RATIO_EDGES),
+            "faces": Hist(_SIZE_EDGES),
+            "vertices": Hist(_SIZE_EDGES),
+            "tokens": Hist(_SIZE_EDGES),
+            "ratio": Hist(_RATIO_EDGES),
         }
-        self.per_mesh = _BottomK(reservoir)  # (faces, vertices, tokens)
-        self.kept = _BottomK(samples)
+        self.per_mesh = BottomK(reservoir)  # (faces, vertices, tokens)
+        self.kept = BottomK(samples)
         self.within = Counter()
         self.totals = Counter()  # faces, vertices, tokens, rows
         self.cmp = Counter()  # compared, faces, errors, tokens:<name>
@@ -438,7 +351,7 @@ def compute_stats(
     # rejects, streamed
     rej_reasons: Counter = Counter()
     rej_stages: dict[str, Counter] = {}
-    rej_samples: dict[str, _BottomK] = {}
+    rej_samples: dict[str, BottomK] = {}
     rej_rows = 0
     rej_path = root / REJECTS
     if rej_path.exists():
@@ -455,7 +368,7 @@ def compute_stats(
                 rej_reasons[reason] += 1
                 rej_stages.setdefault(stage, Counter())[reason] += 1
                 if reason not in rej_samples:
-                    rej_samples[reason] = _BottomK(reject_samples)
+                    rej_samples[reason] = BottomK(reject_samples)
                 rej_samples[reason].add(
                     sample_key(seed, "reject", rej_rows),
                     {"source": src, "root": src_root, "stage": stage, "detail": detail},
@@ -474,10 +387,10 @@ def compute_stats(
     pm_ratio = np.where(pm[:, 0] > 0, pm[:, 2] / (9 * np.maximum(pm[:, 0], 1)), 0.0)
     h = st.hists
     distributions = {
-        "faces": _summary(h["faces"], pm[:, 0], exact),
-        "vertices": _summary(h["vertices"], pm[:, 1], exact),
-        "tokens": _summary(h["tokens"], pm[:, 2], exact),
-        "ratio": _summary(h["ratio"], pm_ratio[pm[:, 0] > 0], exact),
+        "faces": summarize(h["faces"], pm[:, 0], exact),
+        "vertices": summarize(h["vertices"], pm[:, 1], exact),
+        "tokens": summarize(h["tokens"], pm[:, 2], exact),
+        "ratio": summarize(h["ratio"], pm_ratio[pm[:, 0] > 0], exact),
     }
 
     compared, cmp_faces = st.cmp["compared"], st.cmp["faces"]
@@ -570,100 +483,3 @@ def compute_stats(
 
 def _nan_to_none(x: np.ndarray) -> list:
     return [None if not np.isfinite(v) else float(v) for v in np.asarray(x, dtype=np.float64)]
-
-
-# ---------------------------------------------------------------------------- terminal
-
-
-def _fmt(x, digits: int = 0) -> str:
-    if x is None:
-        return "-"
-    if isinstance(x, float) and digits:
-        return f"{x:.{digits}f}"
-    return f"{int(round(x)):,}"
-
-
-AVD_SHOWN = (1, 2, 4, 8, 16, 32, 64)
-
-
-def render_terminal(stats: dict) -> str:
-    """The statistics of :func:`compute_stats` as plain-text tables."""
-    lines = []
-    c = stats["counts"]
-    lines.append(f"dataset  {stats['dataset']}  ({stats['kind']})")
-    lines.append("")
-    lines.append("outcomes")
-    lines.append(f"  {'discovered':<38}{_fmt(c['discovered']):>10}")
-    lines.append(f"  {'kept':<38}{_fmt(c['kept']):>10}")
-    lines.append(f"  {'rejected':<38}{_fmt(c['rejected']):>10}")
-    if c["by_stage"]:
-        lines.append("  rejects by stage / reason")
-        for stage, reasons in c["by_stage"].items():
-            for reason, n in reasons.items():
-                lines.append(f"    {stage + ' / ' + reason:<36}{_fmt(n):>10}")
-    elif c["reasons"]:
-        for reason, n in c["reasons"].items():
-            lines.append(f"    {reason:<36}{_fmt(n):>10}")
-    lines.append("")
-    lines.append(f"distributions over {_fmt(c['rows_read'])} kept meshes")
-    d = stats["distributions"]
-    head = f"  {'':<10}{'min':>9}{'p10':>9}{'p50':>9}{'mean':>10}{'p90':>9}{'p99':>9}{'max':>9}"
-    lines.append(head)
-    for name in ("faces", "vertices", "tokens", "ratio"):
-        s = d[name]
-        q = s["quantiles"]
-        digits = 3 if name == "ratio" else 0
-        row = [s["min"], q["p10"], q["p50"], s["mean"], q["p90"], q["p99"], s["max"]]
-        cells = [_fmt(float(x) if x is not None else None, digits) for x in row]
-        lines.append(
-            f"  {name:<10}{cells[0]:>9}{cells[1]:>9}{cells[2]:>9}{cells[3]:>10}"
-            f"{cells[4]:>9}{cells[5]:>9}{cells[6]:>9}"
-        )
-    if not d["faces"]["quantiles_exact"]:
-        lines.append(f"  (quantiles from a uniform sample of {stats['config']['reservoir']:,})")
-    lines.append("")
-    t = stats["totals"]
-    r = stats["ratio"]["total"]
-    lines.append(
-        f"compression ratio  {_fmt(r, 4)}  = {t['tokens']:,} tokens / (9 x {t['faces']:,} faces)"
-    )
-    lines.append("")
-    lines.append("meshes within a token budget (BPT tokens, no BOS/EOS)")
-    for row in stats["token_limits"]:
-        share = "-" if row["share"] is None else f"{100 * row['share']:.1f}%"
-        lines.append(f"  <= {row['limit']:<8}{_fmt(row['meshes']):>10}{share:>9}")
-    tz = stats["tokenizers"]
-    if tz["rows"]:
-        lines.append("")
-        lines.append(
-            f"tokenizer comparison on {tz['meshes']:,} meshes, {tz['faces']:,} faces"
-            " (ratio = tokens / 9 x faces)"
-        )
-        lines.append(f"  {'tokenizer':<28}{'tokens':>12}{'ratio':>9}{'mean/mesh':>11}{'paper':>8}")
-        for row in tz["rows"]:
-            paper = "" if row["paper"] is None else f"{row['paper']:.2f}"
-            lines.append(
-                f"  {row['label']:<28}{row['tokens']:>12,}{row['ratio']:>9.4f}"
-                f"{row['mean_ratio']:>11.4f}{paper:>8}"
-            )
-        avd = stats["avd"]["pairs"]
-        if avd:
-            lines.append("")
-            lines.append(
-                "AVD@t (mean distance to each of the t previous vertices, quantized units)"
-            )
-            ts = [x for x in AVD_SHOWN if x <= len(stats["avd"]["t"])]
-            lines.append(f"  {'order':<28}" + "".join(f"{'@' + str(x):>8}" for x in ts))
-            for name, curve in avd.items():
-                vals = "".join(
-                    f"{'-' if curve[x - 1] is None else format(curve[x - 1], '.2f'):>8}" for x in ts
-                )
-                lines.append(f"  {LABELS[name]:<28}{vals}")
-    for w in stats["warnings"]:
-        lines.append(f"warning: {w}")
-    return "\n".join(lines) + "\n"
-
-
-def to_json(stats: dict) -> str:
-    """``stats`` as indented JSON (what ``bptdata stats --json`` prints)."""
-    return json.dumps(stats, indent=2, sort_keys=False)

@@ -20,8 +20,9 @@ import pyarrow.parquet as pq
 
 from ..dataset import MANIFEST, load_manifest, shard_paths
 from ..schema import column_to_arrays
-from .compute import LABELS, TOKEN_LIMITS, render_terminal
+from .compute import LABELS, TOKEN_LIMITS
 from .render import save_thumbnail
+from .terminal import render_terminal
 
 IMG = "img"
 
