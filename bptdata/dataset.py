@@ -511,12 +511,46 @@ def read_rejects(path: str | os.PathLike) -> pa.Table:
     return pq.read_table(Path(path) / REJECTS)
 
 
-_TRIPLE_COLUMNS = {
+#: numpy dtype of each array column as the readers return it
+ARRAY_DTYPES = {
     "vertices": np.int16,
     "faces": np.int32,
     "points": np.float32,
     "normals": np.float32,
+    "tokens": np.int64,
 }
+
+
+def columns_of(batch: pa.RecordBatch | pa.Table) -> dict[str, list]:
+    """Each column of a batch as a list with one entry per row: numpy arrays for the array
+    columns (``vertices``/``faces``/``points``/``normals`` as (N, 3), ``tokens`` as int64, dtypes
+    from :data:`ARRAY_DTYPES`), Python scalars otherwise.
+
+    The one Arrow-to-numpy conversion of the project: :func:`iter_records`, :func:`load_record`,
+    stats, the report and the trainer all read rows through it.
+    """
+    cols = {}
+    for name in batch.schema.names:
+        col = batch.column(name)
+        if isinstance(col, pa.ChunkedArray):
+            col = col.combine_chunks()
+        if pa.types.is_list(col.type) and pa.types.is_fixed_size_list(col.type.value_type):
+            cols[name] = column_to_arrays(col, ARRAY_DTYPES.get(name))
+        elif pa.types.is_list(col.type):
+            # ``offsets`` honour a slice of the column; ``values`` is the whole child array
+            offsets = col.offsets.to_numpy()
+            flat = col.values.to_numpy(zero_copy_only=False)
+            flat = flat.astype(ARRAY_DTYPES.get(name, flat.dtype), copy=False)
+            cols[name] = [flat[offsets[i] : offsets[i + 1]] for i in range(len(col))]
+        else:
+            cols[name] = col.to_pylist()
+    return cols
+
+
+def rows_of(batch: pa.RecordBatch | pa.Table) -> list[dict]:
+    """A batch's rows as dicts of numpy arrays and scalars (see :func:`columns_of`)."""
+    cols = columns_of(batch)
+    return [{name: values[i] for name, values in cols.items()} for i in range(batch.num_rows)]
 
 
 def iter_batches(
@@ -539,25 +573,8 @@ def iter_records(path: str | os.PathLike, columns: list[str] | None = None) -> I
     >>> for rec in iter_records("data/train", columns=["uid", "tokens"]):  # doctest: +SKIP
     ...     print(rec["uid"], rec["tokens"].shape)
     """
-    yield from _records(iter_batches(path, columns))
-
-
-def _records(batches) -> Iterator[dict]:
-    """Record batches to per-row dicts of numpy arrays (see :func:`iter_records`)."""
-    for batch in batches:
-        cols = {}
-        for name in batch.schema.names:
-            col = batch.column(name)
-            if name in _TRIPLE_COLUMNS:
-                cols[name] = column_to_arrays(col, _TRIPLE_COLUMNS[name])
-            elif pa.types.is_list(col.type):
-                offsets = col.offsets.to_numpy()
-                flat = col.values.to_numpy(zero_copy_only=False).astype(np.int64)
-                cols[name] = [flat[offsets[i] : offsets[i + 1]] for i in range(len(col))]
-            else:
-                cols[name] = col.to_pylist()
-        for i in range(batch.num_rows):
-            yield {name: values[i] for name, values in cols.items()}
+    for batch in iter_batches(path, columns):
+        yield from rows_of(batch)
 
 
 def read_rows(
@@ -597,5 +614,5 @@ def load_record(path: str | os.PathLike, uid: str, columns: list[str] | None = N
         uids = pq.read_table(shard, columns=["uid"]).column("uid").to_pylist()
         if uid in uids:
             i = uids.index(uid)
-            return next(_records(read_rows(shard, i, i + 1, columns).to_batches()))
+            return rows_of(read_rows(shard, i, i + 1, columns))[0]
     raise KeyError(f"{path}: no row with uid {uid!r}")

@@ -136,7 +136,7 @@ def artist_metrics():
     return out
 
 
-#: the artist meshes the default thresholds reject (documented in the README)
+#: the artist meshes the default thresholds reject (documented in docs/pipeline.md, "Filters")
 KNOWN_LOSSES = {
     "artist/quaternius/ultimate_space_pack_Spaceship_BarbaraTheBee-transformed.glb",
     "artist/quaternius/ultimate_space_pack_Tree_Blob_2-transformed.glb",

@@ -111,7 +111,7 @@ def test_all_zero_area_raises():
 
 
 def test_float16_storage_error():
-    """The error the float16 columns add (documented in the README and tokenize_stage)."""
+    """The error the float16 columns add (documented in docs/dataset-format.md and bptdata.tokenize)."""
     v, f = _sphere()
     pts, nrm, _ = sample_surface(v, f, 50_000, seed=5)
     p16 = pts.astype(np.float16).astype(np.float32)

@@ -280,7 +280,7 @@ def test_ingest_and_tokenize_ray_equal_local_on_a_corpus_subset(tmp_path, ray_se
 
 @pytest.mark.slow
 def test_ray_joins_a_cluster_started_with_ray_start(tmp_path, ray_session):
-    """The README's cluster recipe on one machine: `ray start --head`, then a driver process
+    """The cluster recipe of docs/ray.md on one machine: `ray start --head`, then a driver process
     with --address (and no RAY_AUTH_MODE of its own) runs the units there."""
     import os
     import signal

@@ -8,7 +8,7 @@ engine's.
 On a cluster of several machines every worker writes into the output folder itself, so ``--out``
 (and the input folders) must be on a filesystem that every node mounts at the same path (NFS,
 Lustre, a cloud file store...), given as an absolute path; every node also needs the same version
-of bptdata installed. See the README section "Scale-out on Ray".
+of bptdata installed. See docs/ray.md.
 """
 
 from __future__ import annotations

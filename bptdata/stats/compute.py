@@ -21,8 +21,7 @@ import pyarrow.parquet as pq
 
 from .. import tokenizers as tk
 from ..codec import encode
-from ..dataset import REJECTS, DatasetError, load_manifest, shard_paths
-from ..schema import column_to_arrays
+from ..dataset import REJECTS, DatasetError, columns_of, load_manifest, shard_paths
 from .sketch import BottomK, Hist, sample_key, summarize
 
 #: token budgets whose share of meshes is reported: the paper's 4k/8k windows, its 9600 context,
@@ -31,7 +30,7 @@ TOKEN_LIMITS = {"4k": 4096, "8k": 8192, "9600": 9600, "16k": 16384}
 #: per-mesh values kept for quantiles and the ratio-vs-faces plot (exact up to this many meshes)
 RESERVOIR = 20_000
 #: the tokenizer rows of the comparison table: the four of :data:`bptdata.tokenizers.TOKENIZERS`
-#: on the reference order, plus vanilla and AMT on their own z-y-x order (see README)
+#: on the reference order, plus vanilla and AMT on their own z-y-x order (see docs/stats.md)
 COMPARISON = ("vanilla", "block", "amt", "bpt", "vanilla_zyx", "amt_zyx")
 AVD_TOKENIZERS = ("vanilla", "amt", "bpt", "vanilla_zyx", "amt_zyx")
 LABELS = {
@@ -48,12 +47,6 @@ PAPER_RATIOS = {"vanilla": 1.00, "amt": 0.46, "bpt": 0.26}
 # fixed histogram bins: 4 per octave from 1 to 2**24 for sizes, 0.01 wide for ratios
 _SIZE_EDGES = np.unique(np.round(2.0 ** np.arange(0, 24.01, 0.25)))
 _RATIO_EDGES = np.round(np.linspace(0.0, 1.0, 101), 2)
-
-
-def _list_column(col: pa.Array) -> list[np.ndarray]:
-    offsets = col.offsets.to_numpy()
-    flat = col.values.to_numpy(zero_copy_only=False)
-    return [flat[offsets[i] : offsets[i + 1]] for i in range(len(col))]
 
 
 def zyx_order(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -174,12 +167,10 @@ def shard_state(
         if max_rows is not None and row0 >= max_rows:
             break
         n = batch.num_rows if max_rows is None else min(batch.num_rows, max_rows - row0)
-        verts = column_to_arrays(batch.column("vertices"), np.int16)
-        faces = column_to_arrays(batch.column("faces"), np.int32)
-        toks = _list_column(batch.column("tokens")) if kind == "train" else None
-        uids = batch.column("uid").to_pylist()
-        sources = batch.column("source").to_pylist()
-        roots = batch.column("root").to_pylist() if has_root else [None] * batch.num_rows
+        c = columns_of(batch)
+        verts, faces, toks = c["vertices"], c["faces"], c.get("tokens")
+        uids, sources = c["uid"], c["source"]
+        roots = c["root"] if has_root else [None] * batch.num_rows
         nf = np.zeros(n, np.int64)
         nv = np.zeros(n, np.int64)
         nt = np.zeros(n, np.int64)

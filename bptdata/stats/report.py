@@ -18,8 +18,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from ..dataset import MANIFEST, load_manifest, shard_paths
-from ..schema import column_to_arrays
+from ..dataset import MANIFEST, load_manifest, read_rows, rows_of, shard_paths
 from .compute import LABELS, TOKEN_LIMITS
 from .render import save_thumbnail
 from .terminal import render_terminal
@@ -32,20 +31,10 @@ IMG = "img"
 
 def read_row(shard: str | os.PathLike, row: int, columns: list[str]) -> dict:
     """One row of a shard by position, reading only the row group that holds it."""
-    pf = pq.ParquetFile(shard)
-    pos = 0
-    for g in range(pf.metadata.num_row_groups):
-        n = pf.metadata.row_group(g).num_rows
-        if pos <= row < pos + n:
-            table = pf.read_row_group(g, columns=columns).slice(row - pos, 1)
-            return {
-                c: column_to_arrays(table.column(c))[0]
-                if c in ("vertices", "faces")
-                else table.column(c)[0].as_py()
-                for c in columns
-            }
-        pos += n
-    raise IndexError(f"{shard}: no row {row}")
+    rows = rows_of(read_rows(shard, row, row + 1, columns))
+    if not rows:
+        raise IndexError(f"{shard}: no row {row}")
+    return rows[0]
 
 
 def _input_roots(manifest: dict) -> list[Path]:

@@ -21,10 +21,9 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from ..codec import encode
-from ..dataset import DatasetError, shard_paths
+from ..dataset import DatasetError, rows_of, shard_paths
 from ..points import uid_seed
 from ..quantize import dequantize, preprocess
-from ..schema import column_to_arrays
 from .model import BOS, EOS, IGNORE, PAD
 
 
@@ -71,20 +70,9 @@ def augment_scale(
 
 def _read_rows(shard: Path, group: int, start: int, stop: int, columns: list[str]) -> list[dict]:
     """Rows ``[start, stop)`` of one row group as dicts of numpy arrays."""
-    table = pq.ParquetFile(shard).read_row_group(group, columns=columns).slice(start, stop - start)
-    cols = {}
-    for name in columns:
-        col = table.column(name).combine_chunks()
-        if name == "tokens":
-            off = col.offsets.to_numpy()
-            flat = col.values.to_numpy(zero_copy_only=False).astype(np.int64)
-            cols[name] = [flat[off[i] : off[i + 1]] for i in range(len(col))]
-        elif name in ("vertices", "faces", "points", "normals"):
-            dtype = {"vertices": np.int16, "faces": np.int32}.get(name, np.float32)
-            cols[name] = column_to_arrays(col, dtype)
-        else:
-            cols[name] = col.to_pylist()
-    return [{k: v[i] for k, v in cols.items()} for i in range(table.num_rows)]
+    return rows_of(
+        pq.ParquetFile(shard).read_row_group(group, columns=columns).slice(start, stop - start)
+    )
 
 
 class TokenStream(IterableDataset):
