@@ -1,5 +1,5 @@
 /* Fast paths of bptdata.quantize.preprocess and of bptdata.metrics' per-mesh measures, in C
- * (and the glTF header index of bptdata.load's face-count precheck, at the end).
+ * (and the glTF header index of bptdata.io.precheck's face-count precheck, at the end).
  *
  * Same results as the numpy reference, bit for bit: the same IEEE-754 double operations in the
  * same order (build with -ffp-contract=off, no fast-math), numpy's pairwise summation reproduced
@@ -752,7 +752,7 @@ done:
 
 /* ---------------------------------------------------------------- glTF header index */
 
-/* The parts of a glTF JSON document that bptdata.load._gltf_faces reads (accessor counts,
+/* The parts of a glTF JSON document that bptdata.io.precheck._gltf_faces reads (accessor counts,
  * mesh primitives' indices and POSITION, node meshes and children, scene nodes), without
  * building the rest: json.loads makes a Python object of every number and string of the
  * header, which costs more than the count itself on small files. The whole text is checked
@@ -1085,7 +1085,7 @@ static PyMethodDef methods[] = {
      "(F, 3) int32, raw_vertices (V0, 3) float64, C-contiguous."},
     {"gltf_index", py_gltf_index, METH_O,
      "gltf_index(json_bytes) -> a dict of the parts of a glTF document that\n"
-     "bptdata.load._gltf_faces reads, or None (declined: use json.loads)."},
+     "bptdata.io.precheck._gltf_faces reads, or None (declined: use json.loads)."},
     {"closest_distances", py_closest_distances, METH_VARARGS,
      "closest_distances(points, triangles, index) -> float64 bytes (N * k): the distance of\n"
      "points[i] to triangles[index[i, j]]; points (N, 3), triangles (T, 3, 3) float64,\n"

@@ -85,7 +85,7 @@ def resumable(stage: str) -> Iterator[None]:
 
 
 def engine_options(fn):
-    """``--engine`` and ``--address``, shared by the stages that run units (bptdata.engine)."""
+    """``--engine`` and ``--address``, shared by the stages that run units (bptdata.run.engine)."""
     fn = click.option(
         "--address",
         default=None,

@@ -307,7 +307,7 @@ def tokenize_dataset(
     workers : int
         Processes (local engine) or concurrent tasks (Ray); the output does not depend on it.
     engine : {"local", "ray"}
-        Where units run (:func:`bptdata.engine.run_units`).
+        Where units run (:func:`bptdata.run.engine.run_units`).
     address : str, optional
         Ray cluster address (``engine="ray"`` only).
     shard_rows : int

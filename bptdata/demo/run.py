@@ -114,7 +114,7 @@ def run_demo(
     workers : int, optional
         Workers of ingest and tokenize; all CPUs by default.
     engine, address : str
-        ``"local"`` or ``"ray"`` for ingest and tokenize (see :func:`bptdata.engine.run_units`).
+        ``"local"`` or ``"ray"`` for ingest and tokenize (see :func:`bptdata.run.engine.run_units`).
     train_steps : int
         Optimizer steps of the training run (about a minute on 2 CPU cores at the default).
     num_points : int

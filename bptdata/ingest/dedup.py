@@ -147,7 +147,7 @@ class EarlyDedup:
     shard and rows), and only the reject details, which name the first copy in discovery
     order, are set then. The rewrites run one at a time in a thread of this process (bptdata
     reading its own shards: nothing to sandbox, and no extra child to start while the workers'
-    children are busy), each under :func:`bptdata.sandbox.no_forks`: a child the workers start
+    children are busy), each under :func:`bptdata.run.sandbox.no_forks`: a child the workers start
     meanwhile (after a crash) waits, rather than inherit pyarrow's allocator locks taken; a
     queued rewrite takes the rows to drop when it starts, so a unit whose
     rows grow several times before then is rewritten once. While units below it still run, a

@@ -1,7 +1,7 @@
 """Quality filters: named pure rules over a mesh's metrics, each returning a reason code or None.
 
 A rule reads the metrics of :func:`bptdata.metrics.measure` and the thresholds of the pipeline's
-``[filters]`` section (:class:`bptdata.pipeline.FilterConfig`); the pipeline file lists which rules
+``[filters]`` section (:class:`bptdata.ingest.config.FilterConfig`); the pipeline file lists which rules
 run, in order, and the first that fires names the reject. DESIGN.md section 5 gives the signals;
 the thresholds of ``pipelines/default.toml`` were calibrated on ../shared/corpus (docs/pipeline.md, "Filters").
 """

@@ -242,7 +242,7 @@ def _states(jobs: list[tuple], workers: int):
     from concurrent.futures import ProcessPoolExecutor
 
     window = 2 * workers
-    # fork, as bptdata.engine does: start-up stays cheap
+    # fork, as bptdata.run.engine does: start-up stays cheap
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as pool:
         pending = [pool.submit(_shard_job, j) for j in jobs[:window]]
         nxt = len(pending)

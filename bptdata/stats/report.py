@@ -2,7 +2,7 @@
 
 ``OUT/index.html`` shows the tables of :func:`bptdata.stats.render_terminal`, plots made with
 matplotlib (Agg backend: histograms of faces, vertices, tokens and ratios, the AVD@t curves, ratio
-against faces, the tokenizer comparison) and thumbnails from :mod:`bptdata.render`: a grid of
+against faces, the tokenizer comparison) and thumbnails from :mod:`bptdata.stats.render`: a grid of
 sampled kept meshes and, per reject reason, a sample of rejected ones, so a curator can check the
 filter by eye. Rejected rows carry no geometry; their source file is re-loaded and preprocessed
 when the dataset's input folder can be found (see :func:`find_reject_geometry`), else the page
@@ -96,7 +96,7 @@ def find_reject_geometry(
     Looks through what the dataset's manifest names as ``inputs``: a bptdata dataset among them
     (the meshes dataset a training dataset was made from) is searched for a row with this
     ``source`` and ``root``; an asset folder holding ``source`` (or a single input file of that
-    name) has it re-loaded with :func:`bptdata.load.load_mesh_safe` and
+    name) has it re-loaded with :func:`bptdata.io.load.load_mesh_safe` and
     :func:`bptdata.quantize.preprocess` with the manifest's quantization settings. ``root``: the
     reject's input root (its ``root`` column); with it, only that one of a meshes dataset's
     inputs is looked in (two roots may hold the same relative path); None looks in each.

@@ -56,7 +56,7 @@ class TrainConfig:
 def load_config(config: str | os.PathLike | dict | None = None) -> tuple[ModelConfig, TrainConfig]:
     """Model and train configs from a TOML file, a bundled name (``tiny``, ``paper``) or a dict.
 
-    The TOML (or dict) has a ``[model]`` table of :class:`~bptdata.model.ModelConfig` fields and
+    The TOML (or dict) has a ``[model]`` table of :class:`~bptdata.train.model.ModelConfig` fields and
     a ``[train]`` table of :class:`TrainConfig` fields; missing fields keep their defaults.
     """
     if config is None:

@@ -2,7 +2,7 @@
 
 As in the paper's metrics (section 5): points sampled uniformly on both surfaces (1024 by
 default), both meshes first normalized as training data is (bounding box centred, largest extent
-scaled to 2 x 0.95). Files are matched by name: ``<out>/<stem>.obj`` as :func:`bptdata.sample.sample`
+scaled to 2 x 0.95). Files are matched by name: ``<out>/<stem>.obj`` as :func:`bptdata.train.sampler.sample`
 writes it, against the reference whose stem is the same (any mesh format, or an ``.npy`` cloud).
 """
 

@@ -1,6 +1,6 @@
 """Generate meshes from point clouds with a trained run; every sample decodes.
 
-An input mesh is normalized exactly as training data was (:func:`bptdata.load.load_mesh`,
+An input mesh is normalized exactly as training data was (:func:`bptdata.io.load.load_mesh`,
 :func:`bptdata.quantize.preprocess`, then 50k points sampled from the quantized mesh with
 :func:`bptdata.points.sample_surface`); an ``.npy`` point cloud is centred and scaled the same way.
 ``num_points`` (4096) of them condition the model. Decoding runs with a KV cache and a
@@ -211,7 +211,7 @@ def input_points(
     Parameters
     ----------
     path : path-like
-        A mesh file (anything :func:`bptdata.load.load_mesh` reads), or an ``.npy`` array of
+        A mesh file (anything :func:`bptdata.io.load.load_mesh` reads), or an ``.npy`` array of
         (N, 3) points or (N, 6) points and normals (normals are estimated when absent).
     num_points : int
         Points returned (the model's ``num_points``).
