@@ -32,6 +32,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from .record import MeshRecord
 from .schema import REJECT_SCHEMA, column_to_arrays
 
 UNITS_DIR = "_units"
@@ -553,6 +554,22 @@ def rows_of(batch: pa.RecordBatch | pa.Table) -> list[dict]:
     return [{name: values[i] for name, values in cols.items()} for i in range(batch.num_rows)]
 
 
+#: the columns that are MeshRecord attributes; every other column goes into its ``metrics``
+_RECORD_FIELDS = ("uid", "source", "root", "vertices", "faces", "tokens", "points", "normals")
+
+
+def mesh_records(batch: pa.RecordBatch | pa.Table) -> list[MeshRecord]:
+    """A batch of a meshes or training dataset as :class:`~bptdata.record.MeshRecord` objects
+    (``root`` 0 when the batch has no such column; other columns in ``metrics``)."""
+    return [
+        MeshRecord(
+            **{k: r[k] for k in _RECORD_FIELDS if k in r},
+            metrics={k: v for k, v in r.items() if k not in _RECORD_FIELDS},
+        )
+        for r in rows_of(batch)
+    ]
+
+
 def iter_batches(
     path: str | os.PathLike, columns: list[str] | None = None, batch_rows: int = ROW_GROUP_ROWS
 ) -> Iterator[pa.RecordBatch]:
@@ -597,6 +614,15 @@ def read_rows(
         )
     table = pf.read_row_groups(groups, columns=columns)
     return table.slice(start - first, stop - start)
+
+
+def iter_mesh_records(
+    path: str | os.PathLike, columns: list[str] | None = None
+) -> Iterator[MeshRecord]:
+    """Iterate a dataset's rows as :class:`~bptdata.record.MeshRecord` (``columns`` must
+    include ``uid``, ``source``, ``vertices`` and ``faces`` when given)."""
+    for batch in iter_batches(path, columns):
+        yield from mesh_records(batch)
 
 
 def load_record(path: str | os.PathLike, uid: str, columns: list[str] | None = None) -> dict:

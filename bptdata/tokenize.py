@@ -43,12 +43,14 @@ from .dataset import (
     load_manifest,
     manifest_sha256,
     merged_counters,
+    mesh_records,
     prepare_output,
     read_rows,
     write_unit,
 )
 from .io.open import inside
 from .points import NoSurface, sample_surface, uid_seed
+from .record import MeshRecord, Reject
 from .run.engine import run_units
 from .schema import (
     TRAIN_FIELDS,
@@ -56,7 +58,6 @@ from .schema import (
     TRIPLE_F16,
     TRIPLE_I16,
     TRIPLE_I32,
-    column_to_arrays,
     triples_column,
 )
 
@@ -105,59 +106,58 @@ class TokenizeError(ValueError):
 # ---------------------------------------------------------------------------- one mesh
 
 
-def tokenize_mesh(
-    uid: str, vertices: np.ndarray, faces: np.ndarray, config: TokenizeConfig
-) -> tuple[dict | None, tuple[str, str, dict] | None]:
+def tokenize_mesh(rec: MeshRecord, config: TokenizeConfig) -> MeshRecord | Reject:
     """Tokens and points of one quantized mesh, or the reason it is rejected.
 
     Parameters
     ----------
-    uid : str
-        The mesh's uid (seeds its points).
-    vertices : (V, 3) int16
-        Quantized coordinates in ``[0, 2**bits)``.
-    faces : (F, 3) int32
-        Faces in the reference order.
+    rec : MeshRecord
+        A row of the meshes dataset: ``vertices`` (V, 3) int16 in ``[0, 2**bits)``, ``faces``
+        (F, 3) int32 in the reference order; its ``uid`` seeds the points.
     config : TokenizeConfig
 
     Returns
     -------
-    (row, None) with ``row`` holding tokens (T,) int16, points (N, 3) and normals (N, 3)
-    float16; or (None, (reason, detail, metrics)) for a rejected mesh. Reasons: ``empty_mesh``,
-    ``bad_mesh`` (indices or coordinates out of range), ``encode_error``, ``too_long``,
-    ``no_surface`` (every face has zero area).
+    ``rec`` with ``tokens`` (T,) int16, ``points`` (N, 3) and ``normals`` (N, 3) float16 filled;
+    or a :class:`~bptdata.record.Reject` of stage ``tokenize`` whose metrics name the uid.
+    Reasons: ``empty_mesh``, ``bad_mesh`` (indices or coordinates out of range),
+    ``encode_error``, ``too_long``, ``no_surface`` (every face has zero area).
     """
+    vertices, faces = rec.vertices, rec.faces
     nv, nf = len(vertices), len(faces)
-    metrics = {"num_vertices": nv, "num_faces": nf}
+    metrics = {"uid": rec.uid, "num_vertices": nv, "num_faces": nf}
+
+    def reject(reason: str, detail: str) -> Reject:
+        return Reject(rec.source, STAGE, reason, f"{rec.source}: {detail}", metrics, rec.root)
+
     if nf == 0 or nv == 0:
-        return None, ("empty_mesh", f"{nv} vertices, {nf} faces", metrics)
+        return reject("empty_mesh", f"{nv} vertices, {nf} faces")
     res = 1 << config.bits
     if faces.min() < 0 or faces.max() >= nv:
-        detail = f"face index out of range [0, {nv}): min {faces.min()}, max {faces.max()}"
-        return None, ("bad_mesh", detail, metrics)
+        return reject(
+            "bad_mesh", f"face index out of range [0, {nv}): min {faces.min()}, max {faces.max()}"
+        )
     if vertices.min() < 0 or vertices.max() >= res:
         detail = f"coordinate out of range [0, {res}): min {vertices.min()}, max {vertices.max()}"
-        return None, ("bad_mesh", detail, metrics)
+        return reject("bad_mesh", detail)
     try:
         tokens = encode(vertices, faces)
     except Exception as exc:  # one bad mesh never stops the run
-        return None, ("encode_error", f"{type(exc).__name__}: {exc}", metrics)
+        return reject("encode_error", f"{type(exc).__name__}: {exc}")
     metrics["num_tokens"] = len(tokens)
     if config.max_len and len(tokens) > config.max_len:
-        detail = f"{len(tokens)} tokens > max_len {config.max_len}"
-        return None, ("too_long", detail, metrics)
+        return reject("too_long", f"{len(tokens)} tokens > max_len {config.max_len}")
     try:
         points, normals, _ = sample_surface(
-            vertices, faces, config.num_points, uid_seed(uid, config.seed), config.bits
+            vertices, faces, config.num_points, uid_seed(rec.uid, config.seed), config.bits
         )
     except NoSurface as exc:
-        return None, ("no_surface", str(exc), metrics)
+        return reject("no_surface", str(exc))
     # stored as float16 (module docstring); converted now so a unit holds half the bytes
-    return {
-        "tokens": tokens.astype(np.int16),
-        "points": points.astype(np.float16),
-        "normals": normals.astype(np.float16),
-    }, None
+    rec.tokens = tokens.astype(np.int16)
+    rec.points = points.astype(np.float16)
+    rec.normals = normals.astype(np.float16)
+    return rec
 
 
 # ---------------------------------------------------------------------------- one unit
@@ -181,27 +181,27 @@ def _unit_slices(shards: Sequence[InputShard], start: int, stop: int):
         pos += s.rows
 
 
-def _train_table(rows: list[dict]) -> pa.Table:
-    tok = [r["tokens"] for r in rows]
+def _train_table(rows: list[MeshRecord]) -> pa.Table:
+    tok = [r.tokens for r in rows]
     offsets = np.zeros(len(tok) + 1, dtype=np.int32)
     np.cumsum([len(t) for t in tok], out=offsets[1:])
     flat = np.concatenate(tok) if tok else np.zeros(0, np.int16)
     tokens = pa.ListArray.from_arrays(pa.array(offsets), pa.array(flat, type=pa.int16()))
     num_tokens = np.array([len(t) for t in tok], dtype=np.int32)
-    num_faces = np.array([len(r["faces"]) for r in rows], dtype=np.int32)
+    num_faces = np.array([len(r.faces) for r in rows], dtype=np.int32)
     cols = {
-        "uid": pa.array([r["uid"] for r in rows], pa.string()),
-        "source": pa.array([r["source"] for r in rows], pa.string()),
-        "root": pa.array([r["root"] for r in rows], pa.int32()),
+        "uid": pa.array([r.uid for r in rows], pa.string()),
+        "source": pa.array([r.source for r in rows], pa.string()),
+        "root": pa.array([r.root for r in rows], pa.int32()),
         "tokens": tokens,
         "num_tokens": pa.array(num_tokens),
         "num_faces": pa.array(num_faces),
-        "num_vertices": pa.array(np.array([len(r["vertices"]) for r in rows], np.int32)),
+        "num_vertices": pa.array(np.array([len(r.vertices) for r in rows], np.int32)),
         "ratio": pa.array((num_tokens / np.maximum(9 * num_faces, 1)).astype(np.float32)),
-        "vertices": triples_column([r["vertices"] for r in rows], TRIPLE_I16),
-        "faces": triples_column([r["faces"] for r in rows], TRIPLE_I32),
-        "points": triples_column([r["points"] for r in rows], TRIPLE_F16),
-        "normals": triples_column([r["normals"] for r in rows], TRIPLE_F16),
+        "vertices": triples_column([r.vertices for r in rows], TRIPLE_I16),
+        "faces": triples_column([r.faces for r in rows], TRIPLE_I32),
+        "points": triples_column([r.points for r in rows], TRIPLE_F16),
+        "normals": triples_column([r.normals for r in rows], TRIPLE_F16),
     }
     return pa.Table.from_pydict(cols, schema=TRAIN_SCHEMA)
 
@@ -216,7 +216,7 @@ def tokenize_unit(
     """
     t0 = time.perf_counter()
     start, stop = unit.items[0], unit.items[-1] + 1
-    kept: list[dict] = []
+    kept: list[MeshRecord] = []
     rejects: list[dict] = []
     seconds = {"read_s": 0.0, "encode_sample_s": 0.0}
     for path, lo, hi in _unit_slices(shards, start, stop):
@@ -229,34 +229,21 @@ def tokenize_unit(
             raise DatasetError(
                 f"{path}: cannot read rows {lo}..{hi - 1} ({exc}); re-run bptdata ingest"
             ) from exc
-        uids = table.column("uid").to_pylist()
-        sources = table.column("source").to_pylist()
-        roots = table.column("root").to_pylist() if "root" in columns else [0] * len(uids)
-        verts = column_to_arrays(table.column("vertices"), np.int16)
-        faces = column_to_arrays(table.column("faces"), np.int32)
+        records = mesh_records(table)
         seconds["read_s"] += time.perf_counter() - t
         t = time.perf_counter()
-        for uid, source, root, v, f in zip(uids, sources, roots, verts, faces):
+        for rec in records:
             try:
-                row, rejected = tokenize_mesh(uid, v, f, config)
+                out_rec = tokenize_mesh(rec, config)
             except Exception as exc:  # anything unforeseen is this mesh's reject, not a crash
-                row, rejected = None, ("tokenize_error", f"{type(exc).__name__}: {exc}", {})
-            if row is None:
-                reason, detail, metrics = rejected
-                rejects.append(
-                    {
-                        "source": source,
-                        "root": root,
-                        "stage": STAGE,
-                        "reason": reason,
-                        "detail": f"{source}: {detail}",
-                        "metrics": {"uid": uid, **metrics},
-                    }
+                detail = f"{rec.source}: {type(exc).__name__}: {exc}"
+                out_rec = Reject(
+                    rec.source, STAGE, "tokenize_error", detail, {"uid": rec.uid}, rec.root
                 )
+            if isinstance(out_rec, Reject):
+                rejects.append(out_rec.as_row())
             else:
-                kept.append(
-                    {"uid": uid, "source": source, "root": root, "vertices": v, "faces": f, **row}
-                )
+                kept.append(out_rec)
         seconds["encode_sample_s"] += time.perf_counter() - t
     table = _train_table(kept) if kept else None
     seconds["unit_s"] = time.perf_counter() - t0  # timings go to the marker, not the manifest
