@@ -226,82 +226,16 @@ def test_two_roots_holding_the_same_paths(tmp_path):
     assert "c.obj (input 1)<br>" in page and "a.obj (input 1)<br>dedup: " in page
 
 
-def test_rewrites_ahead_of_the_commit_give_the_same_bytes(tmp_path, monkeypatch):
-    """Units of 2: u0a u0b | u1a u1b | u2a u2b with u0a = u1a = u2a, u0b = u2b, run in the
-    order u2, u1, u0.
+def test_the_commit_finds_copies_whatever_order_the_units_ran_in(tmp_path, monkeypatch):
+    """Units of 2: u0a u0b | u1a u1b | u2a u2b | u3a u3b holding x y | x z | y x | x w.
 
-    When u1 finishes, u2a is a duplicate (unit 2 rewritten ahead, naming u1a); when u0 does,
-    u2b is one too and u1a (units 2 and 1 rewritten again). The commit must take those
-    rewrites, do none of its own, write what it writes without them, and have u2a name u0a,
-    the first copy in discovery order.
+    Run in the order u1, u2, u3, u0 (a lower unit finishing last makes rows of finished units
+    duplicates), in index order, and on two workers: every detail names the first copy in
+    discovery order, unit 2 keeps nothing (no shard), and the bytes are the same each time.
     """
     import trimesh
 
     import bptdata.ingest.dedup as I
-
-    src = tmp_path / "in"
-    src.mkdir()
-    x, y = trimesh.creation.box(extents=[1, 2, 3]), trimesh.creation.icosphere(1)
-    z = trimesh.creation.cylinder(radius=1, height=2)
-    for unit, (m0, m1) in enumerate([(x, y), (x, z), (x, y)]):
-        for part, mesh in zip("ab", (m0, m1)):
-            mesh.export(src / f"u{unit}{part}.obj")
-    pipe = tmp_path / "p.toml"
-    pipe.write_text(PIPELINE)
-    run_in_order(monkeypatch, [2, 1, 0])
-
-    commit_rewrites, taken = [], []
-    real_job, real_take = I._rewrite_job, I.EarlyDedup.take
-
-    def take(self, i, drop):
-        got = real_take(self, i, drop)
-        taken.append((i, sorted(drop), got is not None))
-        return got
-
-    monkeypatch.setattr(I, "_rewrite_job", lambda *a: commit_rewrites.append(a) or real_job(*a))
-    monkeypatch.setattr(I.EarlyDedup, "take", take)
-    ingest([src], tmp_path / "ahead", pipe, workers=1)
-    assert taken == [(1, [0], True), (2, [0, 1], True)] and commit_rewrites == []
-    ahead = dataset_bytes(tmp_path / "ahead")
-    assert sorted(ahead) == [
-        "manifest.json",
-        "rejects.parquet",
-        "shard-00000.parquet",
-        "shard-00001.parquet",
-    ]  # unit 2 kept nothing
-    rej = {r["source"]: r["detail"] for r in read_rejects(tmp_path / "ahead").to_pylist()}
-    assert rej == {
-        "u1a.obj": "same quantized mesh as u0a.obj (kept)",
-        "u2a.obj": "same quantized mesh as u0a.obj (kept)",
-        "u2b.obj": "same quantized mesh as u0b.obj (kept)",
-    }
-    kept = [r["source"] for r in iter_records(tmp_path / "ahead", ["source"])]
-    assert kept == ["u0a.obj", "u0b.obj", "u1b.obj"]
-
-    monkeypatch.setattr(I.EarlyDedup, "take", lambda self, i, drop: None)  # all at the commit
-    ingest([src], tmp_path / "commit", pipe, workers=1)
-    assert len(commit_rewrites) == 2
-    assert dataset_bytes(tmp_path / "commit") == ahead
-    monkeypatch.setattr(I.EarlyDedup, "take", real_take)
-    ingest([src], tmp_path / "two", pipe, workers=2)
-    assert dataset_bytes(tmp_path / "two") == ahead
-
-
-def test_a_child_drops_copies_that_finished_units_below_hold(tmp_path, monkeypatch):
-    """Units of 2: u0a u0b | u1a u1b | u2a u2b | u3a u3b holding x y | x z | y x | x w, run in
-    the order u1, u2, u3, u0.
-
-    Units 2 and 3 ask before they write: unit 1 (done) holds x, so each drops its x itself,
-    naming u1a. Then u0 makes u1a and u2a duplicates (rewrites). The bytes must be those of a
-    run where no child drops anything (every duplicate found by a rewrite), every detail must
-    name the first copy (u3's too, a unit the commit links as it is), the rejects of unit 2,
-    found one by its child and one by a rewrite, come in the same order, and a run whose units
-    run in index order needs no rewrite at all.
-    """
-    import trimesh
-
-    import bptdata.ingest.dedup as I
-    import bptdata.ingest.stage as S
 
     src = tmp_path / "in"
     src.mkdir()
@@ -313,50 +247,39 @@ def test_a_child_drops_copies_that_finished_units_below_hold(tmp_path, monkeypat
             mesh.export(src / f"u{unit}{part}.obj")
     pipe = tmp_path / "p.toml"
     pipe.write_text(PIPELINE)
-    real_schedule = S._schedule
-    run_in_order(monkeypatch, [1, 2, 3, 0])
-    asked, rewrites = [], []
-    real_held, real_rewrite = I.EarlyDedup.held, I._rewrite_unit
+    rewrites, real_job = [], I._rewrite_job
 
-    def held(self, i, uids):
-        got = real_held(self, i, uids)
-        asked.append((i, sorted(got.values())))
-        return got
+    def rewrite(job, *args):  # in this process; the rewrite itself runs in a sandbox child
+        ((_, dup_rows, _),) = job.items
+        rewrites.append((job.index, [j for j, _ in dup_rows]))
+        return real_job(job, *args)
 
-    def rewrite(out, stage, i, marker, dup_rows, seen):
-        rewrites.append((i, [j for j, _ in dup_rows]))
-        return real_rewrite(out, stage, i, marker, dup_rows, seen)
-
-    monkeypatch.setattr(I.EarlyDedup, "held", held)
-    monkeypatch.setattr(I, "_rewrite_unit", rewrite)
-    ingest([src], tmp_path / "asked", pipe, workers=1)
-    assert asked == [(1, []), (2, ["u1a.obj"]), (3, ["u1a.obj"]), (0, [])]
-    assert sorted(rewrites) == [(1, [0]), (2, [0])]  # u1a; u2a, all that unit 2 wrote
-    rejects = read_rejects(tmp_path / "asked").to_pylist()
+    monkeypatch.setattr(I, "_rewrite_job", rewrite)
+    got = {}
+    for name, order, workers in [("late", [1, 2, 3, 0], 1), ("ordered", [0, 1, 2, 3], 1),
+                                 ("two", [3, 2, 1, 0], 2)]:  # fmt: skip
+        run_in_order(monkeypatch, order)
+        rewrites.clear()
+        ingest([src], tmp_path / name, pipe, workers=workers)
+        assert sorted(rewrites) == [(1, [0]), (2, [0, 1]), (3, [0])], name
+        got[name] = dataset_bytes(tmp_path / name)
+    assert got["late"] == got["ordered"] == got["two"]
+    assert sorted(got["late"]) == [
+        "manifest.json",
+        "rejects.parquet",
+        "shard-00000.parquet",
+        "shard-00001.parquet",
+        "shard-00003.parquet",
+    ]  # unit 2 kept nothing
+    rejects = read_rejects(tmp_path / "late").to_pylist()
     assert [(r["source"], r["detail"]) for r in rejects] == [
         ("u1a.obj", "same quantized mesh as u0a.obj (kept)"),
         ("u2a.obj", "same quantized mesh as u0b.obj (kept)"),
         ("u2b.obj", "same quantized mesh as u0a.obj (kept)"),
         ("u3a.obj", "same quantized mesh as u0a.obj (kept)"),
     ]
-    kept = [r["source"] for r in iter_records(tmp_path / "asked", ["source"])]
+    kept = [r["source"] for r in iter_records(tmp_path / "late", ["source"])]
     assert kept == ["u0a.obj", "u0b.obj", "u1b.obj", "u3b.obj"]
-    asked_bytes = dataset_bytes(tmp_path / "asked")
-
-    monkeypatch.setattr(I.EarlyDedup, "held", lambda self, i, uids: {})  # rewrites find all
-    rewrites.clear()
-    ingest([src], tmp_path / "rewritten", pipe, workers=1)
-    assert {i for i, _ in rewrites} == {1, 2, 3}
-    assert dataset_bytes(tmp_path / "rewritten") == asked_bytes
-    monkeypatch.setattr(I.EarlyDedup, "held", held)
-    ingest([src], tmp_path / "two", pipe, workers=2)
-    assert dataset_bytes(tmp_path / "two") == asked_bytes
-
-    monkeypatch.setattr(S, "_schedule", real_schedule)  # one worker: index order
-    rewrites.clear()
-    ingest([src], tmp_path / "ordered", pipe, workers=1)
-    assert rewrites == []  # every copy dropped by the child of its unit
-    assert dataset_bytes(tmp_path / "ordered") == asked_bytes
 
 
 def test_units_run_in_index_order_and_big_ones_first(tmp_path):
@@ -379,135 +302,3 @@ def test_units_run_in_index_order_and_big_ones_first(tmp_path):
     assert order(1) == [0, 1, 2, 3, 4, 5, 6, 7]
     assert order(2) == [6, 2, 0, 1, 3, 4, 5, 7]  # 100 and 60 KB: over 230 KB / 8
     assert order(4) == [6, 2, 4, 0, 1, 3, 5, 7]  # and 20 KB: over 230 KB / 16
-
-
-def test_rows_that_grow_before_a_rewrite_starts_are_rewritten_once(tmp_path, monkeypatch):
-    """Unit 9 holds copies of units 1-4's meshes; while its first rewrite runs, three more
-    units finish: the queued rewrite takes all their rows at once (two rewrites, not four)."""
-    import threading
-
-    import bptdata.ingest.dedup as I
-
-    calls, gate = [], threading.Event()
-
-    def rewrite(where, stage, i, marker, dup_rows, seen):
-        calls.append((i, [j for j, _ in dup_rows]))
-        gate.wait(10)
-        return {"unit": i, "shard": None, "rejects": [], "counters": {}}
-
-    monkeypatch.setattr(I, "_rewrite_unit", rewrite)
-    early = I.EarlyDedup(tmp_path)
-    try:
-
-        def add(unit, uids):
-            rows = [(u, f"{unit}/{u}.obj") for u in uids]
-            early.add({"unit": unit, "rows": rows, "counters": {}, "shard": None})
-
-        add(9, ["a", "b", "c", "d"])
-        add(1, ["a"])  # unit 9 loses row 0: its first rewrite starts, and waits
-        deadline = time.monotonic() + 10
-        while not calls and time.monotonic() < deadline:
-            time.sleep(0.01)
-        for unit, uid in [(2, "b"), (3, "c"), (4, "d")]:
-            add(unit, [uid])
-        gate.set()
-        assert early.take(9, {0, 1, 2, 3}) is not None
-        assert early.take(9, {0}) is None  # superseded
-        assert calls == [(9, [0]), (9, [0, 1, 2, 3])]
-    finally:
-        gate.set()
-        early.close()
-
-
-def test_timings_of_a_slow_rewrite_ahead_add_up(tmp_path, monkeypatch):
-    """A rewrite ahead that runs past the units: its CPU counted once, in ``commit``."""
-    import bptdata.ingest.dedup as I
-
-    src = tmp_path / "in"
-    src.mkdir()
-    import trimesh
-
-    x = trimesh.creation.box(extents=[1, 2, 3])
-    for unit in (0, 1):
-        for part, mesh in zip("ab", (x, trimesh.creation.icosphere(unit + 1))):
-            mesh.export(src / f"u{unit}{part}.obj")
-    pipe = tmp_path / "p.toml"
-    pipe.write_text(PIPELINE)
-    run_in_order(monkeypatch, [1, 0])  # unit 0 then makes unit 1's u1a a duplicate
-    real = I._rewrite_unit
-
-    def slow(*args):
-        end = time.thread_time() + 0.5  # CPU, in the rewrite's thread
-        while time.thread_time() < end:
-            pass
-        return real(*args)
-
-    monkeypatch.setattr(I, "_rewrite_unit", slow)
-    cpu = time.process_time()
-    m = ingest([src], tmp_path / "out", pipe, workers=1)
-    cpu = time.process_time() - cpu
-    t = m["timings"]
-    assert m["counts"]["reasons"] == {"duplicate": 1}
-    assert t["supervise"] >= 0 and t["commit"] >= 0.5
-    assert t["supervise"] + t["commit"] <= cpu + 0.05  # nothing counted twice
-
-
-def test_rewrites_ahead_are_capped_while_lower_units_run(tmp_path, monkeypatch):
-    """Unit 9's rows grow four times while unit 1 (below it) still runs: two rewrites ahead,
-    then one when unit 1 is done, with all four rows."""
-    import bptdata.ingest.dedup as I
-
-    calls = []
-
-    def rewrite(where, stage, i, marker, dup_rows, seen):
-        calls.append((i, [j for j, _ in dup_rows]))
-        return {"unit": i, "shard": None, "rejects": [], "counters": {}}
-
-    monkeypatch.setattr(I, "_rewrite_unit", rewrite)
-    early = I.EarlyDedup(tmp_path, todo=[1, 2, 3, 4, 5, 9])
-    try:
-        for unit, uids in [(9, "abcd"), (2, "a"), (3, "b"), (4, "c"), (5, "d"), (1, "")]:
-            rows = [(u, f"{unit}/{u}.obj") for u in uids]
-            early.add({"unit": unit, "rows": rows, "counters": {}, "shard": None})
-            if 9 in early.jobs:
-                early.jobs[9].result(10)  # each rewrite done before the next unit finishes
-        assert early.take(9, {0, 1, 2, 3}) is not None
-        assert calls == [(9, [0]), (9, [0, 1]), (9, [0, 1, 2, 3])]
-    finally:
-        early.close()
-
-
-def test_rewrites_ahead_hold_off_forks_and_count_their_cpu(tmp_path, monkeypatch):
-    import threading
-
-    import bptdata.ingest.dedup as I
-    from bptdata.run import sandbox as S
-
-    held = []
-
-    def rewrite(where, stage, i, marker, dup_rows, seen):
-        got = []
-
-        def probe():  # can another thread (one that would fork a child) take the lock?
-            if S._START_LOCK.acquire(blocking=False):
-                S._START_LOCK.release()
-                got.append(True)
-
-        t = threading.Thread(target=probe)
-        t.start()
-        t.join()
-        held.append(not got)
-        end = time.thread_time() + 0.05
-        while time.thread_time() < end:
-            pass
-        return {"unit": i, "shard": None, "rejects": [], "counters": {}}
-
-    monkeypatch.setattr(I, "_rewrite_unit", rewrite)
-    monkeypatch.delattr(time, "pthread_getcpuclockid")  # as on a platform without it
-    early = I.EarlyDedup(tmp_path)
-    early.add({"unit": 2, "rows": [("a", "2/a.obj")], "counters": {}, "shard": None})
-    early.add({"unit": 1, "rows": [("a", "1/a.obj")], "counters": {}, "shard": None})
-    assert early.take(2, {0}) is not None
-    early.close()
-    assert held == [True]
-    assert 0.04 < early.cpu() < 1.0  # counted without the thread's clock, and after close

@@ -122,75 +122,20 @@ def test_engine_worker_processes_die_with_their_parent():
     assert [m["signal"] for m in got] == [signal.SIGKILL, signal.SIGKILL]
 
 
-def _asks(questions, progress):
-    """A supervised call that asks its parent each question in turn, reporting a step first."""
-    answers = []
-    for k, q in enumerate(questions):
-        progress(k)
-        answers.append(progress.ask(q))
-    return answers
-
-
-def test_a_supervised_call_asks_its_parent():
-    """``progress.ask`` reaches the parent's ``answer`` in the supervising thread and waits for
-    its reply; without ``answer``, or when ``answer`` raises, the child gets None and goes on."""
-    box = Sandbox()
-    try:
-        seen = []
-
-        def answer(q):
-            seen.append((q, threading.current_thread() is threading.main_thread()))
-            if q == "boom":
-                raise ValueError(q)
-            return {"got": q, "pid": os.getpid()}
-
-        out, step = box.supervise(_asks, (["a", "boom", [1, 2]],), 30, answer=answer)
-        assert out.status == "ok", out.detail
-        assert out.value == [
-            {"got": "a", "pid": os.getpid()},
-            None,
-            {"got": [1, 2], "pid": os.getpid()},
-        ]
-        assert seen == [("a", True), ("boom", True), ([1, 2], True)] and step == 2
-        out, _ = box.supervise(_asks, (["a"],), 30)
-        assert out.status == "ok" and out.value == [None]
-        slow = box.supervise(_asks, (["late"],), 0.5, answer=lambda q: time.sleep(2))
-        assert slow[0].status == "timeout"  # an answer counts against the call's clock
-    finally:
-        box.close()
-
-
 def _echo(x, progress):
     progress(0)
     return ("echo", x)
 
 
-def test_a_failed_answer_never_answers_the_next_call():
-    """An answer that cannot be sent reaches the child as None; one that interrupts the parent
-    (Ctrl-C) takes the child with it: the next call runs in a fresh child and gets its own
-    result, not the message of its call read as the old one's answer."""
-    box = Sandbox()
-    try:
-        out, _ = box.supervise(_asks, (["q"],), 30, answer=lambda q: threading.Lock())
-        assert out.status == "ok" and out.value == [None]
-
-        def interrupt(q):
-            raise KeyboardInterrupt
-
-        try:
-            box.supervise(_asks, (["q"],), 30, answer=interrupt)
-        except KeyboardInterrupt:
-            pass
-        else:
-            raise AssertionError("the interrupt did not reach the caller")
-        assert box.supervise(_echo, (42,), 30)[0].value == ("echo", 42)
-    finally:
-        box.close()
+def _slow(seconds, progress):
+    progress(0)
+    time.sleep(seconds)
+    return "late"
 
 
 def test_an_interrupt_while_waiting_kills_the_child(monkeypatch):
-    """A Ctrl-C while the parent waits for a supervised call (here: its second poll, after an
-    answer) takes the child with it, so that its result never answers a later call."""
+    """A Ctrl-C while the parent waits for a supervised call (here: its second poll) takes the
+    child with it, so that its result is never read as a later call's."""
     from multiprocessing.connection import Connection
 
     box = Sandbox()
@@ -207,7 +152,7 @@ def test_an_interrupt_while_waiting_kills_the_child(monkeypatch):
         pid = box._proc.pid
         monkeypatch.setattr(Connection, "poll", poll)
         try:
-            box.supervise(_asks, (["q", "r"],), 30, answer=lambda q: q)
+            box.supervise(_slow, (2.0,), 30, check_every=0.05)
         except KeyboardInterrupt:
             pass
         else:

@@ -16,7 +16,6 @@ Example
 
 from __future__ import annotations
 
-import functools
 import importlib
 import os
 import shutil
@@ -42,7 +41,7 @@ from ..run.engine import run_units
 from ..run.sandbox import close_pool, memory_budget
 from ..schema import MESHES_SCHEMA
 from .config import Pipeline, load_pipeline
-from .dedup import EarlyDedup, commit_units, drop_duplicates, reject_order, source_label
+from .dedup import commit_units, drop_duplicates, reject_order, source_label
 from .discover import discover
 from .pool import ingest_pool, preload, write_timeout
 from .process import StepTimer, process_file, records_table
@@ -57,7 +56,6 @@ def ingest_unit(
     cfg: Pipeline,
     work=process_file,
     run: str = "ingest",
-    held=None,
 ) -> dict:
     """Process one unit's files and write them to the staging dataset ``stage`` (engine fn).
 
@@ -68,9 +66,7 @@ def ingest_unit(
     ``timeout``): the unit runs again in a fresh child with the file marked, the others giving
     the same results. Returns the done marker, plus the kept rows' ``(uid, label)`` pairs
     (:func:`~bptdata.ingest.dedup.source_label`) for the commit. The child comes from this
-    process's sandbox pool ``run``. ``held(unit, uids)`` (the run's
-    :meth:`EarlyDedup.held <bptdata.ingest.dedup.EarlyDedup.held>`; None under Ray) answers the
-    child's question before it writes: which of its rows finished lower units hold.
+    process's sandbox pool ``run``.
 
     Raises
     ------
@@ -83,15 +79,12 @@ def ingest_unit(
     def timeout(step: int | None) -> float:  # files get their budget; starting and writing
         return cfg.load.timeout_s if step is not None and step < n else write_timeout(cfg)
 
-    answer = None if held is None else functools.partial(held, unit.index)
     while True:
         args = (unit, stage, roots, cfg, work, failed)
         # the run's pool where ingest() made one here; else (a Ray worker) the process's own
         pool = ingest_pool(cfg, run, create=False) or ingest_pool(cfg)
         with pool.borrow() as box:
-            out, step = box.supervise(
-                _unit_in_child, args, timeout, cfg.load.timeout_s, answer=answer
-            )
+            out, step = box.supervise(_unit_in_child, args, timeout, cfg.load.timeout_s)
         if out.status == "ok":
             return out.value
         writing = step == len(unit.items)
@@ -109,9 +102,7 @@ def _unit_in_child(
     """The body of :func:`ingest_unit`, in the sandbox child; ``failed`` files are not run.
 
     Each file gets ``load.max_memory_mb`` beyond what the child holds when the file starts; the
-    unit's write, bptdata's own work, runs without that limit. ``progress.ask`` (where the
-    parent answers) gives the uids of the unit's rows that finished units below it hold, with
-    the source of that copy: those rows are duplicates whatever runs later.
+    unit's write, bptdata's own work, runs without that limit.
     """
     records: list[MeshRecord] = []
     rejects: list[dict] = []
@@ -145,8 +136,8 @@ def _unit_in_child(
     memory_budget(0)
     arrow_without_pandas()
     with timer("write"):
-        if cfg.dedup.enabled:  # repeats inside the unit, then copies lower units hold
-            records = drop_duplicates(records, len(roots), rejects, getattr(progress, "ask", None))
+        if cfg.dedup.enabled:  # repeats inside the unit; the commit finds the others
+            records = drop_duplicates(records, len(roots), rejects)
         rejects.sort(key=reject_order)
         table = records_table(records)
     counters = {k: float(v) for k, v in sorted(timer.t.items())}
@@ -174,9 +165,7 @@ def _unit_bytes(unit: Unit, roots: list[str]) -> int:
 def _schedule(todo: list[Unit], roots: list[str], workers: int) -> list[Unit]:
     """The order to run units in (the output does not depend on it).
 
-    Index order, so that a unit's child finds the copies that units below it hold already
-    done, and drops them itself (:meth:`EarlyDedup.held`); a unit that finishes before a lower
-    one holding a copy of its rows has to be rewritten. With several workers, the units over a
+    Index order with one worker. With several workers, the units over a
     quarter of one worker's share of the bytes to read run first, largest first: started
     late, such a unit would be left running alone at the end. With under four units per
     worker a unit of average size is over that: the order then tends to largest first, where
@@ -272,15 +261,12 @@ def ingest(
         pool = ingest_pool(cfg, run)
         folders = [r if os.path.isdir(r) else os.path.dirname(r) for r in roots]
         dedup = cfg.dedup.enabled
-        early = EarlyDedup(stage, [u.index for u in todo]) if dedup else None
-        # a unit's child asks which copies lower units hold; Ray tasks cannot ask this process
-        held = early.held if early is not None and engine == "local" else None
         start, cpu = time.perf_counter(), time.process_time()
         try:
             markers = run_units(
                 ingest_unit,
                 todo,
-                (str(stage), folders, cfg, process_file, run, held),
+                (str(stage), folders, cfg, process_file, run),
                 workers=workers,
                 engine=engine,
                 address=address,
@@ -289,26 +275,20 @@ def ingest(
                 total_items=sum(len(u.items) for u in todo),
                 threads=True,  # a unit's work is in its sandbox child; a thread only supervises
                 on_abort=pool.stop,  # Ctrl-C or a failed unit: the children in flight die now
-                on_result=(lambda u, m: early.add(m)) if early else None,
             )
             process_wall = time.perf_counter() - start
             supervise = time.process_time() - cpu  # this process while the children worked
-            early_cpu = early.cpu() if early is not None else 0.0  # rewrites ahead, so far
             start, cpu = time.perf_counter(), time.process_time()
             rows = {m["unit"]: m.pop("rows") for m in markers}
             staged.update((m["unit"], m) for m in markers)
             final = commit_units(
                 out, stage, units, dedup=dedup, rows=rows, final=final, staged=staged, cfg=cfg,
-                workers=workers, run=run, early=early, roots=len(roots),
+                workers=workers, run=run, roots=len(roots),
             )  # fmt: skip
         except BaseException:  # Ctrl-C or an error: the children at work die now
             pool.stop()
-            if early is not None:
-                early.close()
             close_pool(pool)
             raise
-        if early is not None:
-            early.close()
         close_pool(pool, wait=False)  # idle: they exit on their own
         manifest = {
             "kind": "meshes",
@@ -322,11 +302,10 @@ def ingest(
         shutil.rmtree(stage, ignore_errors=True)
         timings = merged_counters(out, final)
         timings["wall_process"] = process_wall
-        timings["supervise"] = supervise - early_cpu
+        timings["supervise"] = supervise
         timings["wall_commit"] = time.perf_counter() - start
-        # dedup, links, manifest (this process), the rewrites (in children, from their markers)
-        # and those done ahead (this process: after the units, in the time measured here)
-        timings["commit"] = timings.get("commit", 0.0) + time.process_time() - cpu + early_cpu
+        # dedup, links, manifest (this process) and the rewrites (in children, their markers)
+        timings["commit"] = timings.get("commit", 0.0) + time.process_time() - cpu
         manifest["timings"] = timings
         return manifest
 

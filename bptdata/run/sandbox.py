@@ -13,7 +13,6 @@ without the results of the others crossing the pipe.
 
 from __future__ import annotations
 
-import contextlib
 import multiprocessing as mp
 import os
 import signal
@@ -187,7 +186,7 @@ def _serve(
 
     faulthandler.disable()  # a native crash is reported by the parent as `crashed`, once
 
-    progress = _Reporter(conn, shared)
+    progress = _Reporter(shared)
     while True:
         try:
             kind, fn, batch = conn.recv()
@@ -215,23 +214,17 @@ def _serve(
 class _Reporter:
     """The ``progress`` a supervised call gets (:meth:`Sandbox.supervise`), in the child.
 
-    ``progress(step)`` reports a step through shared memory (no syscall, no wake-up);
-    ``progress.ask(question)`` sends a question up the pipe and waits for the parent's answer
-    (None where the parent has no ``answer`` for it).
+    ``progress(step)`` reports a step through shared memory (no syscall, no wake-up).
     """
 
-    def __init__(self, conn, shared):
-        self._conn, self._shared = conn, shared
+    def __init__(self, shared):
+        self._shared = shared
 
     def __call__(self, step: int) -> None:
         # the time first: a parent reading between the two stores sees the new time with the
         # old step, never a new step (maybe of a shorter timeout) with an old time
         self._shared[1] = time.monotonic()
         self._shared[0] = step
-
-    def ask(self, question):
-        self._conn.send(("ask", question))
-        return self._conn.recv()
 
 
 def _signal_name(code: int | None) -> str:
@@ -384,7 +377,7 @@ class Sandbox:
                     yield Outcome("error", detail=value)
 
     def supervise(
-        self, fn, args: tuple, timeout, check_every: float | None = None, answer=None
+        self, fn, args: tuple, timeout, check_every: float | None = None
     ) -> tuple[Outcome, int | None]:
         """Run ``fn(*args, progress)`` in the child; return its Outcome and the last progress.
 
@@ -394,10 +387,8 @@ class Sandbox:
         before any). The parent looks at the progress at least every ``check_every`` seconds
         (default: ``timeout``, or its value before any step): with a step-dependent timeout,
         pass the shortest. The second value returned is the last step reported (None before
-        any): where a call that timed out or crashed was. ``progress.ask(question)`` in the
-        child gets ``answer(question)``, called in this thread (None without ``answer``, or
-        when it raises an Exception or its value cannot be pickled). An exception out of this
-        call (Ctrl-C) kills the child first.
+        any): where a call that timed out or crashed was. An exception out of this call
+        (Ctrl-C) kills the child first.
         """
         limit = timeout if callable(timeout) else (lambda _step: timeout)
         if check_every is None:
@@ -415,12 +406,12 @@ class Sandbox:
 
         try:  # a Ctrl-C anywhere in the call (a helper's frame: a signal taken at a loop's
             # back-edge escapes a try around the loop itself on Python 3.11, cpython#108214)
-            return self._supervised(fn, args, limit, check_every, answer, shared, step)
-        except BaseException:  # the child, still in the call, would take the next call's
-            self._kill()  # message for an answer or send this call's result to it
+            return self._supervised(fn, args, limit, check_every, shared, step)
+        except BaseException:  # the child, still in the call, would send this call's
+            self._kill()  # result as the next call's
             raise
 
-    def _supervised(self, fn, args, limit, check_every, answer, shared, step):
+    def _supervised(self, fn, args, limit, check_every, shared, step):
         """The body of :meth:`supervise` once the child is up: send the call, then wait."""
         try:
             self._conn.send(("supervise", fn, args))
@@ -445,27 +436,9 @@ class Sandbox:
                 code = self._proc.exitcode
                 self._kill()
                 return Outcome("crashed", detail=f"worker child {_signal_name(code)}"), step()
-            if status == "ask":
-                self._answer(answer, value)
-                continue
             if status == "ok":
                 return Outcome("ok", value), step()
             return Outcome("error", detail=value), step()
-
-    def _answer(self, answer, question) -> None:
-        """Send the child ``answer(question)``: None without ``answer``, when it raises an
-        Exception, or when its value cannot be pickled (then nothing else was sent)."""
-        try:
-            reply = answer(question) if answer is not None else None
-        except Exception:
-            reply = None
-        try:
-            self._conn.send(reply)
-        except OSError:
-            return  # the child is gone: the next recv says so
-        except Exception:
-            with contextlib.suppress(OSError):
-                self._conn.send(None)
 
 
 def _close_conn(conn) -> None:
