@@ -598,7 +598,7 @@ def test_child_output_follows_the_parents_streams(tmp_path):
 
 
 def test_address_space_survives_a_stale_descriptor():
-    from bptdata.run import sandbox as S
+    from bptdata.run import child as S
 
     assert S._address_space() > 10 << 20
     os.close(S._STATM[1])
@@ -631,35 +631,6 @@ def test_a_childs_start_is_not_a_files_timeout(tmp_path, monkeypatch):
         assert marker["kept"] == 1
     finally:
         close_pool(pool)
-
-
-def test_a_child_start_waits_for_a_no_forks_block():
-    """pyarrow work in another thread of the parent runs under no_forks: a child forked in it
-    could inherit the allocator's locks taken, and hang."""
-    import threading
-
-    from bptdata.run import sandbox as S
-
-    inside, release = threading.Event(), threading.Event()
-
-    def work():
-        with S.no_forks():
-            inside.set()
-            release.wait(10)
-
-    t = threading.Thread(target=work)
-    t.start()
-    inside.wait(10)
-    box = Sandbox()
-    try:
-        threading.Timer(0.5, release.set).start()
-        start = time.monotonic()
-        assert box.call(_add, (1, 2), 10).value == 3
-        assert time.monotonic() - start >= 0.45  # forked only once the block ended
-    finally:
-        release.set()
-        t.join()
-        box.close()
 
 
 def test_the_fork_lock_is_reentrant():

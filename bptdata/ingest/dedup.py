@@ -37,8 +37,8 @@ from ..dataset import (
     write_unit,
 )
 from ..record import MeshRecord, Reject
+from ..run.child import memory_budget
 from ..run.engine import run_units
-from ..run.sandbox import memory_budget
 from ..schema import MESHES_SCHEMA, METRIC_NAMES
 from .config import Pipeline, load_pipeline
 from .pool import ingest_pool, write_timeout

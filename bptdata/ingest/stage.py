@@ -37,8 +37,9 @@ from ..dataset import (
 )
 from ..io.open import inside
 from ..record import MeshRecord, Reject
+from ..run.child import memory_budget
 from ..run.engine import run_units
-from ..run.sandbox import close_pool, memory_budget
+from ..run.sandbox import close_pool
 from ..schema import MESHES_SCHEMA
 from .config import Pipeline, load_pipeline
 from .dedup import commit_units, drop_duplicates, reject_order, source_label

@@ -15,7 +15,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolE
 from tqdm import tqdm
 
 from ..dataset import Unit
-from .sandbox import die_with_parent
+from .child import die_with_parent
 
 ENGINES = ("local", "ray")
 
