@@ -15,7 +15,7 @@ from bptdata.io.load import load_mesh
 from bptdata.metrics import measure
 from bptdata.quantize import preprocess
 
-from .conftest import CORPUS, corpus_labels, need_shared
+from ..conftest import CORPUS, corpus_labels, need_shared
 
 CFG = FilterConfig()  # the default preset's thresholds
 

@@ -22,7 +22,7 @@ from bptdata.ingest.stage import ingest
 from bptdata.record import MeshRecord
 from bptdata.run.sandbox import Sandbox
 
-from .conftest import CORPUS, ROOT, need_shared
+from ..conftest import CORPUS, ROOT, need_shared
 
 GLTF_OUT = {
     "asset": {"version": "2.0"},
@@ -406,7 +406,7 @@ def test_ctrl_c_stops_units_in_flight(tmp_path):
         from bptdata.ingest.config import load_pipeline
         from bptdata.ingest.pool import ingest_pool
         from bptdata.run.sandbox import close_pool
-        from tests.test_ingest_safety import _sleep_then_process
+        from tests.ingest.test_ingest_safety import _sleep_then_process
 
         cfg = load_pipeline()
         pool = ingest_pool(cfg, "ctrl-c")

@@ -15,7 +15,7 @@ from bptdata.io.load import LoadError, load_mesh, load_mesh_safe
 from bptdata.io.precheck import precheck_faces
 from bptdata.io.resolvers import SafeResolver, UnsafeReference
 
-from .conftest import CORPUS, golden_paths, need_shared
+from ..conftest import CORPUS, golden_paths, need_shared
 
 
 @pytest.fixture

@@ -11,7 +11,7 @@ import trimesh
 
 from bptdata.train.eval import chamfer_hausdorff, evaluate
 
-sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # train_helpers
 from train_helpers import small_meshes, write_meshes  # noqa: E402
 
 

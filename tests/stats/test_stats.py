@@ -28,7 +28,7 @@ from bptdata.schema import (
 from bptdata.stats import compute_stats, render_terminal
 from bptdata.tokenizers import amt, block_only
 
-from .conftest import GOLDEN, golden_paths, need_shared
+from ..conftest import GOLDEN, golden_paths, need_shared
 
 
 def grid_mesh(nx: int, ny: int, scale: int = 3, z: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -268,7 +268,7 @@ _MEASURE = textwrap.dedent(
 
 
 def _peak(path: Path) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent))
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
     out = subprocess.run(
         [sys.executable, "-c", _MEASURE, str(path)], capture_output=True, text=True, env=env
     )

@@ -12,7 +12,7 @@ import time
 
 from bptdata.run.sandbox import Sandbox, SandboxPool
 
-from .conftest import ROOT
+from ..conftest import ROOT
 
 
 def _alive(pid: int) -> bool:

@@ -24,7 +24,7 @@ from bptdata.train.data import TokenStream, augment_scale, is_val  # noqa: E402
 from bptdata.train.loop import lr_at, train  # noqa: E402
 from bptdata.train.model import BOS, EOS, IGNORE, PAD  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # train_helpers
 from train_helpers import (  # noqa: E402
     make_train_dataset,
     one_torch_thread,

@@ -19,7 +19,7 @@ from bptdata import quantize
 from bptdata.metrics import closest_point_distance, decimation_residual, measure
 from bptdata.quantize import preprocess
 
-from .conftest import CORPUS, need_shared
+from ..conftest import CORPUS, need_shared
 
 needs_c = pytest.mark.skipif(not quantize.HAVE_C, reason="C fast path (bptdata._mesh) not built")
 

@@ -16,7 +16,7 @@ import pytest
 from bptdata.dataset import DatasetError, iter_records, read_rejects
 from bptdata.ingest.stage import ingest
 
-from .conftest import CORPUS, ROOT, need_shared
+from ..conftest import CORPUS, ROOT, need_shared
 
 PIPELINE = """
 name = "small-units"

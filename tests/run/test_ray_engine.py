@@ -21,7 +21,7 @@ from bptdata.schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
 
 ray = pytest.importorskip("ray")
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="session")
@@ -170,7 +170,7 @@ _SCRIPT = textwrap.dedent(
     import ray
     from bptdata.run.engine import run_units
     from bptdata.dataset import Unit, prepare_output, finalize
-    from tests.test_ray_engine import tiny_unit
+    from tests.run.test_ray_engine import tiny_unit
     out, address = sys.argv[1], (sys.argv[2] if len(sys.argv) > 2 else None)
     before = set(glob.glob("/tmp/bptray-*"))
     units = [Unit(i, list(range(i * 4, i * 4 + 4))) for i in range(5)]
@@ -219,7 +219,7 @@ def _dataset_files(d: Path) -> dict[str, bytes]:
 def test_tokenize_ray_equals_local(tmp_path, ray_session):
     from bptdata.tokenize import tokenize_dataset
 
-    from .mesh_fixtures import synthetic_dataset
+    from ..mesh_fixtures import synthetic_dataset
 
     meshes = synthetic_dataset(tmp_path / "meshes", 12, shard_rows=4)
     kw = dict(max_len=300, num_points=256, shard_rows=3)
@@ -236,7 +236,7 @@ def _corpus_subset(dst: Path) -> Path:
     import csv
     import shutil
 
-    from .conftest import CORPUS, need_shared
+    from ..conftest import CORPUS, need_shared
 
     need_shared()
     with open(CORPUS / "labels.csv", newline="") as fh:

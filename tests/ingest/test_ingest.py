@@ -19,7 +19,7 @@ from bptdata.ingest import ingest
 from bptdata.ingest.config import load_pipeline
 from bptdata.schema import MESH_FIELDS, MESHES_SCHEMA
 
-from .conftest import CORPUS, GOLDEN, corpus_labels, golden_paths, need_shared
+from ..conftest import CORPUS, GOLDEN, corpus_labels, golden_paths, need_shared
 
 #: reasons that say nothing specific about the file
 GENERIC = {"load_error", "internal_error", "crashed", "timeout", "metrics_error"}

@@ -19,7 +19,7 @@ from bptdata.train.loop import train  # noqa: E402
 from bptdata.train.model import EOS, ModelConfig  # noqa: E402
 from bptdata.train.sampler import Grammar, generate, input_points, sample  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # train_helpers
 from train_helpers import (  # noqa: E402
     make_train_dataset,
     one_torch_thread,
