@@ -159,7 +159,7 @@ def main() -> None:
         with torch.no_grad(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
             cond = model.encode_points(points[:1].expand(b, -1, -1))
             cache = model.new_cache(b, n + 1, dtype=cond.dtype)
-            tok = torch.full((b, 1), BOS, device=dev)
+            tok = torch.zeros((b, 0), dtype=torch.long, device=dev)  # the model puts BOS first
             sync()
             t0 = time.perf_counter()
             for _ in range(n):

@@ -33,6 +33,7 @@ _EXPORTS = {
     "Quantized": "quantize",
     "dequantize": "quantize",
     "preprocess": "quantize",
+    "load_release": "train.release_io",  # imports torch when first used (the train extra)
 }
 
 __all__ = ["__version__", *sorted(_EXPORTS)]

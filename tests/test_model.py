@@ -51,10 +51,12 @@ def test_kv_cache_matches_full_forward():
         full, _ = m(idx, points, targets=idx)  # (B, T, V)
         cond = m.encode_points(points)
         cache = m.new_cache(2)
-        stepped = torch.stack([m.step(idx[:, t : t + 1], cond, cache) for t in range(20)], 1)
-        assert torch.allclose(stepped, full, atol=1e-5)
+        # an empty cache takes the tokens after BOS (none at first): the model puts BOS first
+        steps = [m.step(idx[:, 1:1], cond, cache)]
+        steps += [m.step(idx[:, t : t + 1], cond, cache) for t in range(1, 20)]
+        assert torch.allclose(torch.stack(steps, 1), full, atol=1e-5)
         cache = m.new_cache(2)  # prefill several tokens, then one at a time
-        m.step(idx[:, :7], cond, cache)
+        m.step(idx[:, 1:7], cond, cache)
         assert torch.allclose(m.step(idx[:, 7:8], cond, cache), full[:, 7], atol=1e-5)
 
 

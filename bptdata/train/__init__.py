@@ -21,6 +21,10 @@ _EXPORTS = {
     "sample": "sampler",
     "generate": "sampler",
     "evaluate": "eval",
+    "ReleaseModel": "release",
+    "ReleaseConfig": "release",
+    "load_release": "release_io",
+    "export_release": "release_io",
 }
 
 __all__ = sorted(_EXPORTS)

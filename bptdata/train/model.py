@@ -68,6 +68,20 @@ class ModelConfig:
         return asdict(self)
 
 
+def token_loss(logits, targets, ignore: int, reduction: str = "mean") -> torch.Tensor:
+    """Cross-entropy (in fp32) of logits (B, T, V) against targets (B, T), ``ignore`` unscored:
+    the mean per scored token, or the sum (the trainer divides by the global count)."""
+    loss = F.cross_entropy(
+        logits.float().reshape(-1, logits.size(-1)),
+        targets.reshape(-1),
+        ignore_index=ignore,
+        reduction="sum",
+    )
+    if reduction == "mean":
+        loss = loss / (targets != ignore).sum().clamp(min=1)
+    return loss
+
+
 # ---------------------------------------------------------------------------- building blocks
 
 
@@ -86,6 +100,22 @@ class KVCache:
         self.cross: list[tuple[torch.Tensor, torch.Tensor] | None] = [None] * n_layer
         self.pos = 0  # positions filled so far
         self.max_len = max_len
+
+    def update(self, layer: int, k: torch.Tensor, v: torch.Tensor):
+        """Store ``layer``'s new keys and values (B, H, T, D) at the next ``T`` positions.
+
+        Returns every filled position's keys and values (B, H, pos + T, D) and whether attention
+        over them is causal: a prefill into an empty cache is; one new token sees everything.
+        The caller's model advances ``pos`` once per forward, after its last layer.
+        """
+        p, T = self.pos, k.shape[2]
+        if p + T > self.max_len:
+            raise ValueError(f"KV cache full: {p} + {T} > {self.max_len} positions")
+        if T > 1 and p > 0:
+            raise ValueError("prefill only into an empty cache, then one token at a time")
+        self.k[layer][:, :, p : p + T] = k
+        self.v[layer][:, :, p : p + T] = v
+        return self.k[layer][:, :, : p + T], self.v[layer][:, :, : p + T], T > 1
 
 
 class SelfAttention(nn.Module):
@@ -106,17 +136,8 @@ class SelfAttention(nn.Module):
         k = k.view(B, T, self.n_head, C // self.n_head).transpose(1, 2)
         v = v.view(B, T, self.n_head, C // self.n_head).transpose(1, 2)
         if cache is not None:
-            p = cache.pos
-            if p + T > cache.max_len:
-                raise ValueError(f"KV cache full: {p} + {T} > {cache.max_len} positions")
-            cache.k[layer][:, :, p : p + T] = k
-            cache.v[layer][:, :, p : p + T] = v
-            k = cache.k[layer][:, :, : p + T]
-            v = cache.v[layer][:, :, : p + T]
-            # a prefill into an empty cache is causal; one new token attends to everything
-            if T > 1 and p > 0:
-                raise ValueError("prefill only into an empty cache, then one token at a time")
-            causal = causal and T > 1
+            k, v, prefill = cache.update(layer, k, v)
+            causal = causal and prefill
         drop = self.dropout if self.training else 0.0
         y = F.scaled_dot_product_attention(q, k, v, dropout_p=drop, is_causal=causal)
         y = y.transpose(1, 2).contiguous().view(B, T, C)  # (B, T, C)
@@ -328,15 +349,7 @@ class MeshTransformer(nn.Module):
         if targets is None:
             return self.head(x[:, -1:]), None  # (B, 1, V)
         logits = self.head(x)  # (B, T, V)
-        loss = F.cross_entropy(
-            logits.float().view(-1, logits.size(-1)),
-            targets.reshape(-1),
-            ignore_index=IGNORE,
-            reduction="sum",
-        )
-        if reduction == "mean":
-            loss = loss / (targets != IGNORE).sum().clamp(min=1)
-        return logits, loss
+        return logits, token_loss(logits, targets, IGNORE, reduction)
 
     def new_cache(self, batch: int, max_len: int | None = None, dtype=None) -> KVCache:
         cfg = self.config
@@ -351,8 +364,17 @@ class MeshTransformer(nn.Module):
             dtype or p.dtype,
         )
 
+    @property
+    def max_codes(self) -> int:
+        """Longest stream :func:`~bptdata.train.sampler.generate` may produce, EOS included."""
+        return self.config.block_size - 1
+
     @torch.no_grad()
     def step(self, idx: torch.Tensor, cond: torch.Tensor, cache: KVCache) -> torch.Tensor:
-        """Logits (B, vocab_out) for the token after ``idx`` (B, T), advancing ``cache``."""
+        """Logits (B, vocab_out) for the token after ``idx`` (B, T), advancing ``cache``; at an
+        empty cache BOS goes first (``T`` may be 0 then)."""
+        if cache.pos == 0:
+            bos = torch.full((idx.shape[0], 1), BOS, dtype=idx.dtype, device=idx.device)
+            idx = torch.cat([bos, idx], dim=1)
         logits, _ = self(idx, cond=cond, cache=cache)
         return logits[:, -1]

@@ -29,12 +29,13 @@ from ..constants import DEFAULT_VOCAB, NUM_POINTS
 from ..io.load import load_mesh
 from ..points import sample_surface
 from ..quantize import dequantize, normalize, preprocess
-from .model import BOS, EOS, PAD
+from .model import EOS, PAD
 
 _NB = DEFAULT_VOCAB.num_blocks  # 512
 _OFF = DEFAULT_VOCAB.offset_start  # 512
 _PS = DEFAULT_VOCAB.patch_start  # 4608
 _NO = DEFAULT_VOCAB.num_offsets  # 4096
+NUM_LOGITS = DEFAULT_VOCAB.size + 1  # the codes and EOS: the narrowest head (the release's)
 
 
 # ---------------------------------------------------------------------------- grammar
@@ -63,8 +64,8 @@ class Grammar:
     def allowed(self, width: int) -> np.ndarray:
         """(width,) bool: the ids that may come next (``width`` >= 5121, the logits' width)."""
         m = np.zeros(width, dtype=bool)
-        if self.done:
-            m[PAD] = True
+        if self.done:  # what follows is not kept: any id (PAD where the head has one)
+            m[PAD if width > PAD else EOS] = True
             return m
         r, n = self.remaining, len(self.patch)
         if not self.pending and n >= 3:
@@ -117,6 +118,20 @@ def filter_logits(logits: torch.Tensor, top_k: int | None, top_p: float | None) 
     return logits
 
 
+def _pick(logits, temperature: float, top_k, top_p, gen) -> torch.Tensor:
+    """Next ids (B,) of logits (B, V): top-k, then top-p at temperature 1, then a draw from the
+    softmax of what is left divided by ``temperature`` (the authors' order); 0 is greedy."""
+    if temperature <= 0:
+        return logits.argmax(-1)
+    cols = None
+    if top_k is not None and 0 < top_k < logits.size(-1):
+        # the k best first: top-p and the draw then run over k columns, not the vocabulary
+        logits, cols = torch.topk(logits, top_k, dim=-1)  # (B, k), descending
+    logits = filter_logits(logits, None, top_p)
+    pick = torch.multinomial(torch.softmax(logits / temperature, -1), 1, generator=gen)
+    return (pick if cols is None else cols.gather(1, pick)).squeeze(-1)
+
+
 @torch.no_grad()
 def generate(
     model,
@@ -126,61 +141,80 @@ def generate(
     top_k: int | None = 50,
     top_p: float | None = 0.95,
     seed: int = 0,
+    grammar: bool = True,
+    prompt: torch.Tensor | None = None,
 ) -> list[np.ndarray]:
-    """Sample BPT streams for a batch of point clouds, grammar-constrained.
+    """Sample BPT streams for a batch of point clouds, grammar-constrained by default.
+
+    One loop for every model kind: ``model.encode_points`` once, then ``model.step`` over a
+    :class:`~bptdata.train.model.KVCache` (the model puts its own start token first).
 
     Parameters
     ----------
-    model : MeshTransformer (or anything with ``config.block_size``, ``encode_points``,
+    model : MeshTransformer or ReleaseModel (anything with ``max_codes``, ``encode_points``,
         ``new_cache`` and ``step``)
     points : (B, N, 6) float
-        Points and normals in the training frame.
+        Points and normals in the model's frame.
     max_tokens : int, optional
-        Longest stream, EOS included (at most, and by default, ``block_size - 1``).
+        Longest stream, EOS (and the prompt) included; at most, and by default, ``max_codes``.
     temperature : float
         0 decodes greedily.
     top_k, top_p : optional
-        Nucleus and top-k filtering after the grammar mask (None or 0 turns one off).
+        Top-k, then nucleus filtering (at temperature 1), after the grammar mask (None or 0
+        turns one off).
     seed : int
-        Seed of the sampling.
+        Seed of the sampling: the same seed gives the same tokens on the same device.
+    grammar : bool
+        Mask every token that would make the stream fail :func:`bptdata.codec.decode`. Off, the
+        draw is the authors' (ids past EOS are still masked: they are no codes) and a stream
+        may not decode.
+    prompt : (B, P) int64, optional
+        Codes every stream starts with (returned with it).
 
     Returns
     -------
-    list of B (T_i,) int32 arrays, no BOS/EOS; each decodes with :func:`bptdata.codec.decode`.
+    list of B (T_i,) int32 arrays, prompt included, no EOS; with ``grammar`` each decodes.
     """
     B = points.shape[0]
-    limit = model.config.block_size - 1
+    P = 0 if prompt is None else prompt.shape[1]
+    limit = model.max_codes
     max_tokens = limit if max_tokens is None else min(max_tokens, limit)
-    if max_tokens < 5:
-        raise ValueError(f"max_tokens must be at least 5 (a face and EOS), got {max_tokens}")
+    if max_tokens < P + 5:
+        raise ValueError(f"max_tokens must be at least {P + 5} (the prompt, a face and EOS)")
     device = points.device
     gen = torch.Generator(device=device).manual_seed(seed)
     cond = model.encode_points(points)
     cache = model.new_cache(B, max_tokens + 1, dtype=cond.dtype)
-    states = [Grammar(remaining=max_tokens) for _ in range(B)]
+    states = [Grammar(remaining=max_tokens) for _ in range(B)] if grammar else None
+    done = [False] * B
     out: list[list[int]] = [[] for _ in range(B)]
-    idx = torch.full((B, 1), BOS, dtype=torch.long, device=device)
-    for _ in range(max_tokens):
+    if prompt is None:
+        idx = torch.zeros((B, 0), dtype=torch.long, device=device)
+    else:
+        idx = prompt.to(device)
+        for i, row in enumerate(prompt.tolist()):
+            for tok in row:
+                if states and not states[i].allowed(NUM_LOGITS)[tok]:
+                    raise ValueError(f"prompt row {i}: token {tok} breaks the stream")
+                if states:
+                    states[i].push(tok)
+                out[i].append(tok)
+    for _ in range(max_tokens - P):
         logits = model.step(idx, cond, cache).float()  # (B, V)
-        mask = np.stack([s.allowed(logits.size(-1)) for s in states])
-        logits = logits.masked_fill(~torch.from_numpy(mask).to(device), float("-inf"))
-        if temperature <= 0:
-            nxt = logits.argmax(-1)
-        elif top_k is not None and 0 < top_k < logits.size(-1):
-            # the k best first: top-p and the draw then run over k columns, not the vocabulary
-            vals, cols = torch.topk(logits / temperature, top_k, dim=-1)  # (B, k), descending
-            vals = filter_logits(vals, None, top_p)
-            pick = torch.multinomial(torch.softmax(vals, -1), 1, generator=gen)  # (B, 1)
-            nxt = cols.gather(1, pick).squeeze(-1)
+        if states:
+            mask = np.stack([s.allowed(logits.size(-1)) for s in states])
+            logits = logits.masked_fill(~torch.from_numpy(mask).to(device), float("-inf"))
         else:
-            logits = filter_logits(logits / temperature, None, top_p)
-            nxt = torch.multinomial(torch.softmax(logits, -1), 1, generator=gen).squeeze(-1)
+            logits[:, EOS + 1 :] = float("-inf")
+        nxt = _pick(logits, temperature, top_k, top_p, gen)
         for i, tok in enumerate(nxt.tolist()):
-            if not states[i].done:
-                states[i].push(tok)
-                if tok != EOS:
+            if not done[i]:
+                if states:
+                    states[i].push(tok)
+                done[i] = tok == EOS
+                if not done[i]:
                     out[i].append(tok)
-        if all(s.done for s in states):
+        if all(done):
             break
         idx = nxt.view(B, 1)
     return [np.asarray(t, dtype=np.int32) for t in out]
