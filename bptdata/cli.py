@@ -413,12 +413,17 @@ def demo(out, seed, workers, engine, address, steps, num_points):
     "config",
     default="tiny",
     show_default=True,
-    help="TOML config file, or a bundled name (tiny, paper).",
+    help="TOML config file, or a bundled name (tiny, paper, release).",
 )
 @click.option("--max-steps", type=int, help="Optimizer steps (overrides the config).")
 @click.option("--resume", is_flag=True, help="Continue from the run folder's latest checkpoint.")
 @click.option("--device", help="Torch device (default: the local GPU, else cpu).")
-def train(data, out, config, max_steps, resume, device):
+@click.option(
+    "--init",
+    type=click.Path(exists=True),
+    help="Start from these weights: a run folder, or a release file (with --config release).",
+)
+def train(data, out, config, max_steps, resume, device, init):
     """Train the point-cloud-conditioned BPT model on a training dataset DATA.
 
     \b
@@ -426,6 +431,7 @@ def train(data, out, config, max_steps, resume, device):
     Examples:
       bptdata train data/train --out runs/tiny --config tiny --max-steps 500
       bptdata train data/train --out runs/tiny --resume
+      bptdata train data/train --out runs/ft --config release --init bpt-8-16-500m.pt
       torchrun --nproc-per-node 8 -m bptdata.cli train data/train --out runs/paper --config paper
     """
     import os
@@ -434,7 +440,9 @@ def train(data, out, config, max_steps, resume, device):
     from .train.loop import train as run_train
 
     try:
-        r = run_train(data, out, config=config, max_steps=max_steps, resume=resume, device=device)
+        r = run_train(
+            data, out, config=config, max_steps=max_steps, resume=resume, device=device, init=init
+        )
     except (FileNotFoundError, ValueError, DatasetError) as exc:
         raise click.ClickException(str(exc)) from exc
     if os.environ.get("RANK", "0") != "0":
@@ -445,7 +453,7 @@ def train(data, out, config, max_steps, resume, device):
 
 
 @main.command()
-@click.argument("run", type=click.Path(exists=True, file_okay=False))
+@click.argument("run", type=click.Path(exists=True))
 @click.option(
     "--input",
     "inputs",
@@ -455,20 +463,27 @@ def train(data, out, config, max_steps, resume, device):
     help="Mesh file or .npy point cloud ((N, 3) or (N, 6)); repeat for several.",
 )
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
-@click.option("--temperature", default=0.7, show_default=True, help="0 decodes greedily.")
+@click.option(
+    "--temperature", type=float, help="0 decodes greedily [default: 0.7; 0.5 for a release file]."
+)
 @click.option("--top-k", default=50, show_default=True, help="0 turns it off.")
 @click.option("--top-p", default=0.95, show_default=True, help="1 turns it off.")
 @click.option("--max-tokens", type=int, help="Longest stream (default: the model's context).")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--step", type=int, help="Checkpoint step (default: the latest).")
 @click.option("--device", help="Torch device (default: cuda if present, else cpu).")
-def sample(run, inputs, out, temperature, top_k, top_p, max_tokens, seed, step, device):
+@click.option("--no-grammar", is_flag=True, help="Draw as the authors do: no grammar mask.")
+def sample(run, inputs, out, temperature, top_k, top_p, max_tokens, seed, step, device,
+           no_grammar):  # fmt: skip
     """Generate a mesh per --input with the model of RUN; write OUT/<input name>.obj.
 
     \b
-    Every sample decodes: the sampler masks tokens that would break the stream.
-    Example:
+    RUN is a run folder or the authors' released file (bpt-8-16-500m.pt).
+    Every sample decodes: the sampler masks tokens that would break the stream
+    (--no-grammar turns it off and counts the samples that do not decode).
+    Examples:
       bptdata sample runs/tiny --input chair.glb --input scan.npy --out samples/
+      bptdata sample bpt-8-16-500m.pt --input chair.glb --out samples/ --seed 1
     """
     from .train.sampler import sample as run_sample
 
@@ -484,12 +499,43 @@ def sample(run, inputs, out, temperature, top_k, top_p, max_tokens, seed, step, 
             seed=seed,
             step=step,
             device=device,
+            grammar=not no_grammar,
         )
     except (FileNotFoundError, ValueError) as exc:
         raise click.ClickException(str(exc)) from exc
     failed = sum(r["error"] is not None for r in rows)
     click.echo(f"{len(rows) - failed} of {len(rows)} inputs sampled into {out}")
+    if no_grammar:
+        bad = sum((r["error"] or "").startswith("MalformedTokens") for r in rows)
+        click.echo(f"{bad} of {len(rows)} unconstrained samples did not decode")
     sys.exit(1 if failed else 0)
+
+
+@main.command()
+@click.argument("run", type=click.Path(exists=True, file_okay=False))
+@click.option(
+    "--format", "fmt", type=click.Choice(["release"]), required=True, help="Target layout."
+)
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="File to write.")
+@click.option("--step", type=int, help="Checkpoint step (default: the latest).")
+@click.option("--bf16", is_flag=True, help="Cast the weights to bf16, as the release ships.")
+def export(run, fmt, out, step, bf16):
+    """Write the model of RUN as a file the authors' loader accepts strictly.
+
+    \b
+    RUN must be of the release architecture (trained with --config release).
+    Example:
+      bptdata export runs/ft --format release --out model.pt
+    """
+    import torch
+
+    from .train.release_io import export_release
+
+    try:
+        path = export_release(run, out, step, torch.bfloat16 if bf16 else None)
+    except (FileNotFoundError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(f"wrote {path} ({fmt} format)")
 
 
 @main.command("eval")

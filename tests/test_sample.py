@@ -95,6 +95,7 @@ class RandomLogits:
 
     def __init__(self, block_size=200, seed=0, eos_boost=0.0):
         self.config = ModelConfig(block_size=block_size)
+        self.max_codes = block_size - 1  # the longest stream, EOS included
         self.g = torch.Generator().manual_seed(seed)
         self.eos_boost = eos_boost
 

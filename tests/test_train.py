@@ -203,7 +203,7 @@ def test_rows_too_long_for_the_context_fail_instead_of_spinning(data):
 
 
 def test_non_finite_steps_are_skipped(data, tmp_path, monkeypatch):
-    import bptdata.train.loop as tr
+    import bptdata.train.model as tr
 
     real = tr.MeshTransformer.forward
     calls = {"n": 0}

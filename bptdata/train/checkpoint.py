@@ -139,10 +139,51 @@ def read_checkpoint(run_dir, step: int | None = None, device="cpu", rank: int | 
     return ck
 
 
-def load_checkpoint(run_dir, step: int | None = None, device="cpu") -> tuple[MeshTransformer, dict]:
+def build_model(cfg) -> torch.nn.Module:
+    """An untrained model of a config (or its dict): bptdata's, or the release architecture."""
+    from .release import ReleaseConfig, ReleaseModel
+
+    if isinstance(cfg, dict):
+        kind = ReleaseConfig if cfg.get("kind") == "release" else ModelConfig
+        cfg = kind.from_dict(cfg)
+    return ReleaseModel(cfg) if isinstance(cfg, ReleaseConfig) else MeshTransformer(cfg)
+
+
+def load_checkpoint(run_dir, step: int | None = None, device="cpu") -> tuple[torch.nn.Module, dict]:
     """The model and meta of a run's checkpoint (the latest when ``step`` is None), for sampling
-    or evaluation; raises as :func:`read_checkpoint`."""
+    or evaluation; a release file (``bpt-8-16-500m.pt``, or an export) loads through
+    :func:`~bptdata.train.release_io.load_release`. Raises as :func:`read_checkpoint`."""
+    if Path(run_dir).is_file():
+        from .release_io import load_release
+
+        model = load_release(run_dir, device)
+        return model, {"step": None, "model": model.config.to_dict(), "file": str(run_dir)}
     ck = read_checkpoint(run_dir, step, device)
-    model = MeshTransformer(ModelConfig.from_dict(ck.meta["model"]))
+    model = build_model(ck.meta["model"])
     model.load_state_dict(ck.weights)
     return model.to(device), ck.meta
+
+
+def read_init(path, mcfg):
+    """The config and weights a run starts from with ``--init``: a bptdata run's latest
+    checkpoint (its model config), or a release file (the sizes off its tensors, the rest of
+    ``mcfg``, which must be of the release kind). Returns ``(config, state_dict)``."""
+    from .release import ReleaseConfig
+
+    want = "release" if isinstance(mcfg, ReleaseConfig) else "bptdata"
+    if Path(path).is_file():
+        from .release_io import check_state_dict, read_release, release_config
+
+        if want != "release":
+            raise ValueError(f"--init {path}: a release file; fine-tune it with --config release")
+        sd, file_cfg = read_release(path)
+        keep = {"num_points": mcfg.num_points, "grad_checkpoint": mcfg.grad_checkpoint}
+        cfg = release_config(sd, file_cfg, where=str(path), **keep)
+        with torch.device("meta"):
+            check_state_dict(build_model(cfg), sd, str(path))
+        return cfg, sd
+    ck = read_checkpoint(path)
+    have = ck.meta["model"].get("kind", "bptdata")
+    if have != want:
+        raise ValueError(f"--init {path}: a {have}-architecture run, the config is {want}")
+    return type(mcfg).from_dict(ck.meta["model"]), ck.weights

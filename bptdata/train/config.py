@@ -1,5 +1,5 @@
-"""Training configs: a ``[model]`` and a ``[train]`` table, bundled (``tiny``, ``paper``) or any
-TOML file with the same tables."""
+"""Training configs: a ``[model]`` and a ``[train]`` table, bundled (``tiny``, ``paper``,
+``release``) or any TOML file with the same tables."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from importlib import resources
 from pathlib import Path
 
 from .model import ModelConfig
+from .release import ReleaseConfig
 
 #: the bundled training configs (tiny, paper), inside the installed package
 CONFIG_DIR = Path(str(resources.files("bptdata.train") / "configs"))
@@ -54,10 +55,13 @@ class TrainConfig:
 
 
 def load_config(config: str | os.PathLike | dict | None = None) -> tuple[ModelConfig, TrainConfig]:
-    """Model and train configs from a TOML file, a bundled name (``tiny``, ``paper``) or a dict.
+    """Model and train configs from a TOML file, a bundled name (``tiny``, ``paper``,
+    ``release``) or a dict.
 
-    The TOML (or dict) has a ``[model]`` table of :class:`~bptdata.train.model.ModelConfig` fields and
-    a ``[train]`` table of :class:`TrainConfig` fields; missing fields keep their defaults.
+    The TOML (or dict) has a ``[model]`` table of :class:`~bptdata.train.model.ModelConfig`
+    fields (or, with ``kind = "release"``, of :class:`~bptdata.train.release.ReleaseConfig`
+    fields) and a ``[train]`` table of :class:`TrainConfig` fields; missing fields keep their
+    defaults.
     """
     if config is None:
         config = "tiny"
@@ -75,4 +79,7 @@ def load_config(config: str | os.PathLike | dict | None = None) -> tuple[ModelCo
     unknown = set(d) - {"model", "train"}
     if unknown:
         raise ValueError(f"config: unknown tables {sorted(unknown)} (want [model] and [train])")
-    return ModelConfig.from_dict(d.get("model", {})), TrainConfig.from_dict(d.get("train", {}))
+    model = d.get("model", {})
+    # kind "release": the authors' architecture (sizes usually come from the --init file)
+    cls = ReleaseConfig if model.get("kind") == "release" else ModelConfig
+    return cls.from_dict(model), TrainConfig.from_dict(d.get("train", {}))

@@ -24,10 +24,10 @@ from torch.utils.data import DataLoader
 
 from .. import __version__
 from ..dataset import DatasetError, load_manifest, manifest_sha256, shard_paths
-from .checkpoint import checkpoint_steps, read_checkpoint, save_checkpoint
+from .checkpoint import build_model, checkpoint_steps, read_checkpoint, read_init, save_checkpoint
 from .config import TrainConfig, load_config
 from .data import TokenStream, is_val
-from .model import IGNORE, MeshTransformer, ModelConfig
+from .model import IGNORE, ModelConfig
 
 #: train settings a resume may change: they do not alter what the steps so far computed
 RESUMABLE_CHANGES = {
@@ -130,7 +130,10 @@ def _validate(model, data_dir, mcfg, tcfg, dev, autocast, rank: int, world: int)
             break
         with autocast:
             _, loss = model(
-                b["idx"].to(dev), b["points"].to(dev), b["targets"].to(dev), reduction="sum"
+                idx=b["idx"].to(dev),
+                points=b["points"].to(dev),
+                targets=b["targets"].to(dev),
+                reduction="sum",
             )
         total[0] += loss.double()
         total[1] += (b["targets"] != IGNORE).sum()
@@ -181,6 +184,7 @@ def train(
     stop_after: int | None = None,
     device: str | None = None,
     log: Callable[[str], None] | None = None,
+    init: str | os.PathLike | None = None,
 ) -> dict:
     """Train (or resume training) a model on a training dataset; write checkpoints to ``out_dir``.
 
@@ -206,6 +210,9 @@ def train(
         ``cuda:<local rank>`` when a GPU is present, else ``cpu``.
     log : callable, optional
         Where progress lines go (rank 0 only); stderr by default.
+    init : path, optional
+        Start from these weights (fine-tuning): a bptdata run, or a release file such as
+        ``bpt-8-16-500m.pt`` with the ``release`` config (its sizes read off the file).
 
     Returns
     -------
@@ -213,6 +220,9 @@ def train(
     ``val_loss`` (last validation loss or None) and ``checkpoint`` (the last one written).
     """
     mcfg, tcfg = load_config(config)
+    init_weights = None
+    if init is not None:
+        mcfg, init_weights = read_init(init, mcfg)
     if max_steps is not None:
         tcfg.max_steps = max_steps
     rank, local_rank, world, own_group = _setup_ddp()
@@ -238,9 +248,14 @@ def train(
     data_sha = manifest_sha256(data_dir)
 
     torch.manual_seed(tcfg.seed + rank)
-    model = MeshTransformer(mcfg).to(dev)
-    decay = [p for p in model.parameters() if p.dim() >= 2]
-    no_decay = [p for p in model.parameters() if p.dim() < 2]
+    model = build_model(mcfg)
+    if init_weights is not None:
+        model.load_state_dict(init_weights)
+        del init_weights
+    model = model.to(dev)
+    params = [p for p in model.parameters() if p.requires_grad]  # the release's unused parts: no
+    decay = [p for p in params if p.dim() >= 2]
+    no_decay = [p for p in params if p.dim() < 2]
     opt = torch.optim.AdamW(
         [
             {"params": decay, "weight_decay": tcfg.weight_decay},
@@ -281,6 +296,7 @@ def train(
             "manifest_sha256": data_sha,
             "kept": manifest.get("counts", {}).get("kept"),
         },
+        "init": None if init is None else str(init),
         "world_size": world,
         "num_workers": tcfg.num_workers,
         "bptdata_version": __version__,
@@ -311,7 +327,7 @@ def train(
             points = b["points"].to(dev, non_blocking=True)
             ntok = _all_sum((targets != IGNORE).sum().double(), world)
             with autocast:
-                _, loss_sum = model(idx, points, targets, reduction="sum")
+                _, loss_sum = model(idx=idx, points=points, targets=targets, reduction="sum")
             # DDP averages gradients over ranks: scale so the result is the global token mean
             (loss_sum * (world / ntok)).backward()
             norm = torch.nn.utils.clip_grad_norm_(raw_model.parameters(), tcfg.grad_clip)

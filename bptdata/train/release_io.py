@@ -18,7 +18,8 @@ from pathlib import Path
 
 import torch
 
-from .release import ENC_QUERY, ReleaseConfig, ReleaseModel
+from .model import EOS
+from .release import ENC_QUERY, NUM_LOGITS, PAD_CODE, ReleaseConfig, ReleaseModel
 
 #: the classes the authors' file pickles beside the weights (DeepSpeed's training state)
 DEEPSPEED_GLOBALS = (
@@ -187,6 +188,12 @@ def authors_config(cfg: ReleaseConfig) -> dict:
         "enc_embed_dim": cfg.enc_embed_dim,
         "cond_dim_out": cfg.cond_dim,
         "num_freqs": cfg.num_freqs,
+        "vocab": NUM_LOGITS - 1,
+        "eos": EOS,
+        "pad": PAD_CODE,
+        "logits": NUM_LOGITS,
+        "qk_norm_scale": 10.0,
+        "cross_mem_kv": cfg.mem_kv,
     }
 
 

@@ -297,7 +297,7 @@ def sample(
     run_dir,
     inputs: Sequence[str | os.PathLike],
     out_dir,
-    temperature: float = 0.7,
+    temperature: float | None = None,
     top_k: int | None = 50,
     top_p: float | None = 0.95,
     max_tokens: int | None = None,
@@ -306,22 +306,29 @@ def sample(
     step: int | None = None,
     device: str | None = None,
     log: Callable[[str], None] | None = None,
+    grammar: bool = True,
 ) -> list[dict]:
     """Generate one mesh per input with a trained run; write ``<out_dir>/<input stem>.obj``.
 
     Parameters
     ----------
     run_dir : path
-        A run folder of :func:`bptdata.train.train` (its latest checkpoint unless ``step``).
+        A run folder of :func:`bptdata.train.train` (its latest checkpoint unless ``step``), or
+        a release file (``bpt-8-16-500m.pt``; sampled the authors' way: temperature 0.5, fp16
+        on CUDA, fp32 on CPU, the points rounded to fp16 as they store them).
     inputs : paths
         Mesh files or ``.npy`` point clouds (see :func:`input_points`).
     out_dir : path
         Where the OBJ files and ``samples.json`` (one entry per input) go.
-    temperature, top_k, top_p : sampling (paper: temperature 0.7; release: top-k 50, top-p 0.95)
+    temperature, top_k, top_p : sampling (top-k 50, top-p 0.95 as the release; temperature
+        0.7 as the paper for bptdata's model, 0.5 as the authors for theirs when None)
     max_tokens : int, optional
-        Longest stream (EOS included); the model's block_size - 1 by default.
+        Longest stream (EOS included); by default the model's (``max_codes``).
     seed : int
         Seed of the point sampling and the decoding.
+    grammar : bool
+        Mask tokens that would break the stream (on by default); off reproduces the authors'
+        draw, and a stream that does not decode is an input's error.
 
     Returns
     -------
@@ -335,10 +342,15 @@ def sample(
         device = "cuda" if torch.cuda.is_available() else "cpu"
     model, meta = load_checkpoint(run_dir, step, device)
     model.eval()
-    bf16 = torch.device(device).type == "cuda"
+    release = meta["model"].get("kind") == "release"
+    if temperature is None:
+        temperature = 0.5 if release else 0.7
+    cuda = torch.device(device).type == "cuda"
+    if release and cuda:
+        model = model.half()  # the authors' precision, encoder included
     autocast = (
         torch.autocast(device_type="cuda", dtype=torch.bfloat16)
-        if bf16
+        if cuda and not release
         else contextlib.nullcontext()
     )
     out = Path(out_dir)
@@ -355,6 +367,8 @@ def sample(
                 raise ValueError(f"{path}: another input already writes {name}")
             names.add(name)
             pts = input_points(path, model.config.num_points, seed + k)
+            if release:  # the authors store their 50k points as fp16
+                pts = pts.astype(np.float16).astype(np.float32)
             res["output"] = str(out / name)
             ready.append((res, pts))
         except Exception as exc:  # one bad input never stops the others
@@ -362,9 +376,13 @@ def sample(
             say(f"error: {res['error']}")
 
     def run(group: list[tuple[dict, np.ndarray]], batch_seed: int) -> None:
-        pts = torch.from_numpy(np.stack([p for _, p in group])).to(device)
+        pts = torch.from_numpy(np.stack([p for _, p in group])).to(
+            device, next(model.parameters()).dtype
+        )
         with autocast:
-            streams = generate(model, pts, max_tokens, temperature, top_k, top_p, batch_seed)
+            streams = generate(
+                model, pts, max_tokens, temperature, top_k, top_p, batch_seed, grammar
+            )
         for (res, _), tokens in zip(group, streams):
             try:
                 v, f = tokens_to_mesh(tokens)
@@ -392,6 +410,9 @@ def sample(
     summary = {
         "run": str(run_dir),
         "step": meta["step"],
+        "grammar": grammar,
+        # what --no-grammar costs: streams the strict decoder refused
+        "undecodable": sum((r["error"] or "").startswith("MalformedTokens") for r in results),
         "temperature": temperature,
         "top_k": top_k,
         "top_p": top_p,
