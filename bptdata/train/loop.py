@@ -253,7 +253,8 @@ def train(
         model.load_state_dict(init_weights)
         del init_weights
     model = model.to(dev)
-    params = [p for p in model.parameters() if p.requires_grad]  # the release's unused parts: no
+    # frozen parameters (the release encoder's unused parts) get no optimizer state
+    params = [p for p in model.parameters() if p.requires_grad]
     decay = [p for p in params if p.dim() >= 2]
     no_decay = [p for p in params if p.dim() < 2]
     opt = torch.optim.AdamW(

@@ -346,8 +346,8 @@ def sample(
     if temperature is None:
         temperature = 0.5 if release else 0.7
     cuda = torch.device(device).type == "cuda"
-    if release and cuda:
-        model = model.half()  # the authors' precision, encoder included
+    if release:  # the authors' precision, encoder included (the real file's weights are bf16)
+        model = model.half() if cuda else model.float()
     autocast = (
         torch.autocast(device_type="cuda", dtype=torch.bfloat16)
         if cuda and not release
