@@ -80,6 +80,13 @@ section "Training (CPU)" \
     "The tiny config on the CPU: the model step on a synthetic batch, and \`train()\` end to end on a small generated dataset, with and without augmentation." \
     bench/bench_train.py
 
+section "Release architecture (CPU)" \
+    "The authors' architecture at small.pt's size and a 4 x 256 one, each in a fresh process: training steps (bptdata's batch call, AdamW) on one synthetic sequence, and cached sampling at batch 1 and 8 with the grammar mask on and off (the point encoder's time apart), peak resident memory." \
+    bench/bench_release.py
+section "Release model, GPU memory estimate" \
+    "The 500M model at 9,600 tokens, computed: parameters and KV cache counted off the model, activations of one full-width block measured (bytes saved for backward, bf16 autocast) and extrapolated ([release.md](release.md#gpu-memory-at-9600-tokens))." \
+    bench/bench_release.py --estimate
+
 section "Engines" \
     "Ingest and tokenize, local engine against Ray, 1 and 2 workers: 3 copies of each artist file (dedup rejects the copies), then tokenize of the kept meshes with 50k points; best of 3 interleaved rounds; every run's shards checked byte-identical." \
     bench/bench_engines.py
