@@ -13,7 +13,7 @@ scaled to 9,600 tokens, the KV cache counted from its shape.
 
     python bench/bench_release.py                  # CPU figures of small and mid
     python bench/bench_release.py --estimate       # the 500M model's GPU memory
-    python bench/bench_release.py --device cuda --size full --seq 9600   # on a GPU
+    python bench/bench_release.py --device cuda --size full --seq 9600 --grad-checkpoint  # GPU
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ import sys
 import time
 
 import torch
+from gpu_train import peak_tflops  # bench/ is the script's folder: on sys.path
 
 from bptdata.train.model import BOS, EOS
 from bptdata.train.release import ReleaseConfig, ReleaseModel
@@ -90,6 +91,9 @@ def run_one(args) -> dict:
         "train_batch_x_seq": f"{args.batch} x {seq}",
         "train_tokens_per_s": round(args.batch * seq / dt, 1),
     }
+    peak = peak_tflops(dev, None)
+    if peak:
+        out["mfu"] = round(flops_per_token(model, seq) * args.batch * seq / dt / (peak * 1e12), 4)
     model.eval()
     if cuda:
         model.half()  # the authors' sampling precision
@@ -122,6 +126,25 @@ def run_one(args) -> dict:
         out["peak_gpu_GiB"] = round(torch.cuda.max_memory_allocated(dev) / GiB, 2)
     out["peak_rss_MiB"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
     return out
+
+
+def flops_per_token(model: ReleaseModel, seq: int) -> float:
+    """Training FLOPs (fwd + bwd) per token: 6 x the decoder's and head's matmul parameters,
+    attention scores and sums (causal: half the keys; cross: the context and memory slots),
+    and the encoder once per sequence (input and key/value projections over every point)."""
+    cfg = model.config
+
+    def params(*prefixes):
+        return sum(p.numel() for n, p in model.named_parameters() if n.startswith(prefixes))
+
+    inner = cfg.heads * cfg.dim_head
+    attn = 12 * cfg.depth * inner * (seq / 2 + cfg.enc_latents + 1 + cfg.mem_kv)
+    enc = "conditioner.point_encoder.model.shape_model.encoder."
+    per_point = params(enc + "input_proj", enc + "cross_attn.attn.c_kv")
+    per_latent = sum(p.numel() for p in model.conditioner.parameters() if p.requires_grad)
+    per_latent -= per_point
+    encoder = 6 * (per_point * cfg.num_points + per_latent * (cfg.enc_latents + 1)) / seq
+    return 6 * params("decoder.", "to_logits.") + attn + encoder
 
 
 def saved_bytes(model: ReleaseModel, seq: int) -> int:
