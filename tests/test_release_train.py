@@ -82,6 +82,11 @@ def test_finetune_loss_falls_and_resumes(finetuned):
     assert cut["losses"] + rest["losses"] == pytest.approx(losses, rel=1e-4)
     model, meta = load_checkpoint(run / "full")
     assert meta["model"]["kind"] == "release" and meta["init"].endswith("small.pt")
+    cfg = release_config(max_steps=12, lr=2e-3, warmup_steps=2)
+    cfg["model"].update(dim=8, depth=1, heads=1, enc_width=16, enc_heads=1, enc_latents=2,
+                        enc_layers=1, enc_decoder_layers=1, cond_dim=8)  # fmt: skip
+    with pytest.raises(ValueError, match="small.pt: pass it again"):
+        train(meta["data"]["path"], run / "full", cfg, resume=True)  # no --init: other sizes
     assert model.config.dim == 64 and model.config.max_seq_len == 160
 
 

@@ -152,7 +152,10 @@ def _resume(out: Path, data_dir, data_sha: str, mcfg, tcfg, model, opt, dev, ran
             "use a new --out"
         )
     if meta["model"] != mcfg.to_dict():
-        raise ValueError(f"{out}: checkpoint model config differs from the given config")
+        # a fine-tune's sizes come from its --init file: a resume without it has other ones
+        init = meta.get("init")
+        again = f" (it started from --init {init}: pass it again)" if init else ""
+        raise ValueError(f"{out}: checkpoint model config differs from the given config{again}")
     changed = _changed_train_settings(meta.get("train", {}), asdict(tcfg))
     if changed:
         raise ValueError(
