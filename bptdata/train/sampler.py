@@ -29,12 +29,13 @@ from ..constants import DEFAULT_VOCAB, NUM_POINTS
 from ..io.load import load_mesh
 from ..points import sample_surface
 from ..quantize import dequantize, normalize, preprocess
-from .model import BOS, EOS, PAD
+from .model import EOS, PAD
 
 _NB = DEFAULT_VOCAB.num_blocks  # 512
 _OFF = DEFAULT_VOCAB.offset_start  # 512
 _PS = DEFAULT_VOCAB.patch_start  # 4608
 _NO = DEFAULT_VOCAB.num_offsets  # 4096
+NUM_LOGITS = DEFAULT_VOCAB.size + 1  # the codes and EOS: the narrowest head (the release's)
 
 
 # ---------------------------------------------------------------------------- grammar
@@ -63,8 +64,8 @@ class Grammar:
     def allowed(self, width: int) -> np.ndarray:
         """(width,) bool: the ids that may come next (``width`` >= 5121, the logits' width)."""
         m = np.zeros(width, dtype=bool)
-        if self.done:
-            m[PAD] = True
+        if self.done:  # what follows is not kept: any id (PAD where the head has one)
+            m[PAD if width > PAD else EOS] = True
             return m
         r, n = self.remaining, len(self.patch)
         if not self.pending and n >= 3:
@@ -117,6 +118,20 @@ def filter_logits(logits: torch.Tensor, top_k: int | None, top_p: float | None) 
     return logits
 
 
+def _pick(logits, temperature: float, top_k, top_p, gen) -> torch.Tensor:
+    """Next ids (B,) of logits (B, V): top-k, then top-p at temperature 1, then a draw from the
+    softmax of what is left divided by ``temperature`` (the authors' order); 0 is greedy."""
+    if temperature <= 0:
+        return logits.argmax(-1)
+    cols = None
+    if top_k is not None and 0 < top_k < logits.size(-1):
+        # the k best first: top-p and the draw then run over k columns, not the vocabulary
+        logits, cols = torch.topk(logits, top_k, dim=-1)  # (B, k), descending
+    logits = filter_logits(logits, None, top_p)
+    pick = torch.multinomial(torch.softmax(logits / temperature, -1), 1, generator=gen)
+    return (pick if cols is None else cols.gather(1, pick)).squeeze(-1)
+
+
 @torch.no_grad()
 def generate(
     model,
@@ -126,61 +141,80 @@ def generate(
     top_k: int | None = 50,
     top_p: float | None = 0.95,
     seed: int = 0,
+    grammar: bool = True,
+    prompt: torch.Tensor | None = None,
 ) -> list[np.ndarray]:
-    """Sample BPT streams for a batch of point clouds, grammar-constrained.
+    """Sample BPT streams for a batch of point clouds, grammar-constrained by default.
+
+    One loop for every model kind: ``model.encode_points`` once, then ``model.step`` over a
+    :class:`~bptdata.train.model.KVCache` (the model puts its own start token first).
 
     Parameters
     ----------
-    model : MeshTransformer (or anything with ``config.block_size``, ``encode_points``,
+    model : MeshTransformer or ReleaseModel (anything with ``max_codes``, ``encode_points``,
         ``new_cache`` and ``step``)
     points : (B, N, 6) float
-        Points and normals in the training frame.
+        Points and normals in the model's frame.
     max_tokens : int, optional
-        Longest stream, EOS included (at most, and by default, ``block_size - 1``).
+        Longest stream, EOS (and the prompt) included; at most, and by default, ``max_codes``.
     temperature : float
         0 decodes greedily.
     top_k, top_p : optional
-        Nucleus and top-k filtering after the grammar mask (None or 0 turns one off).
+        Top-k, then nucleus filtering (at temperature 1), after the grammar mask (None or 0
+        turns one off).
     seed : int
-        Seed of the sampling.
+        Seed of the sampling: the same seed gives the same tokens on the same device.
+    grammar : bool
+        Mask every token that would make the stream fail :func:`bptdata.codec.decode`. Off, the
+        draw is the authors' (ids past EOS are still masked: they are no codes) and a stream
+        may not decode.
+    prompt : (B, P) int64, optional
+        Codes every stream starts with (returned with it).
 
     Returns
     -------
-    list of B (T_i,) int32 arrays, no BOS/EOS; each decodes with :func:`bptdata.codec.decode`.
+    list of B (T_i,) int32 arrays, prompt included, no EOS; with ``grammar`` each decodes.
     """
     B = points.shape[0]
-    limit = model.config.block_size - 1
+    P = 0 if prompt is None else prompt.shape[1]
+    limit = model.max_codes
     max_tokens = limit if max_tokens is None else min(max_tokens, limit)
-    if max_tokens < 5:
-        raise ValueError(f"max_tokens must be at least 5 (a face and EOS), got {max_tokens}")
+    if max_tokens < P + 5:
+        raise ValueError(f"max_tokens must be at least {P + 5} (the prompt, a face and EOS)")
     device = points.device
     gen = torch.Generator(device=device).manual_seed(seed)
     cond = model.encode_points(points)
     cache = model.new_cache(B, max_tokens + 1, dtype=cond.dtype)
-    states = [Grammar(remaining=max_tokens) for _ in range(B)]
+    states = [Grammar(remaining=max_tokens) for _ in range(B)] if grammar else None
+    done = [False] * B
     out: list[list[int]] = [[] for _ in range(B)]
-    idx = torch.full((B, 1), BOS, dtype=torch.long, device=device)
-    for _ in range(max_tokens):
+    if prompt is None:
+        idx = torch.zeros((B, 0), dtype=torch.long, device=device)
+    else:
+        idx = prompt.to(device)
+        for i, row in enumerate(prompt.tolist()):
+            for tok in row:
+                if states and not states[i].allowed(NUM_LOGITS)[tok]:
+                    raise ValueError(f"prompt row {i}: token {tok} breaks the stream")
+                if states:
+                    states[i].push(tok)
+                out[i].append(tok)
+    for _ in range(max_tokens - P):
         logits = model.step(idx, cond, cache).float()  # (B, V)
-        mask = np.stack([s.allowed(logits.size(-1)) for s in states])
-        logits = logits.masked_fill(~torch.from_numpy(mask).to(device), float("-inf"))
-        if temperature <= 0:
-            nxt = logits.argmax(-1)
-        elif top_k is not None and 0 < top_k < logits.size(-1):
-            # the k best first: top-p and the draw then run over k columns, not the vocabulary
-            vals, cols = torch.topk(logits / temperature, top_k, dim=-1)  # (B, k), descending
-            vals = filter_logits(vals, None, top_p)
-            pick = torch.multinomial(torch.softmax(vals, -1), 1, generator=gen)  # (B, 1)
-            nxt = cols.gather(1, pick).squeeze(-1)
+        if states:
+            mask = np.stack([s.allowed(logits.size(-1)) for s in states])
+            logits = logits.masked_fill(~torch.from_numpy(mask).to(device), float("-inf"))
         else:
-            logits = filter_logits(logits / temperature, None, top_p)
-            nxt = torch.multinomial(torch.softmax(logits, -1), 1, generator=gen).squeeze(-1)
+            logits[:, EOS + 1 :] = float("-inf")
+        nxt = _pick(logits, temperature, top_k, top_p, gen)
         for i, tok in enumerate(nxt.tolist()):
-            if not states[i].done:
-                states[i].push(tok)
-                if tok != EOS:
+            if not done[i]:
+                if states:
+                    states[i].push(tok)
+                done[i] = tok == EOS
+                if not done[i]:
                     out[i].append(tok)
-        if all(s.done for s in states):
+        if all(done):
             break
         idx = nxt.view(B, 1)
     return [np.asarray(t, dtype=np.int32) for t in out]
@@ -263,7 +297,7 @@ def sample(
     run_dir,
     inputs: Sequence[str | os.PathLike],
     out_dir,
-    temperature: float = 0.7,
+    temperature: float | None = None,
     top_k: int | None = 50,
     top_p: float | None = 0.95,
     max_tokens: int | None = None,
@@ -272,22 +306,29 @@ def sample(
     step: int | None = None,
     device: str | None = None,
     log: Callable[[str], None] | None = None,
+    grammar: bool = True,
 ) -> list[dict]:
     """Generate one mesh per input with a trained run; write ``<out_dir>/<input stem>.obj``.
 
     Parameters
     ----------
     run_dir : path
-        A run folder of :func:`bptdata.train.train` (its latest checkpoint unless ``step``).
+        A run folder of :func:`bptdata.train.train` (its latest checkpoint unless ``step``), or
+        a release file (``bpt-8-16-500m.pt``; sampled the authors' way: temperature 0.5, fp16
+        on CUDA, fp32 on CPU, the points rounded to fp16 as they store them).
     inputs : paths
         Mesh files or ``.npy`` point clouds (see :func:`input_points`).
     out_dir : path
         Where the OBJ files and ``samples.json`` (one entry per input) go.
-    temperature, top_k, top_p : sampling (paper: temperature 0.7; release: top-k 50, top-p 0.95)
+    temperature, top_k, top_p : sampling (top-k 50, top-p 0.95 as the release; temperature
+        0.7 as the paper for bptdata's model, 0.5 as the authors for theirs when None)
     max_tokens : int, optional
-        Longest stream (EOS included); the model's block_size - 1 by default.
+        Longest stream (EOS included); by default the model's (``max_codes``).
     seed : int
         Seed of the point sampling and the decoding.
+    grammar : bool
+        Mask tokens that would break the stream (on by default); off reproduces the authors'
+        draw, and a stream that does not decode is an input's error.
 
     Returns
     -------
@@ -301,10 +342,15 @@ def sample(
         device = "cuda" if torch.cuda.is_available() else "cpu"
     model, meta = load_checkpoint(run_dir, step, device)
     model.eval()
-    bf16 = torch.device(device).type == "cuda"
+    release = meta["model"].get("kind") == "release"
+    if temperature is None:
+        temperature = 0.5 if release else 0.7
+    cuda = torch.device(device).type == "cuda"
+    if release:  # the authors' precision, encoder included (the real file's weights are bf16)
+        model = model.half() if cuda else model.float()
     autocast = (
         torch.autocast(device_type="cuda", dtype=torch.bfloat16)
-        if bf16
+        if cuda and not release
         else contextlib.nullcontext()
     )
     out = Path(out_dir)
@@ -321,6 +367,8 @@ def sample(
                 raise ValueError(f"{path}: another input already writes {name}")
             names.add(name)
             pts = input_points(path, model.config.num_points, seed + k)
+            if release:  # the authors store their 50k points as fp16
+                pts = pts.astype(np.float16).astype(np.float32)
             res["output"] = str(out / name)
             ready.append((res, pts))
         except Exception as exc:  # one bad input never stops the others
@@ -328,9 +376,13 @@ def sample(
             say(f"error: {res['error']}")
 
     def run(group: list[tuple[dict, np.ndarray]], batch_seed: int) -> None:
-        pts = torch.from_numpy(np.stack([p for _, p in group])).to(device)
+        pts = torch.from_numpy(np.stack([p for _, p in group])).to(
+            device, next(model.parameters()).dtype
+        )
         with autocast:
-            streams = generate(model, pts, max_tokens, temperature, top_k, top_p, batch_seed)
+            streams = generate(
+                model, pts, max_tokens, temperature, top_k, top_p, batch_seed, grammar
+            )
         for (res, _), tokens in zip(group, streams):
             try:
                 v, f = tokens_to_mesh(tokens)
@@ -358,6 +410,9 @@ def sample(
     summary = {
         "run": str(run_dir),
         "step": meta["step"],
+        "grammar": grammar,
+        # what --no-grammar costs: streams the strict decoder refused
+        "undecodable": sum((r["error"] or "").startswith("MalformedTokens") for r in results),
         "temperature": temperature,
         "top_k": top_k,
         "top_p": top_p,
