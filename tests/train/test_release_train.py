@@ -20,9 +20,10 @@ from bptdata.train.loop import train  # noqa: E402
 from bptdata.train.release_io import export_release, load_release  # noqa: E402
 from bptdata.train.sampler import generate, sample  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # train_helpers
 import train_helpers as th  # noqa: E402
-from test_release import RELEASE, need_release  # noqa: E402
+
+from .test_release import RELEASE, need_release  # noqa: E402
 
 th.one_torch_thread()
 small_meshes, tiny_config, write_meshes = th.small_meshes, th.tiny_config, th.write_meshes

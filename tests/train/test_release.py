@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import pickle
 import sys
-from pathlib import Path
 
 import pytest
 
@@ -16,8 +15,7 @@ from bptdata.train.release import ReleaseConfig, ReleaseModel  # noqa: E402
 from bptdata.train.release_io import ReleaseFileError, load_release, read_release  # noqa: E402
 from bptdata.train.sampler import generate  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).parent))
-from conftest import SHARED  # noqa: E402
+from ..conftest import SHARED  # noqa: E402
 
 RELEASE = SHARED / "release"
 
