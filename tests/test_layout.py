@@ -75,3 +75,26 @@ def test_no_import_cycle_between_modules():
     graph = import_graph()
     assert "bptdata.ingest.stage" in graph and "bptdata.dataset" in graph["bptdata.tokenize"]
     assert cycles(graph) == []
+
+
+def test_every_import_the_docs_show_works():
+    """README and docs/ show Python imports of bptdata; each must import from this layout."""
+    import importlib
+    import re
+
+    root = PACKAGE.parent
+    pattern = re.compile(r"^\s*from (bptdata[\w.]*) import ([\w, ]+)$", re.M)
+    found = []
+    for page in [root / "README.md", *sorted((root / "docs").glob("*.md"))]:
+        for module, names in pattern.findall(page.read_text()):
+            for name in (n.strip() for n in names.split(",")):
+                found.append((page.name, module, name))
+    assert len(found) > 10
+    missing = []
+    for page, module, name in found:
+        try:
+            mod = importlib.import_module(module)
+            getattr(mod, name)
+        except (ImportError, AttributeError) as exc:
+            missing.append(f"{page}: from {module} import {name} ({exc})")
+    assert missing == []
