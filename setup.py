@@ -3,7 +3,8 @@
 - ``bptdata._bpt`` (bptdata/_bpt.c): the codec's patch aggregation and token emission;
 - ``bptdata._mesh`` (bptdata/_mesh.c): ingest's preprocessing and per-mesh metrics, the same
   results as the numpy reference bit for bit; ``-ffp-contract=off`` keeps the compiler from
-  fusing multiply-adds (which would round differently from numpy).
+  fusing multiply-adds (which would round differently from numpy);
+- ``bptdata._quality`` (bptdata/_quality.c): the quality measures of bptdata.quality, likewise.
 
 Without a C compiler the install still succeeds and bptdata runs its pure-Python/numpy
 implementations (same tokens, same rows, slower).
@@ -17,12 +18,22 @@ from setuptools import Extension, find_packages, setup
 setup(
     packages=[*find_packages(include=["bptdata", "bptdata.*"]), "bptdata.pipelines"],
     package_dir={"bptdata.pipelines": "pipelines"},
-    package_data={"bptdata.train": ["configs/*.toml"], "bptdata.pipelines": ["*.toml"]},
+    package_data={
+        "bptdata": ["quality_model.json"],
+        "bptdata.train": ["configs/*.toml"],
+        "bptdata.pipelines": ["*.toml"],
+    },
     ext_modules=[
         Extension("bptdata._bpt", ["bptdata/_bpt.c"], optional=True),
         Extension(
             "bptdata._mesh",
             ["bptdata/_mesh.c"],
+            optional=True,
+            extra_compile_args=["-ffp-contract=off", "-fno-fast-math"],
+        ),
+        Extension(
+            "bptdata._quality",
+            ["bptdata/_quality.c"],
             optional=True,
             extra_compile_args=["-ffp-contract=off", "-fno-fast-math"],
         ),

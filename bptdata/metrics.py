@@ -15,6 +15,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .quality import measure_quality
+from .quality_model import quality_score
 from .schema import METRIC_FIELDS, METRIC_NAMES  # noqa: F401  (the columns measure() fills)
 
 try:  # the C fast path of the core measures (bptdata/_mesh.c): the same values bit for bit
@@ -325,6 +327,8 @@ def measure(
     with_topology: bool = False,
     decimate_max_edge_cv: float = 0.0,
     impl: str = "auto",
+    score: bool = True,
+    quality: bool = True,
 ) -> dict:
     """Every metric of :data:`METRIC_FIELDS` for one quantized mesh.
 
@@ -349,9 +353,14 @@ def measure(
     with_topology : bool
         Also run pymeshlab's topological measures (else -1).
     impl : {"auto", "numpy"}
-        ``auto`` measures edges, parts, edge lengths, valence, flatness and the lattice in C
-        where it is built and takes the input (the same values bit for bit, tested), ``numpy``
-        with the functions above (the reference).
+        ``auto`` measures edges, parts, edge lengths, valence, flatness, the lattice and the
+        quality measures in C where it is built and takes the input (the same values bit for
+        bit, tested), ``numpy`` with the functions above and bptdata.quality's (the reference).
+    score : bool
+        Also compute the ``quality`` score (else NaN; scripts/fit_quality.py fits it).
+    quality : bool
+        Measure :data:`~bptdata.schema.QUALITY_FIELDS` at all (else absent: ingest adds them
+        with :func:`add_quality` only to meshes the cheaper rules keep).
     """
     if impl not in ("auto", "numpy"):
         raise ValueError(f"impl must be 'auto' or 'numpy', not {impl!r}")
@@ -399,4 +408,16 @@ def measure(
         )
     if with_topology and nf:
         out.update(topology(vertices, faces))
+    if quality:
+        add_quality(out, vertices, faces, impl, score)
     return out
+
+
+def add_quality(
+    m: dict, vertices: np.ndarray, faces: np.ndarray, impl: str = "auto", score: bool = True
+) -> dict:
+    """Add bptdata.quality's measures and the ``quality`` score to ``m`` (measure()'s dict)."""
+    m.update(measure_quality(vertices, faces, impl))
+    nf = len(faces)
+    m["quality"] = quality_score({**m, "num_faces": nf}) if score and nf else math.nan
+    return m

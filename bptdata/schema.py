@@ -28,6 +28,27 @@ MESH_FIELDS = [
     pa.field("num_faces", pa.int32()),
 ]
 
+#: the quality measures and score (bptdata.quality, bptdata.quality_model), last of the metrics
+QUALITY_FIELDS = [
+    pa.field("coplanar_pair_share", pa.float32()),  # interior edges whose two faces are coplanar
+    pa.field("quad_pair_share", pa.float32()),  # faces in a coplanar convex pair (a split quad)
+    pa.field("crease_share", pa.float32()),  # interior edges with a dihedral angle over 40 deg
+    pa.field(
+        "smooth_share", pa.float32()
+    ),  # interior edges between 2 and 40 deg: a continuous spread
+    pa.field("concave_share", pa.float32()),  # concave among consistently oriented bent edges
+    pa.field("dihedral_mode_share", pa.float32()),  # bent edges in the 8 commonest 1-deg bins
+    pa.field("right_angle_share", pa.float32()),  # faces with a corner within 1 deg of 90
+    pa.field("sliver_share", pa.float32()),  # faces with a corner under 10 deg
+    pa.field("corner_mode_share", pa.float32()),  # corners in the 8 commonest 1-deg bins
+    pa.field("axis_normal_share", pa.float32()),  # faces whose normal is along an axis
+    pa.field("mirror_share", pa.float32()),  # vertices whose mirror image is a vertex (best axis)
+    pa.field("ring_share", pa.float32()),  # vertices on a crowded coordinate plane (best axis)
+    pa.field("valence_regular_share", pa.float32()),  # interior vertices of valence 5, 6 or 7
+    pa.field("quality", pa.float32()),  # 0..1, higher is more artist-like (quality_model.json)
+]
+QUALITY_NAMES = [f.name for f in QUALITY_FIELDS]
+
 #: the metric columns of a meshes dataset, in order (after MESH_FIELDS): bptdata.metrics.measure
 METRIC_FIELDS = [
     pa.field("faces_raw", pa.int32()),  # triangles as loaded (scene flattened)
@@ -51,6 +72,7 @@ METRIC_FIELDS = [
     pa.field("genus", pa.int32()),  # pymeshlab (-1: not a closed 2-manifold or not measured)
     pa.field("holes", pa.int32()),  # pymeshlab (-1: not a 2-manifold or not measured)
     pa.field("refused_references", pa.int32()),  # references outside the folder not read
+    *QUALITY_FIELDS,
 ]
 METRIC_NAMES = [f.name for f in METRIC_FIELDS]
 #: provenance columns after the metrics

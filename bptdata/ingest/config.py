@@ -97,6 +97,7 @@ class FilterConfig:
         "dense_uniform",
         "mc_lattice",
         "overtessellated",
+        "decimated_scan",
     )
     min_faces: int = 4
     max_collapsed_share: float = 0.6
@@ -110,6 +111,8 @@ class FilterConfig:
     overtessellated_min_faces: int = 2000
     min_decimation_residual: float = 0.0045
     overtessellated_max_edge_cv: float = 0.65
+    quality_min_faces: int = 250
+    min_quality: float = 0.5
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+from ..quality_model import explain
 from .config import FilterConfig
 
 
@@ -72,6 +73,17 @@ def overtessellated(m: dict, t: FilterConfig) -> str | None:
     return "overtessellated" if small and uniform else None
 
 
+def decimated_scan(m: dict, t: FilterConfig) -> str | None:
+    """A quality score (bptdata.quality_model) under ``min_quality``: a decimated scan or sculpt.
+
+    Only from ``quality_min_faces`` faces: decimated scans have hundreds of faces at least, and
+    a handful of faces says too little about who made them.
+    """
+    if m["num_faces"] < t.quality_min_faces:
+        return None
+    return "decimated_scan" if _lt(m["quality"], t.min_quality) else None
+
+
 #: every rule by name, with the (metric, threshold) pairs its reject detail reports
 RULES: dict[str, tuple[Callable[[dict, FilterConfig], str | None], list[tuple[str, str]]]] = {
     "too_few_faces": (too_few_faces, [("num_faces", "min_faces")]),
@@ -90,26 +102,43 @@ RULES: dict[str, tuple[Callable[[dict, FilterConfig], str | None], list[tuple[st
             ("edge_length_cv", "overtessellated_max_edge_cv"),
         ],
     ),
+    "decimated_scan": (decimated_scan, [("quality", "min_quality")]),
 }
+#: rules that read bptdata.quality's measures
+NEEDS_QUALITY = {"decimated_scan"}
+#: rules whose detail also names the measures behind the verdict
+EXPLAIN = {"decimated_scan": explain}
 
 
 def _fmt(x) -> str:
     return f"{x:.4g}" if isinstance(x, float) else str(x)
 
 
-def apply_filters(metrics: dict, cfg: FilterConfig) -> tuple[str, str] | None:
+def apply_filters(metrics: dict, cfg: FilterConfig, add_quality=None) -> tuple[str, str] | None:
     """Run the rules ``cfg.rules`` in order; the first that fires gives ``(reason, detail)``.
+
+    ``add_quality``: when given, a function that adds the quality measures to ``metrics``,
+    called once, before the first rule that reads them or when every rule passed (kept rows
+    carry them): a mesh an earlier, cheaper rule rejects is not measured for them.
 
     Returns
     -------
     None when every rule passes.
     """
+    pending = add_quality
     for name in cfg.rules:
+        if pending is not None and name in NEEDS_QUALITY:
+            pending()
+            pending = None
         fn, shown = RULES[name]
         reason = fn(metrics, cfg)
         if reason:
             detail = ", ".join(
                 f"{k}={_fmt(metrics[k])} ({th}={_fmt(getattr(cfg, th))})" for k, th in shown
             )
+            if name in EXPLAIN:
+                detail += "; lowest: " + EXPLAIN[name](metrics)
             return reason, detail
+    if pending is not None:
+        pending()
     return None

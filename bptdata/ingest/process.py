@@ -18,7 +18,7 @@ import pyarrow as pa
 
 from ..io.load import LoadError, load_mesh_safe, precheck
 from ..io.open import Refused, inside, read_inside
-from ..metrics import measure
+from ..metrics import add_quality, measure
 from ..quantize import preprocess
 from ..record import MeshRecord, Reject
 from ..schema import (
@@ -136,6 +136,7 @@ def process_file(path: str, cfg: Pipeline, root: str | None = None, timer=None):
             m = measure(
                 q.vertices, q.faces, raw.vertices, len(raw.faces), q.collapsed, duplicates,
                 mc.decimate_fraction, mc.decimate_min_faces, mc.topology, mc.decimate_max_edge_cv,
+                quality=False,
             )  # fmt: skip
     except MemoryError:
         return Reject(path, "metrics", "out_of_memory", "over the memory limit while measuring")
@@ -144,8 +145,11 @@ def process_file(path: str, cfg: Pipeline, root: str | None = None, timer=None):
     m["refused_references"] = len(refused)
     m["num_vertices"] = len(q.vertices)
     m["num_faces"] = len(q.faces)
-    with step("filter"):
-        verdict = apply_filters(m, cfg.filters)
+    try:
+        with step("filter"):  # the quality measures too, where a rule or the kept row needs them
+            verdict = apply_filters(m, cfg.filters, lambda: add_quality(m, q.vertices, q.faces))
+    except MemoryError:
+        return Reject(path, "metrics", "out_of_memory", "over the memory limit while measuring")
     with step("hash"):
         uid = mesh_uid(q.vertices, q.faces)
     m["file_sha256"] = file_sha256

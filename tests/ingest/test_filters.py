@@ -112,6 +112,30 @@ def test_overtessellated():
     assert filters.overtessellated(m, CFG) == "overtessellated"
 
 
+def test_decimated_scan():
+    # a noisy sphere (a stand-in scan) reduced by quadric decimation to 800 faces
+    fs = pytest.importorskip("fast_simplification")
+    s = trimesh.creation.icosphere(subdivisions=5)
+    rng = np.random.default_rng(0)
+    v = s.vertices * (1 + 0.01 * rng.standard_normal((len(s.vertices), 1)))
+    dv, df = fs.simplify(v.astype(np.float32), s.faces.astype(np.int32), 1 - 800 / len(s.faces))
+    m = metrics_of(dv, df)
+    assert m["quality"] < CFG.min_quality
+    assert filters.decimated_scan(m, CFG) == "decimated_scan"
+    # a modeller's kit: boxes and cylinders, flat faces, right angles, mirror halves
+    parts = [
+        trimesh.creation.box(extents=(1, 0.5, 2)).apply_translation((3 * (k % 6), 3 * (k // 6), 0))
+        for k in range(24)
+    ] + [
+        trimesh.creation.cylinder(0.5, 2, sections=16).apply_translation((k, -3, 0))
+        for k in range(4)
+    ]
+    kit = trimesh.util.concatenate(parts)
+    m = metrics_of(kit.vertices, kit.faces)
+    assert m["num_faces"] >= CFG.quality_min_faces
+    assert filters.decimated_scan(m, CFG) is None
+
+
 def test_apply_filters_reports_the_first_rule_and_its_numbers():
     sphere = trimesh.creation.icosphere(subdivisions=4)
     reason, detail = apply_filters(metrics_of(sphere.vertices, sphere.faces), CFG)

@@ -95,11 +95,8 @@ def test_scan_and_dense_rejected_by_filters(corpus_run):
     _, _, kept, rejects = corpus_run
     poor = [p for p, k in corpus_labels().items() if k in ("scan", "dense")]
     assert len(poor) == 16
-    # a 3.6k-face quadric-decimated scan: its edge lengths, valences and decimation residual
-    # sit inside the artist range, so today's rules keep it (the quality-filter issue)
-    missed = {"scan/camel.obj"}
-    assert set(kept) & set(poor) == missed
-    for p in set(poor) - missed:
+    assert not set(kept) & set(poor)
+    for p in poor:
         assert p not in kept, p
         assert rejects[p]["stage"] == "filter", rejects[p]
         m = json.loads(rejects[p]["metrics"])

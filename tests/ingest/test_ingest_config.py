@@ -17,7 +17,7 @@ def test_presets():
     d = load_pipeline("default")
     assert d == Pipeline()  # the file and the dataclass defaults agree
     assert d.quantize.bits == 7 and d.quantize.drop_duplicate_faces and d.dedup.enabled
-    assert len(d.filters.rules) == 7
+    assert len(d.filters.rules) == 8
     r = load_pipeline("reference")
     assert r.filters.rules == () and not r.dedup.enabled
     assert not r.quantize.drop_duplicate_faces and r.quantize.bits == 7
