@@ -90,6 +90,7 @@ TRAIN_FIELDS = [
     pa.field("num_faces", pa.int32()),
     pa.field("num_vertices", pa.int32()),
     pa.field("ratio", pa.float32()),  # num_tokens / (9 * num_faces)
+    pa.field("quality", pa.float32()),  # the meshes row's quality score (NaN: not measured)
     pa.field("vertices", TRIPLE_I16),
     pa.field("faces", TRIPLE_I32),
     pa.field("points", TRIPLE_F16),  # (N, 3) surface points in [-1, 1]

@@ -20,6 +20,7 @@ a stored unit normal is within about 0.02 degrees of the exact one (measured by
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from collections.abc import Sequence
@@ -68,7 +69,9 @@ SHARD_ROWS = 128
 #: rows per Parquet row group of a training shard: reading one mesh at random decodes at most
 #: this many rows (about 5 MB with 50k points)
 TRAIN_ROW_GROUP_ROWS = 8
-_INPUT_COLUMNS = ["uid", "source", "root", "vertices", "faces"]
+_INPUT_COLUMNS = ["uid", "source", "root", "quality", "vertices", "faces"]
+#: input columns a meshes dataset written by an older bptdata may lack
+_OPTIONAL_COLUMNS = ("root", "quality")
 
 
 @dataclass(frozen=True)
@@ -198,6 +201,7 @@ def _train_table(rows: list[MeshRecord]) -> pa.Table:
         "num_faces": pa.array(num_faces),
         "num_vertices": pa.array(np.array([len(r.vertices) for r in rows], np.int32)),
         "ratio": pa.array((num_tokens / np.maximum(9 * num_faces, 1)).astype(np.float32)),
+        "quality": pa.array([r.metrics.get("quality", math.nan) for r in rows], pa.float32()),
         "vertices": triples_column([r.vertices for r in rows], TRIPLE_I16),
         "faces": triples_column([r.faces for r in rows], TRIPLE_I32),
         "points": triples_column([r.points for r in rows], TRIPLE_F16),
@@ -222,8 +226,10 @@ def tokenize_unit(
     for path, lo, hi in _unit_slices(shards, start, stop):
         t = time.perf_counter()
         try:
-            # a meshes dataset written before the root column existed: all from one root
-            columns = [c for c in _INPUT_COLUMNS if c in pq.read_schema(path).names or c != "root"]
+            # a meshes dataset written before the root (quality) column existed: all from one root
+            # (quality NaN)
+            names = pq.read_schema(path).names
+            columns = [c for c in _INPUT_COLUMNS if c in names or c not in _OPTIONAL_COLUMNS]
             table = read_rows(path, lo, hi, columns)
         except (OSError, pa.ArrowException) as exc:  # the input itself is damaged: stop, say where
             raise DatasetError(

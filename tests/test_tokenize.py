@@ -182,6 +182,26 @@ def test_meshes_dataset_without_a_root_column(tmp_path):
     assert [r["root"] for r in iter_records(tmp_path / "t", ["root"])] == [0] * 6
 
 
+def test_quality_carried_into_the_shards(tmp_path):
+    """Each row's quality comes from its meshes row; NaN where the meshes dataset has none."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    ds = synthetic_dataset(tmp_path / "m", 6, shard_rows=6)
+    shard = next(ds.glob("shard-*.parquet"))
+    table = pq.read_table(shard)
+    quality = pa.array([0.1 * k for k in range(6)], pa.float32())
+    pq.write_table(table.append_column(pa.field("quality", pa.float32()), quality), shard)
+    tokenize_dataset(ds, tmp_path / "t", max_len=0, num_points=16)
+    got = {r["source"]: r["quality"] for r in iter_records(tmp_path / "t", ["source", "quality"])}
+    want = dict(zip(table.column("source").to_pylist(), quality.to_pylist()))
+    assert got == pytest.approx(want)
+    tokenize_dataset(
+        synthetic_dataset(tmp_path / "m2", 3), tmp_path / "t2", max_len=0, num_points=16
+    )
+    assert all(np.isnan(r["quality"]) for r in iter_records(tmp_path / "t2", ["quality"]))
+
+
 def test_one_and_two_workers_give_identical_bytes(meshes, train, tmp_path):
     out, _ = train
     tokenize_dataset(

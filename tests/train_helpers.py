@@ -93,6 +93,7 @@ def rows_table(rows: list[dict]) -> pa.Table:
             "ratio": pa.array(
                 [len(r["tokens"]) / (9 * len(r["faces"])) for r in rows], pa.float32()
             ),
+            "quality": pa.array([r.get("quality", np.nan) for r in rows], pa.float32()),
             "vertices": triples_column([r["vertices"] for r in rows], TRIPLE_I16),
             "faces": triples_column([r["faces"] for r in rows], TRIPLE_I32),
             "points": triples_column([r["points"] for r in rows], TRIPLE_F16),

@@ -11,6 +11,7 @@ JSON-serializable dict; :mod:`bptdata.stats.terminal` prints it as tables and
 
 from __future__ import annotations
 
+import math
 import os
 from collections import Counter
 from pathlib import Path
@@ -108,8 +109,11 @@ class _State:
             "vertices": Hist(_SIZE_EDGES),
             "tokens": Hist(_SIZE_EDGES),
             "ratio": Hist(_RATIO_EDGES),
+            "quality": Hist(_RATIO_EDGES),
         }
         self.per_mesh = BottomK(reservoir)  # (faces, vertices, tokens)
+        self.quality = BottomK(reservoir)  # the quality score, same keys as per_mesh
+        self.lowest = BottomK(samples)  # kept rows of the lowest quality: keys (quality, key)
         self.kept = BottomK(samples)
         self.within = Counter()
         self.totals = Counter()  # faces, vertices, tokens, rows
@@ -125,6 +129,8 @@ class _State:
         for k, h in self.hists.items():
             h.merge(o.hists[k])
         self.per_mesh.merge(o.per_mesh)
+        self.quality.merge(o.quality)
+        self.lowest.merge(o.lowest)
         self.kept.merge(o.kept)
         self.within.update(o.within)
         self.totals.update(o.totals)
@@ -162,6 +168,8 @@ def shard_state(
         raise DatasetError(f"{shard}: no column(s) {missing} for a {kind} dataset")
     has_root = "root" in pf.schema_arrow.names  # not in datasets made before it was
     cols += ["root"] if has_root else []
+    has_quality = "quality" in pf.schema_arrow.names  # likewise
+    cols += ["quality"] if has_quality else []
     row0 = 0
     for batch in pf.iter_batches(batch_size=batch_rows, columns=cols):
         if max_rows is not None and row0 >= max_rows:
@@ -171,6 +179,7 @@ def shard_state(
         verts, faces, toks = c["vertices"], c["faces"], c.get("tokens")
         uids, sources = c["uid"], c["source"]
         roots = c["root"] if has_root else [None] * batch.num_rows
+        qual = c["quality"] if has_quality else [None] * batch.num_rows
         nf = np.zeros(n, np.int64)
         nv = np.zeros(n, np.int64)
         nt = np.zeros(n, np.int64)
@@ -181,18 +190,21 @@ def shard_state(
             row = row0 + i
             key = sample_key(seed, shard.name, row)
             st.per_mesh.add(key, (int(nf[i]), int(nv[i]), int(nt[i])))
-            st.kept.add(
-                sample_key(seed, "kept", shard.name, row),
-                {
-                    "uid": uids[i],
-                    "source": sources[i],
-                    "root": roots[i],
-                    "shard": shard.name,
-                    "row": row,
-                    "num_faces": int(nf[i]),
-                    "num_tokens": int(nt[i]),
-                },
-            )
+            item = {
+                "uid": uids[i],
+                "source": sources[i],
+                "root": roots[i],
+                "shard": shard.name,
+                "row": row,
+                "num_faces": int(nf[i]),
+                "num_tokens": int(nt[i]),
+            }
+            st.kept.add(sample_key(seed, "kept", shard.name, row), item)
+            qs = qual[i]
+            if qs is not None and math.isfinite(qs):
+                st.hists["quality"].add([qs])
+                st.quality.add(key, qs)
+                st.lowest.add((qs, key), {**item, "quality": qs})
             if compare and len(f):
                 try:
                     res = compare_mesh(v, f, tokens=t, max_t=max_t)
@@ -435,6 +447,15 @@ def compute_stats(
             "per_mesh": distributions["ratio"],
         },
         "distributions": distributions,
+        "quality": {  # the quality score of kept rows (bptdata.quality_model), where stored
+            "distribution": summarize(
+                h["quality"], np.array(st.quality.values()), st.quality.seen <= st.quality.size
+            )
+            if h["quality"].n
+            else None,
+            "threshold": (manifest.get("config") or {}).get("filters", {}).get("min_quality"),
+            "lowest_kept": st.lowest.values(),
+        },
         "token_limits": [
             {
                 "label": label,

@@ -334,6 +334,20 @@ def write_report(
             )
     parts.append("</div>")
 
+    # the kept meshes of the lowest quality score: what a stricter cut would drop first
+    lowest = (stats.get("quality") or {}).get("lowest_kept") or []
+    if lowest:
+        th = stats["quality"]["threshold"]
+        th_text = "" if th is None else f", threshold {th}"
+        parts.append(
+            f"<h2>Kept meshes closest to the quality threshold ({len(lowest)} lowest{th_text})</h2>"
+        )
+        parts.append("<div class='grid'>")
+        for k, s in enumerate(lowest):
+            cap = f"{esc(where(s))}<br>quality {s['quality']:.3f}, {s['num_faces']:,} faces"
+            parts.append(_thumb(dataset, s, img, f"quality-{k:03d}.png", cap, where(s), thumb_size))
+        parts.append("</div>")
+
     # rejected meshes per reason
     parts.append("<h2>Rejected meshes by reason</h2>")
     if not rej:
@@ -375,6 +389,20 @@ def write_report(
     index = out / "index.html"
     index.write_text("\n".join(parts), encoding="utf-8")
     return index
+
+
+def _thumb(dataset: Path, s: dict, img: Path, name: str, cap: str, alt: str, size: int) -> str:
+    """A kept row's thumbnail figure (or a note why there is none)."""
+    esc = html.escape
+    try:
+        row = read_row(dataset / s["shard"], s["row"], ["vertices", "faces"])
+        save_thumbnail(row["vertices"], row["faces"], img / name, size)
+        return f"<figure><img src='{IMG}/{name}' alt='{esc(alt)}'><figcaption>{cap}</figcaption></figure>"
+    except Exception as exc:  # noqa: BLE001 - one bad row must not sink the page
+        return (
+            f"<figure><div class='missing'>no thumbnail: {esc(str(exc))}</div>"
+            f"<figcaption>{cap}</figcaption></figure>"
+        )
 
 
 def _slug(s: str) -> str:

@@ -51,6 +51,18 @@ def render_terminal(stats: dict) -> str:
             f"  {name:<10}{cells[0]:>9}{cells[1]:>9}{cells[2]:>9}{cells[3]:>10}"
             f"{cells[4]:>9}{cells[5]:>9}{cells[6]:>9}"
         )
+    qd = (stats.get("quality") or {}).get("distribution")
+    if qd:  # the quality score (0..1), in datasets that store it
+        row = [qd["min"], *(qd["quantiles"][k] for k in ("p10", "p50")), qd["mean"]]
+        row += [qd["quantiles"]["p90"], qd["quantiles"]["p99"], qd["max"]]
+        cells = [_fmt(x, 3) for x in row]
+        lines.append(
+            f"  {'quality':<10}"
+            + "".join(f"{c:>{w}}" for c, w in zip(cells, (9, 9, 9, 10, 9, 9, 9)))
+        )
+        th = stats["quality"]["threshold"]
+        if th is not None:
+            lines.append(f"  (quality: the decimated_scan filter rejects below {th})")
     if not d["faces"]["quantiles_exact"]:
         lines.append(f"  (quantiles from a uniform sample of {stats['config']['reservoir']:,})")
     lines.append("")

@@ -26,6 +26,7 @@ from bptdata.schema import (
     triples_column,
 )
 from bptdata.stats import compute_stats, render_terminal
+from bptdata.stats.report import write_report
 from bptdata.tokenizers import amt, block_only
 
 from ..conftest import GOLDEN, golden_paths, need_shared
@@ -67,6 +68,7 @@ def mesh_table(
     cols["num_faces"] = pa.array([len(f) for f in faces], pa.int32())
     cols["num_vertices"] = pa.array([len(v) for v in verts], pa.int32())
     cols["ratio"] = pa.array([len(t) / (9 * len(f)) for t, f in zip(toks, faces)], pa.float32())
+    cols["quality"] = pa.array([np.nan] * n, pa.float32())
     cols["vertices"] = triples_column(verts, TRIPLE_I16)
     cols["faces"] = triples_column(faces, TRIPLE_I32)
     cols["points"] = triples_column(pts, TRIPLE_F16)
@@ -145,6 +147,24 @@ def test_counts_and_distributions(tmp_path):
     text = render_terminal(s)
     for word in ("too_few_faces", "compression ratio", "AMT", "AVD@t", "<= 9600"):
         assert word in text
+
+
+def test_quality_distribution_and_lowest_kept(tmp_path):
+    meshes = [(f"g{i}.obj", *grid_mesh(2 + i, 3)) for i in range(6)]
+    table = mesh_table(meshes, "meshes")
+    quality = [0.9, 0.55, 0.7, 0.51, 0.99, 0.6]
+    table = table.append_column(pa.field("quality", pa.float32()), pa.array(quality, pa.float32()))
+    out = tmp_path / "ds"
+    write_unit(out, 0, UnitResult(table, [], discovered=len(meshes)))
+    finalize(out, {"kind": "meshes", "config": {"filters": {"min_quality": 0.5}}}, 1)
+    s = compute_stats(out, compare=False, samples=3)
+    q = s["quality"]
+    assert q["threshold"] == 0.5 and q["distribution"]["count"] == 6
+    assert q["distribution"]["min"] == pytest.approx(0.51)
+    assert [r["source"] for r in q["lowest_kept"]] == ["g3.obj", "g1.obj", "g5.obj"]
+    assert "quality" in render_terminal(s)
+    html = write_report(s, tmp_path / "rep").read_text()
+    assert "closest to the quality threshold" in html and "quality 0.510" in html
 
 
 def test_token_limit_shares(tmp_path):
