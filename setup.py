@@ -37,5 +37,5 @@ setup(
             optional=True,
             extra_compile_args=["-ffp-contract=off", "-fno-fast-math"],
         ),
-    ]
+    ],
 )
