@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bptdata.codec import encode, patches
-from bptdata.stats.compute import zyx_order
+from bptdata.stats.shard import zyx_order
 from bptdata.tokenizers import (
     amt,
     avd,

@@ -19,8 +19,8 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from ..dataset import MANIFEST, load_manifest, read_rows, rows_of, shard_paths
-from .compute import LABELS, TOKEN_LIMITS
 from .render import save_thumbnail
+from .shard import LABELS, TOKEN_LIMITS
 from .terminal import render_terminal
 
 IMG = "img"

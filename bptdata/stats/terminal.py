@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from .compute import LABELS
+from .shard import LABELS
 
 
 def _fmt(x, digits: int = 0) -> str:
