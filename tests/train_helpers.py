@@ -120,8 +120,9 @@ def make_train_dataset(
 
 
 def tiny_config(**train) -> dict:
-    """A very small model and loop for tests (seconds on one CPU core)."""
+    """A very small model and loop for tests (seconds on one CPU core), over the tiny base."""
     cfg = {
+        "base": "tiny",
         "model": {
             "n_layer": 2,
             "n_head": 2,

@@ -72,15 +72,8 @@ def _max_len_for(config: str) -> int:
 
 
 def _demo_config() -> dict:
-    """The tiny config as a dict, with :data:`DEMO_TRAIN` applied."""
-    import tomllib
-
-    from ..train.config import CONFIG_DIR
-
-    with open(CONFIG_DIR / f"{DEMO_CONFIG}.toml", "rb") as fh:
-        config = tomllib.load(fh)
-    config.setdefault("train", {}).update(DEMO_TRAIN)
-    return config
+    """The tiny config with :data:`DEMO_TRAIN` overriding its [train] fields."""
+    return {"base": DEMO_CONFIG, "train": dict(DEMO_TRAIN)}
 
 
 def run_demo(

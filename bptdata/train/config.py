@@ -1,5 +1,5 @@
-"""Training configs: a ``[model]`` and a ``[train]`` table, bundled (``tiny``, ``paper``) or any
-TOML file with the same tables."""
+"""Training configs: a ``[model]`` and a ``[train]`` table, bundled (``tiny``, ``paper``) or a
+TOML file that names a bundled ``base`` and overrides some of its fields."""
 
 from __future__ import annotations
 
@@ -53,26 +53,83 @@ class TrainConfig:
         return cls(**d)
 
 
-def load_config(config: str | os.PathLike | dict | None = None) -> tuple[ModelConfig, TrainConfig]:
-    """Model and train configs from a TOML file, a bundled name (``tiny``, ``paper``) or a dict.
+def bundled_names() -> list[str]:
+    """Names of the bundled configs (``tiny``, ``paper``, ...), the bases a config may name."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
 
-    The TOML (or dict) has a ``[model]`` table of :class:`~bptdata.train.model.ModelConfig` fields and
-    a ``[train]`` table of :class:`TrainConfig` fields; missing fields keep their defaults.
+
+def _read_toml(path: Path) -> dict:
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML ({exc})") from None
+
+
+def _bundled(name: str) -> dict:
+    path = CONFIG_DIR / f"{name}.toml"
+    if not path.is_file():
+        raise FileNotFoundError(f"{name}: no such config file or bundled config {bundled_names()}")
+    return _read_toml(path)
+
+
+def _merge(base: dict, overrides: dict, where: str) -> dict:
+    """The base's tables with the overrides' fields replacing theirs."""
+    unknown = set(overrides) - {"model", "train", "base"}
+    if unknown:
+        raise ValueError(f"{where}: unknown tables {sorted(unknown)} (want [model] and [train])")
+    out = {}
+    for table in ("model", "train"):
+        part = overrides.get(table, {})
+        if not isinstance(part, dict):
+            raise ValueError(f"{where}: [{table}] is not a table")
+        out[table] = {**base.get(table, {}), **part}
+    return out
+
+
+def resolve_config(config: str | os.PathLike | dict | None = None) -> dict:
+    """The ``{"model": ..., "train": ...}`` tables a config means, its base's fields overridden.
+
+    A bundled name (``tiny``, ``paper``) is a base as it is. Any other config, a TOML file or a
+    dict, names its base (``base = "tiny"`` at the top of the file) and overrides only the
+    fields it sets: a model or loop is never made of the dataclasses' defaults by omission.
     """
     if config is None:
         config = "tiny"
     if isinstance(config, dict):
-        d = config
+        d, where = config, "config"
     else:
         path = Path(config)
-        if not path.exists() and (CONFIG_DIR / f"{config}.toml").exists():
-            path = CONFIG_DIR / f"{config}.toml"
-        if not path.exists():
-            names = sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
-            raise FileNotFoundError(f"{config}: no such config file or bundled config {names}")
-        with open(path, "rb") as fh:
-            d = tomllib.load(fh)
-    unknown = set(d) - {"model", "train"}
-    if unknown:
-        raise ValueError(f"config: unknown tables {sorted(unknown)} (want [model] and [train])")
-    return ModelConfig.from_dict(d.get("model", {})), TrainConfig.from_dict(d.get("train", {}))
+        if not path.exists() and "/" not in str(config) and not str(config).endswith(".toml"):
+            return _merge({}, _bundled(str(config)), str(config))
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"{config}: no such config file or bundled config {bundled_names()}"
+            )
+        d, where = _read_toml(path), str(path)
+    _merge({}, d, where)  # unknown tables first: the more specific error
+    for table in ("model", "train"):
+        cls = ModelConfig if table == "model" else TrainConfig
+        unknown = set(d.get(table, {})) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown {table} config keys: {sorted(unknown)}")
+    base = d.get("base")
+    if not isinstance(base, str):
+        raise ValueError(
+            f'{where}: names no base; start it with base = "tiny" (or one of '
+            f"{bundled_names()}): its tables then override only the fields they set"
+        )
+    if base not in bundled_names():
+        raise ValueError(f"{where}: base {base!r} is not a bundled config {bundled_names()}")
+    return _merge(_bundled(base), d, where)
+
+
+def load_config(config: str | os.PathLike | dict | None = None) -> tuple[ModelConfig, TrainConfig]:
+    """Model and train configs from a bundled name (``tiny``, ``paper``), a TOML file or a dict.
+
+    See :func:`resolve_config`: a file or dict names a bundled ``base`` and overrides fields of
+    its ``[model]`` (:class:`~bptdata.train.model.ModelConfig`) and ``[train]``
+    (:class:`TrainConfig`) tables.
+    """
+    d = resolve_config(config)
+    return ModelConfig.from_dict(d["model"]), TrainConfig.from_dict(d["train"])

@@ -237,7 +237,7 @@ def test_ddp_two_ranks_match_one(data, tmp_path):
     cfg = tiny_config(max_steps=4, shuffle=False, batch_tokens=4096, max_batch=8)
     one = train(data, tmp_path / "one", cfg, log=lambda s: None)["losses"]
     cfg_file = tmp_path / "ddp.toml"
-    lines = []
+    lines = [f'base = "{cfg.pop("base")}"']
     for table, values in cfg.items():
         lines.append(f"[{table}]")
         half = {**values, "max_batch": 4} if table == "train" else values
