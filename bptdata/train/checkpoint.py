@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,8 +48,36 @@ def checkpoint_steps(run_dir) -> list[int]:
 
 def _save(obj, path: Path) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a full disk leaves no half checkpoint behind
+        raise
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be read (truncated, damaged); the message names it."""
+
+
+def _load(path: Path, device="cpu"):
+    """``torch.load`` of one checkpoint file, its failure named."""
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(
+            f"{path}: missing; the checkpoint is incomplete: delete its meta_*.json to use "
+            "the one before it"
+        ) from None
+    except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as exc:
+        if isinstance(exc, OSError) and exc.errno not in (None, 22):
+            raise  # a real OS error (permission, I/O) is not the file's damage
+        step = path.stem.split("_")[1]
+        raise CheckpointError(
+            f"{path}: truncated or damaged ({type(exc).__name__}); delete the files of step "
+            f"{step} (model_/state_/rng_/meta_{step}*) to use the checkpoint before it, or "
+            "--step N"
+        ) from None
 
 
 def _rng_state() -> dict:
@@ -116,26 +145,31 @@ def read_checkpoint(run_dir, step: int | None = None, device="cpu", rank: int | 
         When ``run_dir`` holds no complete checkpoint.
     ValueError
         When the checkpoint's vocabulary is not this bptdata's.
+    CheckpointError
+        When one of its files is truncated or damaged (names the file and what to do).
     """
     run = Path(run_dir)
     steps = checkpoint_steps(run)
     if not steps:
         raise FileNotFoundError(f"{run_dir}: no checkpoint (model_<step>.pt + meta_<step>.json)")
     step = steps[-1] if step is None else step
-    meta = json.loads((run / f"meta_{step:06d}.json").read_text())
+    if step not in steps:
+        raise FileNotFoundError(f"{run_dir}: no checkpoint of step {step} (have {steps})")
+    meta_path = run / f"meta_{step:06d}.json"
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise CheckpointError(f"{meta_path}: damaged ({exc}); delete it") from None
     if meta.get("vocab") != vocab_meta():
         raise ValueError(
             f"{run_dir}: checkpoint vocabulary {meta.get('vocab')} is not {vocab_meta()}"
         )
 
-    def load(name: str):
-        return torch.load(run / name, map_location=device, weights_only=True)
-
-    ck = Checkpoint(step, meta, load(f"model_{step:06d}.pt"))
+    ck = Checkpoint(step, meta, _load(run / f"model_{step:06d}.pt", device))
     if rank is not None:
-        ck.state = load(f"state_{step:06d}.pt")
+        ck.state = _load(run / f"state_{step:06d}.pt", device)
         rng_path = run / f"rng_{step:06d}_{rank}.pt"
-        ck.rng = torch.load(rng_path, weights_only=True) if rng_path.exists() else None
+        ck.rng = _load(rng_path) if rng_path.exists() else None
     return ck
 
 

@@ -16,12 +16,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from ..codec import encode
-from ..dataset import DatasetError, rows_of, shard_paths
+from ..dataset import DatasetError, damaged, load_manifest, rows_of, verify_dataset
 from ..points import uid_seed
 from ..quantize import dequantize, preprocess
 from .model import BOS, EOS, IGNORE, PAD
@@ -68,11 +69,68 @@ def augment_scale(
     return encode(q.vertices, q.faces), p, n.astype(np.float32)
 
 
+def count_rows(data_dir, max_len: int, val_fraction: float) -> dict:
+    """What a run on ``data_dir`` uses: per split, rows used and skipped as too long.
+
+    Reads only the ``uid`` and ``num_tokens`` columns. ``max_len`` is the model's context
+    (block_size, BOS and EOS included).
+
+    Returns
+    -------
+    dict with, per split (``train``, ``val``): ``rows``, ``used``, ``too_long`` and
+    ``longest`` (tokens of its longest row); and ``context`` (the tokens a row may have) and
+    ``fit_max_len`` (the ``tokenize --max-len`` that would make every row fit: the context).
+    """
+    counts = {s: {"rows": 0, "used": 0, "too_long": 0, "longest": 0} for s in ("train", "val")}
+    manifest = load_manifest(data_dir)
+    for s in manifest["shards"]:
+        shard = Path(data_dir) / s["path"]
+        try:
+            t = pq.read_table(shard, columns=["uid", "num_tokens"])
+        except pa.ArrowException as exc:
+            raise damaged(shard, exc, manifest) from None
+        for uid, n in zip(t.column("uid").to_pylist(), t.column("num_tokens").to_pylist()):
+            c = counts["val" if is_val(uid, val_fraction) else "train"]
+            c["rows"] += 1
+            c["longest"] = max(c["longest"], n)
+            if n + 2 > max_len:
+                c["too_long"] += 1
+            else:
+                c["used"] += 1
+    counts["context"] = max_len - 2
+    counts["fit_max_len"] = max_len - 2
+    return counts
+
+
+def describe_counts(counts: dict) -> str:
+    """One line per split: rows used and skipped, and how to use every row."""
+    lines = []
+    for split in ("train", "val"):
+        c = counts[split]
+        if not c["rows"]:
+            continue
+        line = f"{split}: {c['used']} of {c['rows']} rows used"
+        if c["too_long"]:
+            line += (
+                f", {c['too_long']} skipped as longer than the context ({counts['context']} "
+                f"tokens; the longest has {c['longest']})"
+            )
+        lines.append(line)
+    if any(counts[s]["too_long"] for s in ("train", "val")):
+        lines.append(
+            f"to use every row: tokenize with --max-len {counts['fit_max_len']}, or train a "
+            f"config whose block_size is at least {max(counts[s]['longest'] for s in ('train', 'val')) + 2}"
+        )
+    return "\n".join(lines)
+
+
 def _read_rows(shard: Path, group: int, start: int, stop: int, columns: list[str]) -> list[dict]:
     """Rows ``[start, stop)`` of one row group as dicts of numpy arrays."""
-    return rows_of(
-        pq.ParquetFile(shard).read_row_group(group, columns=columns).slice(start, stop - start)
-    )
+    try:
+        table = pq.ParquetFile(shard).read_row_group(group, columns=columns)
+    except pa.ArrowException as exc:
+        raise damaged(shard, exc) from None
+    return rows_of(table.slice(start, stop - start))
 
 
 class TokenStream(IterableDataset):
@@ -97,6 +155,8 @@ class TokenStream(IterableDataset):
         Batches of this rank's stream to skip (a resumed run skips those it trained on).
     repeat : bool
         Loop over epochs forever (training) or stop after one pass (validation).
+    verify : bool
+        Check every shard against the manifest's sha256 first (once per file and process).
 
     Yields
     ------
@@ -123,15 +183,20 @@ class TokenStream(IterableDataset):
         world: int = 1,
         skip: int = 0,
         repeat: bool = True,
+        verify: bool = True,
     ):
         super().__init__()
         if split not in ("train", "val"):
             raise ValueError(f"split must be 'train' or 'val', got {split!r}")
         self.data_dir = Path(data_dir)
-        self.shards = shard_paths(data_dir)
+        manifest = verify_dataset(data_dir) if verify else load_manifest(data_dir)
+        self.shards = [self.data_dir / s["path"] for s in manifest["shards"]]
         self.groups = []  # (shard index, row group, rows)
         for si, shard in enumerate(self.shards):
-            md = pq.ParquetFile(shard).metadata
+            try:
+                md = pq.ParquetFile(shard).metadata
+            except pa.ArrowException as exc:
+                raise damaged(shard, exc, manifest) from None
             for g in range(md.num_row_groups):
                 self.groups.append((si, g, md.row_group(g).num_rows))
         self.split, self.val_fraction = split, val_fraction

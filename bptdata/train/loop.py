@@ -17,16 +17,16 @@ from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
-import pyarrow.parquet as pq
 import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from .. import __version__
-from ..dataset import DatasetError, load_manifest, manifest_sha256, shard_paths
+from ..dataset import DatasetError, load_manifest, manifest_sha256
 from .checkpoint import checkpoint_steps, read_checkpoint, save_checkpoint
 from .config import TrainConfig, load_config
-from .data import TokenStream, is_val
+from .data import TokenStream, count_rows, describe_counts
+from .guard import StopSignals, check_memory, pick_device, refuse_run_folder, trim_log
 from .model import IGNORE, MeshTransformer, ModelConfig
 
 #: train settings a resume may change: they do not alter what the steps so far computed
@@ -108,14 +108,6 @@ def _loader(ds: TokenStream, workers: int, dev: torch.device, seed: int) -> Data
         # its own seed source: creating a loader must not draw from the global RNG that
         # dropout uses (a resumed run creates it at another point of that stream)
         generator=torch.Generator().manual_seed(seed),
-    )
-
-
-def _has_val(data_dir, fraction: float) -> bool:
-    return fraction > 0 and any(
-        is_val(u, fraction)
-        for shard in shard_paths(data_dir)
-        for u in pq.read_table(shard, columns=["uid"]).column("uid").to_pylist()
     )
 
 
@@ -215,26 +207,48 @@ def train(
     mcfg, tcfg = load_config(config)
     if max_steps is not None:
         tcfg.max_steps = max_steps
+    out = Path(out_dir)
+    # everything checked before a model is built or a file written
+    manifest = load_manifest(data_dir)
+    if manifest.get("kind") != "train":
+        raise DatasetError(
+            f"{data_dir}: a {manifest.get('kind', 'unknown')} dataset, not a training dataset; "
+            f"tokenize it first: bptdata tokenize {data_dir} --out TRAIN_DIR "
+            f"--max-len {mcfg.block_size - 2}"
+        )
+    if not resume:
+        refuse_run_folder(out)
     rank, local_rank, world, own_group = _setup_ddp()
-    if device is None:
-        device = f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu"
-    dev = torch.device(device)
+    dev = pick_device(device, local_rank)
+    is_main = rank == 0
+    say = log or (lambda s: print(s, file=sys.stderr, flush=True))
+    if not is_main:
+        say = lambda s: None  # noqa: E731
+    bf16 = tcfg.precision == "bf16" or (tcfg.precision == "auto" and dev.type == "cuda")
+    check_memory(mcfg, tcfg, dev, bf16, say)
+    counts = count_rows(data_dir, mcfg.block_size, tcfg.val_fraction)
+    say(describe_counts(counts))
+    train_c = counts["train"]
+    if not train_c["used"]:
+        raise DatasetError(
+            f"{data_dir}: none of its {train_c['rows']} training rows fits the context "
+            f"({counts['context']} tokens); tokenize with --max-len {counts['fit_max_len']} "
+            f"or use a config with block_size >= {train_c['longest'] + 2}"
+        )
+    if train_c["too_long"] > train_c["used"]:
+        say(
+            f"WARNING: this run skips most training rows ({train_c['too_long']} of "
+            f"{train_c['rows']}) as longer than the context"
+        )
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
         torch.backends.cuda.matmul.allow_tf32 = True
         torch.backends.cudnn.allow_tf32 = True
-    bf16 = tcfg.precision == "bf16" or (tcfg.precision == "auto" and dev.type == "cuda")
     autocast = (
         torch.autocast(device_type=dev.type, dtype=torch.bfloat16)
         if bf16
         else contextlib.nullcontext()
     )
-    out = Path(out_dir)
-    is_main = rank == 0
-    say = log or (lambda s: print(s, file=sys.stderr, flush=True))
-    if not is_main:
-        say = lambda s: None  # noqa: E731
-    manifest = load_manifest(data_dir)
     data_sha = manifest_sha256(data_dir)
 
     torch.manual_seed(tcfg.seed + rank)
@@ -259,6 +273,7 @@ def train(
         say(f"{out}: no checkpoint to resume; starting at step 0")
     if is_main:
         out.mkdir(parents=True, exist_ok=True)
+        trim_log(out / "log.jsonl", step)  # the steps after the checkpoint run again
         (out / "config.json").write_text(
             json.dumps({"model": mcfg.to_dict(), "train": asdict(tcfg)}, indent=2) + "\n"
         )
@@ -270,7 +285,7 @@ def train(
         model = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[dev.index] if dev.type == "cuda" else None
         )
-    has_val = _has_val(data_dir, tcfg.val_fraction)
+    has_val = counts["val"]["used"] > 0
     meta = {
         "model": mcfg.to_dict(),
         "train": asdict(tcfg),
@@ -280,6 +295,7 @@ def train(
             "path": str(Path(data_dir).resolve()),
             "manifest_sha256": data_sha,
             "kept": manifest.get("counts", {}).get("kept"),
+            "rows": counts,
         },
         "world_size": world,
         "num_workers": tcfg.num_workers,
@@ -297,61 +313,86 @@ def train(
     train_stream = _stream(data_dir, mcfg, tcfg, "train", rank, world, skip=step)
     batches = iter(_loader(train_stream, tcfg.num_workers, dev, tcfg.seed))
     t0, tok_window, start_step = time.time(), 0, step
+    saved = step
     model.train()
+    signals = StopSignals()
     try:
-        while step < end:
-            lr = lr_at(step, tcfg)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            b = next(batches)
-            idx, targets = (
-                b["idx"].to(dev, non_blocking=True),
-                b["targets"].to(dev, non_blocking=True),
-            )
-            points = b["points"].to(dev, non_blocking=True)
-            ntok = _all_sum((targets != IGNORE).sum().double(), world)
-            with autocast:
-                _, loss_sum = model(idx, points, targets, reduction="sum")
-            # DDP averages gradients over ranks: scale so the result is the global token mean
-            (loss_sum * (world / ntok)).backward()
-            norm = torch.nn.utils.clip_grad_norm_(raw_model.parameters(), tcfg.grad_clip)
-            if torch.isfinite(norm):
-                opt.step()
-            else:
-                skipped_total += 1
-                say(f"step {step + 1}: non-finite gradient norm, step skipped")
-            opt.zero_grad(set_to_none=True)
-            step += 1
-            loss = float(_all_sum(loss_sum.detach().double(), world) / ntok)
-            losses.append(loss)
-            tok_window += int(ntok)
-            if log_f:
-                log_f.write(
-                    json.dumps({"step": step, "loss": loss, "lr": lr, "tokens": int(ntok)}) + "\n"
+        with signals:
+            while step < end:
+                if signals.agreed(dev, world):
+                    break
+                lr = lr_at(step, tcfg)
+                for g in opt.param_groups:
+                    g["lr"] = lr
+                try:
+                    b = next(batches)
+                except RuntimeError:
+                    if signals.signum is None:
+                        raise
+                    break  # a loader worker stopped by the same Ctrl-C
+                idx, targets = (
+                    b["idx"].to(dev, non_blocking=True),
+                    b["targets"].to(dev, non_blocking=True),
                 )
-            if step % tcfg.log_every == 0 or step == end:
-                dt = time.time() - t0
-                rate = tok_window / max(dt, 1e-9)
-                eta = (end - step) * dt / max(1, step - start_step)
-                say(
-                    f"step {step}/{end} loss {loss:.4f} lr {lr:.2e} {rate:,.0f} tok/s "
-                    f"ETA {eta / 60:.1f} min"
-                )
+                points = b["points"].to(dev, non_blocking=True)
+                ntok = _all_sum((targets != IGNORE).sum().double(), world)
+                with autocast:
+                    _, loss_sum = model(idx, points, targets, reduction="sum")
+                # DDP averages gradients over ranks: scale so the result is the global token mean
+                (loss_sum * (world / ntok)).backward()
+                norm = torch.nn.utils.clip_grad_norm_(raw_model.parameters(), tcfg.grad_clip)
+                if torch.isfinite(norm):
+                    opt.step()
+                else:
+                    skipped_total += 1
+                    say(f"step {step + 1}: non-finite gradient norm, step skipped")
+                opt.zero_grad(set_to_none=True)
+                step += 1
+                loss = float(_all_sum(loss_sum.detach().double(), world) / ntok)
+                losses.append(loss)
+                tok_window += int(ntok)
+                if log_f:
+                    log_f.write(
+                        json.dumps({"step": step, "loss": loss, "lr": lr, "tokens": int(ntok)})
+                        + "\n"
+                    )
+                if step % tcfg.log_every == 0 or step == end:
+                    dt = time.time() - t0
+                    rate = tok_window / max(dt, 1e-9)
+                    eta = (end - step) * dt / max(1, step - start_step)
+                    say(
+                        f"step {step}/{end} loss {loss:.4f} lr {lr:.2e} {rate:,.0f} tok/s "
+                        f"ETA {eta / 60:.1f} min"
+                    )
+                    if log_f:
+                        log_f.flush()
+                    tok_window, t0, start_step = 0, time.time(), step
+                if step % tcfg.val_every == 0 or step == end:
+                    if has_val:
+                        val_loss = _validate(
+                            raw_model, data_dir, mcfg, tcfg, dev, autocast, rank, world
+                        )
+                    if val_loss is not None:
+                        say(f"step {step} val loss {val_loss:.4f}")
+                if step % tcfg.ckpt_every == 0 or step == end:
+                    state = {"skipped": skipped_total}
+                    ckpt = save_checkpoint(
+                        out, step, raw_model, opt, state, {**meta, "val_loss": val_loss}, rank,
+                        world,
+                    )  # fmt: skip
+                    saved = step
+            if signals.signum is not None:
                 if log_f:
                     log_f.flush()
-                tok_window, t0, start_step = 0, time.time(), step
-            if step % tcfg.val_every == 0 or step == end:
-                if has_val:
-                    val_loss = _validate(
-                        raw_model, data_dir, mcfg, tcfg, dev, autocast, rank, world
-                    )
-                if val_loss is not None:
-                    say(f"step {step} val loss {val_loss:.4f}")
-            if step % tcfg.ckpt_every == 0 or step == end:
-                state = {"skipped": skipped_total}
-                ckpt = save_checkpoint(
-                    out, step, raw_model, opt, state, {**meta, "val_loss": val_loss}, rank, world
-                )
+                if step > saved:  # what the run did is kept: --resume goes on from here
+                    state = {"skipped": skipped_total}
+                    ckpt = save_checkpoint(
+                        out, step, raw_model, opt, state, {**meta, "val_loss": val_loss}, rank,
+                        world,
+                    )  # fmt: skip
+                where = f"checkpoint {out / f'model_{step:06d}.pt'}" if step else "no step done"
+                say(f"stopped at step {step}; {where}")
+                signals.reraise()
     finally:
         if log_f:
             log_f.close()
