@@ -489,12 +489,39 @@ def merged_counters(out: str | os.PathLike, markers: dict | None = None) -> dict
 # ---------------------------------------------------------------------------- reading
 
 
+#: what re-makes a damaged dataset of each kind: its stage, re-run with the same arguments
+REMAKE = {
+    "meshes": "re-run the bptdata ingest command that made it (it redoes the damaged unit)",
+    "train": "re-run the bptdata tokenize command that made it (it redoes the damaged unit)",
+}
+
+
+def remake_hint(manifest: dict | None) -> str:
+    """What to do about a damaged dataset folder: re-run the stage that made it."""
+    kind = (manifest or {}).get("kind")
+    return REMAKE.get(kind, "re-run the bptdata command that made it")
+
+
 def load_manifest(path: str | os.PathLike) -> dict:
-    """The manifest of a finished dataset folder."""
+    """The manifest of a finished dataset folder.
+
+    Raises
+    ------
+    DatasetError
+        When there is none, or it is not a JSON object with a list of shards (truncated).
+    """
     p = Path(path) / MANIFEST
     if not p.exists():
         raise DatasetError(f"{path}: no {MANIFEST}; is it a bptdata dataset (finished run)?")
-    return json.loads(p.read_text())
+    try:
+        m = json.loads(p.read_text())
+        if not isinstance(m, dict) or not isinstance(m.get("shards"), list):
+            raise ValueError("not a dataset manifest (no list of shards)")
+    except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError too
+        raise DatasetError(
+            f"{p}: damaged ({exc}); re-run the command that made {path} to rewrite it"
+        ) from None
+    return m
 
 
 def manifest_sha256(path: str | os.PathLike) -> str:
@@ -508,8 +535,58 @@ def shard_paths(path: str | os.PathLike) -> list[Path]:
     return [Path(path) / s["path"] for s in m["shards"]]
 
 
+#: shards verified in this process: (path, size, mtime_ns) -> sha256, so each file is hashed once
+_VERIFIED: dict[tuple[str, int, int], str] = {}
+
+
+def verify_shard(path: str | os.PathLike, want: str, manifest: dict | None = None) -> None:
+    """Check one shard file against the sha256 its manifest records (once per file and process).
+
+    Raises
+    ------
+    DatasetError
+        Naming the shard and what to do, when it is missing or its bytes differ.
+    """
+    p = Path(path)
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise DatasetError(f"{p}: shard missing; {remake_hint(manifest)}") from None
+    key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _VERIFIED:
+        _VERIFIED[key] = sha256_file(p)
+    if _VERIFIED[key] != want:
+        raise DatasetError(
+            f"{p}: damaged (its sha256 is not the one manifest.json records); "
+            f"{remake_hint(manifest)}"
+        )
+
+
+def verify_dataset(path: str | os.PathLike, manifest: dict | None = None) -> dict:
+    """Check every shard (and the rejects table) of a dataset against its manifest's sha256;
+    return the manifest. Raises :class:`DatasetError` naming the first damaged file."""
+    m = load_manifest(path) if manifest is None else manifest
+    for s in m["shards"]:
+        verify_shard(Path(path) / s["path"], s.get("sha256"), m)
+    rej = m.get("rejects")
+    if isinstance(rej, dict) and rej.get("sha256"):
+        verify_shard(Path(path) / rej.get("path", REJECTS), rej["sha256"], m)
+    return m
+
+
+def damaged(path: str | os.PathLike, exc: Exception, manifest: dict | None = None) -> DatasetError:
+    """The error for a Parquet file that failed to read: its name, the cause, what to do."""
+    return DatasetError(f"{path}: damaged ({exc}); {remake_hint(manifest)}")
+
+
 def read_rejects(path: str | os.PathLike) -> pa.Table:
-    return pq.read_table(Path(path) / REJECTS)
+    p = Path(path) / REJECTS
+    try:
+        return pq.read_table(p)
+    except (OSError, pa.ArrowException) as exc:
+        if isinstance(exc, OSError) and exc.errno is not None:
+            raise
+        raise damaged(p, exc) from None
 
 
 #: numpy dtype of each array column as the readers return it
@@ -573,10 +650,20 @@ def mesh_records(batch: pa.RecordBatch | pa.Table) -> list[MeshRecord]:
 def iter_batches(
     path: str | os.PathLike, columns: list[str] | None = None, batch_rows: int = ROW_GROUP_ROWS
 ) -> Iterator[pa.RecordBatch]:
-    """Stream a dataset's rows as Arrow record batches (memory bounded by ``batch_rows``)."""
-    for shard in shard_paths(path):
-        pf = pq.ParquetFile(shard)
-        yield from pf.iter_batches(batch_size=batch_rows, columns=columns)
+    """Stream a dataset's rows as Arrow record batches (memory bounded by ``batch_rows``).
+
+    Each shard is checked against the manifest's sha256 before it is read (once per file and
+    process), so a damaged shard raises :class:`DatasetError` naming it instead of bad rows.
+    """
+    m = load_manifest(path)
+    for s in m["shards"]:
+        shard = Path(path) / s["path"]
+        if s.get("sha256"):
+            verify_shard(shard, s["sha256"], m)
+        try:
+            yield from pq.ParquetFile(shard).iter_batches(batch_size=batch_rows, columns=columns)
+        except pa.ArrowException as exc:
+            raise damaged(shard, exc, m) from None
 
 
 def iter_records(path: str | os.PathLike, columns: list[str] | None = None) -> Iterator[dict]:
