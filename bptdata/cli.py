@@ -13,10 +13,43 @@ import numpy as np
 
 from . import __version__
 
+#: set (to anything but 0 or empty) to show a failing command's traceback
+DEBUG_ENV = "BPTDATA_DEBUG"
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+
+def debugging() -> bool:
+    import os
+
+    return os.environ.get(DEBUG_ENV, "") not in ("", "0")
+
+
+class OneLineErrors(click.Group):
+    """A group whose commands end every failure in one line (bptdata.errors.describe_error),
+    exit 1, no traceback unless ``--debug`` or BPTDATA_DEBUG=1."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except (click.exceptions.Exit, click.ClickException, click.Abort, KeyboardInterrupt):
+            raise
+        except SystemExit:
+            raise
+        except Exception as exc:
+            if debugging():
+                raise
+            from .errors import describe_error
+
+            raise click.ClickException(describe_error(exc)) from exc
+
+
+@click.group(cls=OneLineErrors, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="bptdata")
-def main():
+@click.option(
+    "--debug",
+    is_flag=True,
+    help=f"Show the traceback of a failure (as {DEBUG_ENV}=1 does), not just its one line.",
+)
+def main(debug):
     """Turn folders of 3D assets into BPT training data, and train and sample the model.
 
     \b
@@ -26,6 +59,10 @@ def main():
       bptdata stats data/train --report report/
       bptdata train data/train --out runs/tiny
     """
+    if debug:
+        import os
+
+        os.environ[DEBUG_ENV] = "1"
 
 
 @contextmanager
@@ -61,9 +98,9 @@ class Terminated(KeyboardInterrupt):
 
 
 @contextmanager
-def resumable(stage: str) -> Iterator[None]:
+def resumable(stage: str, hint: str = "run the same command again to resume") -> Iterator[None]:
     """Run a resumable stage: Ctrl-C or SIGTERM stops it (its children killed, what is done
-    kept), says how to go on, and exits 130 or 143 as shells expect."""
+    kept), says how to go on (``hint``), and exits 130 or 143 as shells expect."""
     previous, termed = None, []
     if threading.current_thread() is threading.main_thread():
 
@@ -75,9 +112,13 @@ def resumable(stage: str) -> Iterator[None]:
     try:
         yield
     except KeyboardInterrupt as exc:
-        term = isinstance(exc, Terminated) or bool(termed)
+        term = (
+            isinstance(exc, Terminated)
+            or bool(termed)
+            or getattr(exc, "signum", None) == signal.SIGTERM
+        )
         what = "terminated" if term else "interrupted"
-        click.echo(f"\n{stage} {what}: run the same command again to resume", err=True)
+        click.echo(f"\n{stage} {what}: {hint}", err=True)
         sys.exit(143 if term else 130)
     finally:
         if previous is not None:
@@ -211,7 +252,13 @@ def decode(tokens, out, lenient):
     type=click.IntRange(min=1),
     help="Surface points (with normals) stored per mesh.",
 )
-@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1))
+@click.option(
+    "--workers",
+    default=1,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="Processes tokenizing units in parallel (same shards for any number).",
+)
 @engine_options
 @click.option(
     "--shard-rows",
@@ -413,7 +460,8 @@ def demo(out, seed, workers, engine, address, steps, num_points):
     "config",
     default="tiny",
     show_default=True,
-    help="TOML config file, or a bundled name (tiny, paper).",
+    help="A bundled config (tiny, paper) or a TOML file that names one as its base "
+    '(base = "tiny") and overrides some fields.',
 )
 @click.option("--max-steps", type=int, help="Optimizer steps (overrides the config).")
 @click.option("--resume", is_flag=True, help="Continue from the run folder's latest checkpoint.")
@@ -433,10 +481,14 @@ def train(data, out, config, max_steps, resume, device):
     from .dataset import DatasetError
     from .train.loop import train as run_train
 
-    try:
-        r = run_train(data, out, config=config, max_steps=max_steps, resume=resume, device=device)
-    except (FileNotFoundError, ValueError, DatasetError) as exc:
-        raise click.ClickException(str(exc)) from exc
+    hint = "run the same command with --resume to continue from the checkpoint"
+    with resumable("train", hint):
+        try:
+            r = run_train(
+                data, out, config=config, max_steps=max_steps, resume=resume, device=device
+            )
+        except (FileNotFoundError, ValueError, DatasetError) as exc:
+            raise click.ClickException(str(exc)) from exc
     if os.environ.get("RANK", "0") != "0":
         return  # under torchrun, rank 0 reports
     val = f", val loss {r['val_loss']:.4f}" if r["val_loss"] is not None else ""
@@ -459,7 +511,7 @@ def train(data, out, config, max_steps, resume, device):
 @click.option("--top-k", default=50, show_default=True, help="0 turns it off.")
 @click.option("--top-p", default=0.95, show_default=True, help="1 turns it off.")
 @click.option("--max-tokens", type=int, help="Longest stream (default: the model's context).")
-@click.option("--seed", default=0, show_default=True)
+@click.option("--seed", default=0, show_default=True, help="Seed of the point draw and decoding.")
 @click.option("--step", type=int, help="Checkpoint step (default: the latest).")
 @click.option("--device", help="Torch device (default: cuda if present, else cpu).")
 def sample(run, inputs, out, temperature, top_k, top_p, max_tokens, seed, step, device):
@@ -496,7 +548,7 @@ def sample(run, inputs, out, temperature, top_k, top_p, max_tokens, seed, step, 
 @click.argument("generated_dir", type=click.Path(exists=True, file_okay=False))
 @click.argument("reference_dir", type=click.Path(exists=True, file_okay=False))
 @click.option("--num-points", default=1024, show_default=True, help="Points per surface.")
-@click.option("--seed", default=0, show_default=True)
+@click.option("--seed", default=0, show_default=True, help="Seed of the surface point sampling.")
 @click.option("--json", "as_json", type=click.Path(dir_okay=False), help="Also write results.")
 def eval_cmd(generated_dir, reference_dir, num_points, seed, as_json):
     """Chamfer and Hausdorff distance of GENERATED_DIR/*.obj to same-named references.
