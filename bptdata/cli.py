@@ -55,9 +55,9 @@ def main(debug):
     \b
     Typical run:
       bptdata ingest assets/ --out data/meshes
-      bptdata tokenize data/meshes --out data/train --max-len 9600
+      bptdata tokenize data/meshes --out data/train --max-len 1022
       bptdata stats data/train --report report/
-      bptdata train data/train --out runs/tiny
+      bptdata train data/train --out runs/tiny --config tiny
     """
     if debug:
         import os
