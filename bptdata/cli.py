@@ -364,7 +364,12 @@ def ingest(sources, out, pipeline, workers, engine, address):
     type=click.IntRange(1),
     help="Processes reading shards in parallel (same result for any number).",
 )
-def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed, workers):
+@click.option(
+    "--no-verify",
+    is_flag=True,
+    help="Skip checking the shards against the sha256 the manifest records.",
+)
+def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed, workers, no_verify):
     """Statistics of a meshes or training DATASET: outcomes, sizes, compression, AVD@t.
 
     \b
@@ -379,6 +384,13 @@ def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed, worker
     from .dataset import DatasetError
     from .stats import compute_stats, render_terminal, to_json
 
+    if report_dir:
+        from .stats.report import check_report_folder
+
+        try:
+            check_report_folder(report_dir)  # before the statistics, which may take long
+        except ValueError as exc:
+            raise click.ClickException(str(exc)) from exc
     try:
         result = compute_stats(
             dataset,
@@ -387,6 +399,7 @@ def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed, worker
             samples=samples,
             seed=seed,
             workers=workers,
+            verify=not no_verify,
         )
     except DatasetError as exc:
         raise click.ClickException(str(exc)) from exc

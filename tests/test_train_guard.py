@@ -194,7 +194,9 @@ def test_cuda_without_a_gpu_is_one_clear_error():
 
 def test_a_model_too_big_for_the_gpu_is_refused_with_the_figure():
     model, tcfg = load_config("paper")
-    with pytest.raises(ValueError, match=r"needs \d+\.\dM parameters, about [\d.]+ GiB .* has 8\.0"):
+    with pytest.raises(
+        ValueError, match=r"needs \d+\.\dM parameters, about [\d.]+ GiB .* has 8\.0"
+    ):
         check_memory(model, tcfg, torch.device("cuda", 0), True, print, available=8 << 30)
     said = []
     check_memory(model, tcfg, torch.device("cpu"), False, said.append, available=1 << 40)

@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 
 from .. import tokenizers as tk
 from ..codec import encode
-from ..dataset import REJECTS, DatasetError, columns_of, load_manifest, shard_paths
+from ..dataset import REJECTS, DatasetError, columns_of, load_manifest, shard_paths, verify_shard
 from .sketch import BottomK, Hist, sample_key, summarize
 
 #: token budgets whose share of meshes is reported: the paper's 4k/8k windows, its 9600 context,
@@ -254,6 +254,20 @@ def _states(jobs: list[tuple], workers: int):
             yield st
 
 
+def _verify(root: Path, manifest: dict, limit: int | None) -> None:
+    """Check the shards ``limit`` reads, and the rejects table, against the manifest."""
+    left = limit
+    for s in manifest["shards"]:
+        if left is not None and left <= 0:
+            break
+        if s.get("sha256"):
+            verify_shard(root / s["path"], s["sha256"], manifest)
+        left = None if left is None else left - int(s.get("rows") or 0)
+    rej = manifest.get("rejects")
+    if isinstance(rej, dict) and rej.get("sha256") and (root / REJECTS).exists():
+        verify_shard(root / REJECTS, rej["sha256"], manifest)
+
+
 def compute_stats(
     dataset_dir: str | os.PathLike,
     *,
@@ -266,6 +280,7 @@ def compute_stats(
     seed: int = 0,
     limit: int | None = None,
     workers: int = 1,
+    verify: bool = True,
 ) -> dict:
     """Statistics of a meshes or training dataset, streaming its shards.
 
@@ -291,6 +306,9 @@ def compute_stats(
         Read only the first ``limit`` kept rows (a quick look at a huge dataset).
     workers : int
         Processes reading shards in parallel; the result is the same for any number.
+    verify : bool
+        Check each shard read, and the rejects table, against the sha256 of the manifest first
+        (one more pass over bytes the statistics read anyway, far cheaper than the statistics).
 
     Returns
     -------
@@ -304,11 +322,14 @@ def compute_stats(
     Raises
     ------
     DatasetError
-        When the folder is not a finished dataset or a shard lacks the columns needed.
+        When the folder is not a finished dataset, a shard lacks the columns needed, or a
+        shard or the rejects table is damaged (named, with what to do).
     """
     root = Path(dataset_dir)
     manifest = load_manifest(root)
     shards = shard_paths(root)
+    if verify:
+        _verify(root, manifest, limit)
     warnings: list[str] = []
     schema = pq.read_schema(shards[0]) if shards else None
     kind = _input_kind(manifest, schema)

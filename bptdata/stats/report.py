@@ -24,6 +24,36 @@ from .render import save_thumbnail
 from .terminal import render_terminal
 
 IMG = "img"
+#: the file that marks a folder as a report bptdata wrote (a re-run may then replace it)
+MARK = ".bptdata-report"
+
+
+def check_report_folder(out: str | os.PathLike) -> Path:
+    """Refuse ``out`` unless it is missing, empty or a report bptdata wrote, as ingest refuses
+    a folder it did not write: a report replaces ``index.html`` and ``img/``, a user's own.
+
+    Raises
+    ------
+    ValueError
+        Naming the folder and a file in it.
+    """
+    out = Path(out)
+    if not out.exists():
+        return out
+    if not out.is_dir():
+        raise ValueError(f"{out}: exists and is not a folder; give a new --report folder")
+    if (out / MARK).is_file():
+        return out
+    index = out / "index.html"
+    if index.is_file() and "<title>bptdata stats:" in index.read_text(errors="replace")[:4096]:
+        return out  # a report written before the mark existed
+    entries = sorted(p.name for p in out.iterdir())
+    if entries:
+        raise ValueError(
+            f"{out}: is not empty and is no bptdata report (e.g. {entries[0]}); give a new or "
+            "empty --report folder"
+        )
+    return out
 
 
 # ---------------------------------------------------------------------------- geometry look-up
@@ -287,10 +317,17 @@ def write_report(
     Returns
     -------
     Path of ``index.html``.
+
+    Raises
+    ------
+    ValueError
+        When ``out`` is a folder that is not empty and no bptdata report
+        (:func:`check_report_folder`).
     """
-    out = Path(out)
+    out = check_report_folder(out)
     img = out / IMG
     img.mkdir(parents=True, exist_ok=True)
+    (out / MARK).write_text("written by bptdata stats --report; a re-run replaces this folder\n")
     dataset = Path(stats["dataset"])
     esc = html.escape
     parts = [

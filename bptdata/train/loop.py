@@ -22,7 +22,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from .. import __version__
-from ..dataset import DatasetError, load_manifest, manifest_sha256
+from ..dataset import DatasetError, load_manifest, manifest_sha256, verify_dataset
 from .checkpoint import checkpoint_steps, read_checkpoint, save_checkpoint
 from .config import TrainConfig, load_config
 from .data import TokenStream, count_rows, describe_counts
@@ -216,6 +216,7 @@ def train(
             f"tokenize it first: bptdata tokenize {data_dir} --out TRAIN_DIR "
             f"--max-len {mcfg.block_size - 2}"
         )
+    verify_dataset(data_dir, manifest)  # a damaged shard named now, not mid-run
     if not resume:
         refuse_run_folder(out)
     rank, local_rank, world, own_group = _setup_ddp()
