@@ -559,16 +559,19 @@ def sample(run, inputs, out, temperature, top_k, top_p, max_tokens, seed, step, 
 
 @main.command("eval")
 @click.argument("generated_dir", type=click.Path(exists=True, file_okay=False))
-@click.argument("reference_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("reference_dir", required=False, type=click.Path(exists=True, file_okay=False))
 @click.option("--num-points", default=1024, show_default=True, help="Points per surface.")
 @click.option("--seed", default=0, show_default=True, help="Seed of the surface point sampling.")
 @click.option("--json", "as_json", type=click.Path(dir_okay=False), help="Also write results.")
 def eval_cmd(generated_dir, reference_dir, num_points, seed, as_json):
-    """Chamfer and Hausdorff distance of GENERATED_DIR/*.obj to same-named references.
+    """Chamfer and Hausdorff distance of GENERATED_DIR/*.obj to their references.
 
     \b
+    A reference is the same-named mesh in REFERENCE_DIR or anywhere in its tree, else the
+    input samples.json records for the sample (so `bptdata eval samples/` needs no copies).
     Both meshes are normalized as training data is; distances in that [-1, 1] frame.
-    Example:
+    Examples:
+      bptdata eval samples/
       bptdata eval samples/ references/ --json eval.json
     """
     import json

@@ -8,6 +8,7 @@ writes it, against the reference whose stem is the same (any mesh format, or an 
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -59,19 +60,45 @@ def surface_points(path: str | os.PathLike, count: int = 1024, seed: int = 0) ->
 
 
 def find_reference(reference_dir: str | os.PathLike, stem: str) -> Path | None:
+    """The reference named ``<stem>.<ext>`` in ``reference_dir``, else anywhere in its tree
+    (the first in path order), or None."""
+    root = Path(reference_dir)
     for suffix in MESH_SUFFIXES:
-        for cand in (
-            Path(reference_dir) / (stem + suffix),
-            Path(reference_dir) / (stem + suffix.upper()),
-        ):
+        for cand in (root / (stem + suffix), root / (stem + suffix.upper())):
             if cand.exists():
                 return cand
+    wanted = {stem + s for s in MESH_SUFFIXES} | {stem + s.upper() for s in MESH_SUFFIXES}
+    found = sorted(p for p in root.rglob(f"{stem}.*") if p.name in wanted and p.is_file())
+    for suffix in MESH_SUFFIXES:  # the suffix order decides, as in the flat folder
+        for p in found:
+            if p.suffix.lower() == suffix:
+                return p
     return None
+
+
+def sample_inputs(generated_dir: str | os.PathLike) -> dict[str, Path]:
+    """Output stem -> the input it was sampled from, as ``samples.json`` records it (an
+    absolute ``input_path``; an older file's ``input`` as given), where that file exists."""
+    path = Path(generated_dir) / "samples.json"
+    if not path.is_file():
+        return {}
+    try:
+        entries = json.loads(path.read_text()).get("samples", [])
+    except (ValueError, AttributeError) as exc:
+        raise ValueError(f"{path}: damaged ({exc}); re-run bptdata sample") from None
+    found = {}
+    for e in entries:
+        if not isinstance(e, dict) or not e.get("output"):
+            continue
+        src = Path(e.get("input_path") or e.get("input", ""))
+        if src.is_file():
+            found[Path(e["output"]).stem] = src
+    return found
 
 
 def evaluate(
     generated_dir: str | os.PathLike,
-    reference_dir: str | os.PathLike,
+    reference_dir: str | os.PathLike | None = None,
     num_points: int = 1024,
     seed: int = 0,
 ) -> dict:
@@ -81,8 +108,10 @@ def evaluate(
     ----------
     generated_dir : path
         Output of ``bptdata sample`` (``<stem>.obj`` per input).
-    reference_dir : path
-        Meshes (or ``.npy`` clouds) named ``<stem>.<ext>``.
+    reference_dir : path, optional
+        Meshes (or ``.npy`` clouds) named ``<stem>.<ext>``, in the folder or anywhere in its
+        tree. A sample with none there is compared to the input ``samples.json`` records for
+        it (the file ``bptdata sample`` read), so the inputs need no copying.
     num_points : int
         Points sampled on each surface (1024, as in the paper).
     seed : int
@@ -95,6 +124,7 @@ def evaluate(
     error; None when there are none) and ``evaluated`` / ``failed`` counts.
     """
     rows = []
+    inputs = sample_inputs(generated_dir)
     for gen in sorted(Path(generated_dir).glob("*.obj")):
         row = {
             "name": gen.stem,
@@ -104,9 +134,11 @@ def evaluate(
             "error": None,
         }
         rows.append(row)
-        ref = find_reference(reference_dir, gen.stem)
+        ref = find_reference(reference_dir, gen.stem) if reference_dir is not None else None
+        ref = ref or inputs.get(gen.stem)
         if ref is None:
-            row["error"] = f"no reference named {gen.stem}.* in {reference_dir}"
+            where = f"in {reference_dir} nor " if reference_dir is not None else ""
+            row["error"] = f"no reference named {gen.stem}.* {where}in samples.json's inputs"
             continue
         row["reference"] = str(ref)
         try:

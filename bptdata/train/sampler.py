@@ -297,8 +297,9 @@ def sample(
     from .checkpoint import load_checkpoint
 
     say = log or (lambda s: print(s, file=sys.stderr, flush=True))
-    if device is None:
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+    from .guard import pick_device
+
+    device = str(pick_device(device))  # a bad --device named before the model loads
     model, meta = load_checkpoint(run_dir, step, device)
     model.eval()
     bf16 = torch.device(device).type == "cuda"
@@ -314,6 +315,7 @@ def sample(
     names: set[str] = set()
     for k, path in enumerate(inputs):
         res = {"input": str(path), "output": None, "faces": 0, "tokens": 0, "error": None}
+        res["input_path"] = str(Path(path).resolve())  # where bptdata eval finds the reference
         results.append(res)
         name = Path(path).stem + ".obj"
         try:
