@@ -287,7 +287,12 @@ def write_marker(out: str | os.PathLike, marker: dict) -> None:
 
 
 def done_units(out: str | os.PathLike) -> dict[int, dict]:
-    """Done markers of the units a previous run finished, by unit index."""
+    """Done markers of the units a previous run finished, by unit index.
+
+    A unit whose shard is missing or no longer has the sha256 its marker records (truncated,
+    a flipped byte) is left out, so a re-run redoes it: that is how the stage that made a
+    damaged dataset repairs it.
+    """
     d = Path(out) / UNITS_DIR
     found = {}
     if d.is_dir():
@@ -296,9 +301,18 @@ def done_units(out: str | os.PathLike) -> dict[int, dict]:
                 m = json.loads(p.read_text())
             except (OSError, json.JSONDecodeError):
                 continue  # torn marker: the unit runs again
-            if isinstance(m, dict) and "unit" in m and "rejects" in m:
+            if isinstance(m, dict) and "unit" in m and "rejects" in m and _intact(out, m):
                 found[int(m["unit"])] = m
     return found
+
+
+def _intact(out: str | os.PathLike, marker: dict) -> bool:
+    """Whether a done unit's shard (if it wrote one) is on disk with its recorded sha256."""
+    shard = marker.get("shard")
+    if not shard:
+        return True
+    digest = _digest(Path(out) / shard["path"])
+    return digest is not None and digest == shard.get("sha256")
 
 
 def _check_writable_here(out: Path) -> None:
@@ -459,6 +473,10 @@ def finalize(
     for m in markers.values():
         reasons.update(m["reasons"])
     shards = [markers[i]["shard"] for i in range(num_units) if markers[i]["shard"]]
+    names = {s["path"] for s in shards}
+    for stale in out.glob("shard-*.parquet"):  # of a redone unit that keeps no row now
+        if stale.name not in names:
+            stale.unlink()
     manifest = dict(manifest)
     manifest["counts"] = {
         "discovered": sum(m["discovered"] for m in markers.values()),
@@ -539,6 +557,18 @@ def shard_paths(path: str | os.PathLike) -> list[Path]:
 _VERIFIED: dict[tuple[str, int, int], str] = {}
 
 
+def _digest(p: Path) -> str | None:
+    """sha256 of a file, hashed once per process while its size and mtime stay; None if absent."""
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        return None
+    key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _VERIFIED:
+        _VERIFIED[key] = sha256_file(p)
+    return _VERIFIED[key]
+
+
 def verify_shard(path: str | os.PathLike, want: str, manifest: dict | None = None) -> None:
     """Check one shard file against the sha256 its manifest records (once per file and process).
 
@@ -548,14 +578,10 @@ def verify_shard(path: str | os.PathLike, want: str, manifest: dict | None = Non
         Naming the shard and what to do, when it is missing or its bytes differ.
     """
     p = Path(path)
-    try:
-        st = p.stat()
-    except FileNotFoundError:
-        raise DatasetError(f"{p}: shard missing; {remake_hint(manifest)}") from None
-    key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
-    if key not in _VERIFIED:
-        _VERIFIED[key] = sha256_file(p)
-    if _VERIFIED[key] != want:
+    digest = _digest(p)
+    if digest is None:
+        raise DatasetError(f"{p}: shard missing; {remake_hint(manifest)}")
+    if digest != want:
         raise DatasetError(
             f"{p}: damaged (its sha256 is not the one manifest.json records); "
             f"{remake_hint(manifest)}"

@@ -40,12 +40,12 @@ from .dataset import (
     claim_output,
     done_units,
     finalize,
-    load_manifest,
     manifest_sha256,
     merged_counters,
     mesh_records,
     prepare_output,
     read_rows,
+    verify_dataset,
     write_unit,
 )
 from .io.open import inside
@@ -332,7 +332,7 @@ def tokenize_dataset(
             f"--out {out} is the meshes dataset or holds it ({meshes_dir}): give another "
             "folder (one inside the meshes dataset is fine)"
         )
-    src = load_manifest(meshes_dir)
+    src = verify_dataset(meshes_dir)  # a damaged input named now, with "re-run ingest"
     src_sha = manifest_sha256(meshes_dir)
     shards = [InputShard(str(meshes_dir / s["path"]), int(s["rows"])) for s in src["shards"]]
     total = sum(s.rows for s in shards)

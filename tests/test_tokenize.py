@@ -24,6 +24,7 @@ from bptdata.dataset import (
     load_record,
     manifest_sha256,
     read_rejects,
+    sha256_file,
 )
 from bptdata.points import sample_surface, uid_seed
 from bptdata.quantize import Quantized
@@ -177,6 +178,10 @@ def test_meshes_dataset_without_a_root_column(tmp_path):
     ds = synthetic_dataset(tmp_path / "m", 6, shard_rows=4)
     for shard in sorted(ds.glob("shard-*.parquet")):
         pq.write_table(pq.read_table(shard).drop_columns(["root"]), shard)
+    manifest = json.loads((ds / "manifest.json").read_text())
+    for s in manifest["shards"]:  # as that older dataset recorded its own shards
+        s["sha256"] = sha256_file(ds / s["path"])
+    (ds / "manifest.json").write_text(json.dumps(manifest))
     m = tokenize_dataset(ds, tmp_path / "t", max_len=0, num_points=16)
     assert m["counts"]["kept"] == 6
     assert [r["root"] for r in iter_records(tmp_path / "t", ["root"])] == [0] * 6
@@ -293,5 +298,8 @@ def test_damaged_input_shard_names_the_file(tmp_path):
     meshes = synthetic_dataset(tmp_path / "m", 4, shard_rows=4)
     shard = meshes / "shard-00000.parquet"
     shard.write_bytes(shard.read_bytes()[:200])  # truncated after the manifest was written
-    with pytest.raises(DatasetError, match="shard-00000.parquet: cannot read rows 0..3"):
+    with pytest.raises(
+        DatasetError, match=r"shard-00000.parquet: damaged .* re-run the bptdata ingest"
+    ):
         tokenize_dataset(meshes, tmp_path / "t", num_points=16)
+    assert not (tmp_path / "t").exists()  # checked before anything is written

@@ -181,6 +181,24 @@ def _schedule(todo: list[Unit], roots: list[str], workers: int) -> list[Unit]:
     return big + [u for u in ordered if size[u.index] <= cut]
 
 
+#: reject reasons a re-run retries: an optional package installed since may read the file
+RETRIED = frozenset({"missing_package"})
+
+
+def retry_missing_packages(final: dict, staged: dict) -> tuple[dict, dict]:
+    """The done markers to keep: those of units before the first one with a ``RETRIED``
+    reject. A mesh read now may be a copy of a later unit's kept row, which an uninterrupted
+    run would have rejected as the duplicate, so every final unit from there on is redone
+    (staged ones hold no cross-unit decisions and stay, unless they retry themselves)."""
+    retry = [i for i, m in {**final, **staged}.items() if RETRIED & set(m.get("reasons", {}))]
+    if not retry:
+        return final, staged
+    first = min(retry)
+    final = {i: m for i, m in final.items() if i < first}
+    staged = {i: m for i, m in staged.items() if i not in retry}
+    return final, staged
+
+
 def ingest(
     sources: list[str | os.PathLike],
     out: str | os.PathLike,
@@ -253,7 +271,7 @@ def ingest(
     with claim_output(out):  # one run at a time writes a folder
         out = prepare_output(out, fingerprint)
         stage = prepare_output(out / STAGE_DIR, fingerprint, own=True)
-        final, staged = done_units(out), done_units(stage)
+        final, staged = retry_missing_packages(done_units(out), done_units(stage))
         todo = [u for u in units if u.index not in final and u.index not in staged]
         todo = _schedule(todo, roots, workers)  # the output does not depend on the order
         for name in preload(cfg):  # once here, so every forked worker and child has them

@@ -19,7 +19,15 @@ import trimesh
 from .archives import load_archive
 from .precheck import precheck
 from .resolvers import SafeResolver
-from .scene import ARCHIVES, LoadError, RawMesh, file_type, fresh_ids, scene_to_arrays
+from .scene import (
+    ARCHIVES,
+    LoadError,
+    RawMesh,
+    file_type,
+    fresh_ids,
+    missing_package,
+    scene_to_arrays,
+)
 
 __all__ = ["LoadError", "RawMesh", "load_mesh", "load_mesh_safe", "scene_to_arrays"]
 
@@ -113,7 +121,7 @@ def load_mesh_safe(
         ``truncated_file``, ``too_many_faces``, ``load_error``, ``no_faces``,
         ``nonfinite_coords``, ``index_out_of_range``, ``too_large_file`` (an archive over
         ``max_bytes`` unpacked); ``unsafe_reference`` when a refused reference made loading
-        fail.
+        fail; ``missing_package`` when the format needs an optional package.
     """
     path = os.fspath(path)
     if check_header:
@@ -131,6 +139,8 @@ def load_mesh_safe(
             raise LoadError(path, "index_out_of_range", exc.detail) from exc
         if isinstance(cause, MemoryError):
             raise LoadError(path, "out_of_memory", exc.detail) from exc
+        if isinstance(cause, ImportError):
+            raise missing_package(path, exc.detail, exc.member) from exc
         raise
     if max_faces is not None and len(raw.faces) > max_faces:
         raise LoadError(path, "too_many_faces", f"{len(raw.faces)} faces > {max_faces}")

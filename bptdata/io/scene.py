@@ -76,6 +76,20 @@ class LoadError(Exception):
         super().__init__(f"{self.path}: {reason}: {detail}")
 
 
+#: the extra that installs what a format needs, by extension (trimesh names the package)
+EXTRAS = {"dae": "collada", "zae": "collada"}
+
+
+def missing_package(path: str | os.PathLike, detail: str, member=None) -> LoadError:
+    """``missing_package``: the format needs an optional package that is not installed. A
+    re-run retries such files, so the detail says to install it and run again."""
+    ext = file_type(member or os.fspath(path))
+    extra = EXTRAS.get(ext)
+    how = f"pip install 'bptdata[{extra}]'" if extra else "install it"
+    detail = f"{detail} ({how}, then run the same command again: it retries these files)"
+    return LoadError(path, "missing_package", detail, member)
+
+
 @dataclass(frozen=True)
 class RawMesh:
     """A mesh as loaded: float vertices (V, 3) and int64 triangle faces (F, 3)."""
