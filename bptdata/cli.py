@@ -2,44 +2,13 @@
 
 from __future__ import annotations
 
-import signal
 import sys
-import threading
-from collections.abc import Iterator
-from contextlib import contextmanager
 
 import click
 import numpy as np
 
 from . import __version__
-
-#: set (to anything but 0 or empty) to show a failing command's traceback
-DEBUG_ENV = "BPTDATA_DEBUG"
-
-
-def debugging() -> bool:
-    import os
-
-    return os.environ.get(DEBUG_ENV, "") not in ("", "0")
-
-
-class OneLineErrors(click.Group):
-    """A group whose commands end every failure in one line (bptdata.errors.describe_error),
-    exit 1, no traceback unless ``--debug`` or BPTDATA_DEBUG=1."""
-
-    def invoke(self, ctx):
-        try:
-            return super().invoke(ctx)
-        except (click.exceptions.Exit, click.ClickException, click.Abort, KeyboardInterrupt):
-            raise
-        except SystemExit:
-            raise
-        except Exception as exc:
-            if debugging():
-                raise
-            from .errors import describe_error
-
-            raise click.ClickException(describe_error(exc)) from exc
+from .runner import DEBUG_ENV, OneLineErrors, held_sigint, resumable
 
 
 @click.group(cls=OneLineErrors, context_settings={"help_option_names": ["-h", "--help"]})
@@ -65,64 +34,11 @@ def main(debug):
         os.environ[DEBUG_ENV] = "1"
 
 
-@contextmanager
-def held_sigint() -> Iterator[None]:
-    """Hold Ctrl-C while the block runs, then deliver it: trimesh's imports catch BaseException
-    (an optional part that fails becomes a placeholder), so a Ctrl-C during them was lost and
-    left part of trimesh broken. Python runs handlers in the main thread, so only there."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    held: list = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: held.append(frame))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, signal.SIG_DFL if previous is None else previous)
-        if held:
-            if callable(previous):  # Python's default raises KeyboardInterrupt here
-                previous(signal.SIGINT, held[0])
-            elif previous in (signal.SIG_DFL, None):
-                signal.raise_signal(signal.SIGINT)
-
-
 def run() -> None:
     """The ``bptdata`` console script: import trimesh with Ctrl-C held, then run the command."""
     with held_sigint():
         import trimesh  # noqa: F401  (imported once here; the commands find it loaded)
     main()
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM (``kill``, ``timeout``, a scheduler ending a job), stopped as Ctrl-C is."""
-
-
-@contextmanager
-def resumable(stage: str, hint: str = "run the same command again to resume") -> Iterator[None]:
-    """Run a resumable stage: Ctrl-C or SIGTERM stops it (its children killed, what is done
-    kept), says how to go on (``hint``), and exits 130 or 143 as shells expect."""
-    previous, termed = None, []
-    if threading.current_thread() is threading.main_thread():
-
-        def stop(signum, frame):
-            termed.append(signum)  # Ray turns the exception into a KeyboardInterrupt
-            raise Terminated()
-
-        previous = signal.signal(signal.SIGTERM, stop)
-    try:
-        yield
-    except KeyboardInterrupt as exc:
-        term = (
-            isinstance(exc, Terminated)
-            or bool(termed)
-            or getattr(exc, "signum", None) == signal.SIGTERM
-        )
-        what = "terminated" if term else "interrupted"
-        click.echo(f"\n{stage} {what}: {hint}", err=True)
-        sys.exit(143 if term else 130)
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
 
 
 def engine_options(fn):

@@ -32,6 +32,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from .errors import named
 from .record import MeshRecord
 from .schema import REJECT_SCHEMA, column_to_arrays
 
@@ -178,17 +179,25 @@ def write_parquet_atomic(
         use_dictionary=use_dictionary,
     )
     data = sink.getvalue()
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
+    write_bytes_atomic(data, path)
     return hashlib.sha256(data).hexdigest()
 
 
-def write_json_atomic(obj, path: Path) -> None:
+def write_bytes_atomic(data: bytes, path: Path) -> None:
+    """Write ``data`` to ``path`` through a temporary name and a rename. A failed write (a
+    full disk) removes its temporary file and raises the OSError with ``path`` named."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise named(exc, path) from exc
     os.replace(tmp, path)
+
+
+def write_json_atomic(obj, path: Path) -> None:
+    write_bytes_atomic((json.dumps(obj, indent=2, sort_keys=True) + "\n").encode(), path)
 
 
 def rejects_table(rows: list[dict]) -> pa.Table:

@@ -103,7 +103,7 @@ def test_sigterm_and_ctrl_c_stop_a_stage_with_a_way_on(capsys):
     import signal
     import time
 
-    from bptdata.cli import resumable
+    from bptdata.runner import resumable
 
     before = signal.getsignal(signal.SIGTERM)
     with pytest.raises(SystemExit) as stop:
@@ -141,3 +141,23 @@ def test_ingest_cli_small_things(tmp_path):
     (tmp_path / "none").mkdir()
     res = runner.invoke(main, ["ingest", str(tmp_path / "none"), "--out", str(tmp_path / "c")])
     assert res.exit_code == 0 and "warning: no files under" in res.output, res.output
+
+
+def test_every_option_says_what_it_does():
+    """`--help` of every command describes each of its options (not just a name and type)."""
+    import click
+
+    from bptdata.cli import main
+
+    def walk(cmd, path):
+        yield path, cmd
+        for name, sub in getattr(cmd, "commands", {}).items():
+            yield from walk(sub, f"{path} {name}")
+
+    bare = [
+        f"{path} {opt.opts[0]}"
+        for path, cmd in walk(main, "bptdata")
+        for opt in cmd.params
+        if isinstance(opt, click.Option) and not (opt.help or "").strip()
+    ]
+    assert not bare, f"options without a description: {bare}"

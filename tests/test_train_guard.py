@@ -31,6 +31,7 @@ from train_helpers import (  # noqa: E402
     one_torch_thread,
     small_meshes,
     tiny_config,
+    write_toml,
 )
 
 one_torch_thread()
@@ -41,15 +42,6 @@ QUIET = {"log": lambda s: None}
 def data(tmp_path_factory):
     out = tmp_path_factory.mktemp("guard-data")
     return make_train_dataset(out, small_meshes(), num_points=300, shards=2, row_group_size=2)
-
-
-def _toml(path: Path, cfg: dict) -> Path:
-    lines = [f'base = "{cfg["base"]}"']
-    for table in ("model", "train"):
-        lines.append(f"[{table}]")
-        lines += [f"{k} = {json.dumps(v)}" for k, v in cfg[table].items()]
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 def _log_steps(run: Path) -> list[int]:
@@ -110,7 +102,7 @@ def test_resume_drops_log_lines_after_the_checkpoint(data, tmp_path):
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_signal_saves_a_checkpoint_and_resume_continues_it(data, tmp_path, sig, code):
     cfg = tiny_config(max_steps=100000, log_every=1, ckpt_every=100000)
-    path = _toml(tmp_path / "cfg.toml", cfg)
+    path = write_toml(tmp_path / "cfg.toml", cfg)
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "bptdata.cli", "train", str(data), "--out", str(run)]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}

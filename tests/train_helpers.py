@@ -151,3 +151,16 @@ def tiny_config(**train) -> dict:
     }
     cfg["train"].update(train)
     return cfg
+
+
+def write_toml(path: Path, cfg: dict) -> Path:
+    """Write a config of :func:`tiny_config`'s shape as the TOML ``bptdata train --config``
+    reads; return ``path``."""
+    import json
+
+    lines = [f'base = "{cfg["base"]}"']
+    for table in ("model", "train"):
+        lines.append(f"[{table}]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in cfg[table].items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path

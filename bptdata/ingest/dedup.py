@@ -36,6 +36,7 @@ from ..dataset import (
     write_marker,
     write_unit,
 )
+from ..errors import pack_os_error, raise_packed
 from ..record import MeshRecord, Reject
 from ..run.child import memory_budget
 from ..run.engine import run_units
@@ -238,6 +239,7 @@ def _rewrite_job(job: Unit, out: str, stage: str, cfg: Pipeline, run: str) -> di
         res, _ = box.supervise(_rewrite_in_child, args, write_timeout(cfg))
     if res.status != "ok":
         raise RuntimeError(f"rewriting unit {job.index}: {res.status}: {res.detail}")
+    raise_packed(res.value)
     return res.value
 
 
@@ -245,7 +247,10 @@ def _rewrite_in_child(*args) -> dict:
     *args, _progress = args
     memory_budget(0)  # bptdata's own work: no per-file limit
     arrow_without_pandas()
-    return _rewrite_unit(*args)
+    try:
+        return _rewrite_unit(*args)
+    except OSError as exc:  # a full disk: sent back as itself, not as text
+        return pack_os_error(exc)
 
 
 def _rewrite_unit(

@@ -35,6 +35,7 @@ from ..dataset import (
     prepare_output,
     write_unit,
 )
+from ..errors import pack_os_error, raise_packed
 from ..io.open import inside
 from ..record import MeshRecord, Reject
 from ..run.child import memory_budget
@@ -87,6 +88,7 @@ def ingest_unit(
         with pool.borrow() as box:
             out, step = box.supervise(_unit_in_child, args, timeout, cfg.load.timeout_s)
         if out.status == "ok":
+            raise_packed(out.value)  # a full or read-only disk: its own one line, with errno
             return out.value
         writing = step == len(unit.items)
         if out.status in ("timeout", "crashed") and step is not None and not writing:
@@ -143,7 +145,10 @@ def _unit_in_child(
         table = records_table(records)
     counters = {k: float(v) for k, v in sorted(timer.t.items())}
     result = UnitResult(table, rejects, counters, len(unit.items))
-    marker = write_unit(stage, unit.index, result, timer="write")
+    try:
+        marker = write_unit(stage, unit.index, result, timer="write")
+    except OSError as exc:
+        return pack_os_error(exc)
     # for the commit pass, not on disk: the kept rows' uids and sources (as details name
     # them), so that it need not read them back from the shard
     labels = [source_label(r.source, r.root, len(roots)) for r in records]

@@ -19,6 +19,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from ..dataset import MANIFEST, load_manifest, read_rows, rows_of, shard_paths
+from ..errors import named
 from .compute import LABELS, TOKEN_LIMITS
 from .render import save_thumbnail
 from .terminal import render_terminal
@@ -323,8 +324,17 @@ def write_report(
     ValueError
         When ``out`` is a folder that is not empty and no bptdata report
         (:func:`check_report_folder`).
+    OSError
+        With the file (else ``out``) named, when the disk is full or read-only.
     """
     out = check_report_folder(out)
+    try:
+        return _write(stats, out, thumb_size, max_reject_thumbs)
+    except OSError as exc:  # matplotlib's and PIL's writes name no file
+        raise named(exc, out) from exc
+
+
+def _write(stats: dict, out: Path, thumb_size: int, max_reject_thumbs: int) -> Path:
     img = out / IMG
     img.mkdir(parents=True, exist_ok=True)
     (out / MARK).write_text("written by bptdata stats --report; a re-run replaces this folder\n")

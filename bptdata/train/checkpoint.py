@@ -19,6 +19,8 @@ import torch
 import torch.distributed as dist
 
 from ..constants import BLOCK_SIZE, OFFSET_SIZE, VOCAB_SIZE
+from ..dataset import write_bytes_atomic
+from ..errors import named
 from .model import BOS, EOS, NUM_IDS, PAD, MeshTransformer, ModelConfig
 
 
@@ -46,13 +48,38 @@ def checkpoint_steps(run_dir) -> list[int]:
     return sorted(steps)
 
 
+class _Sink:
+    """A file torch.save writes through that keeps the OSError of a failed write: torch turns
+    it into ``RuntimeError: ... unexpected pos``, which names neither the file nor the cause."""
+
+    def __init__(self, fh):
+        self.fh, self.error = fh, None
+
+    def write(self, data) -> int:
+        try:
+            return self.fh.write(data)
+        except OSError as exc:
+            self.error = exc
+            raise
+
+    def flush(self) -> None:
+        self.fh.flush()
+
+
 def _save(obj, path: Path) -> None:
     tmp = path.with_name(path.name + ".tmp")
+    sink = None
     try:
-        torch.save(obj, tmp)
+        with open(tmp, "wb") as fh:
+            sink = _Sink(fh)
+            torch.save(obj, sink)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)  # a full disk leaves no half checkpoint behind
+        if isinstance(exc, OSError):
+            raise named(exc, path) from exc
+        if sink is not None and sink.error is not None:
+            raise named(sink.error, path) from exc
         raise
 
 
@@ -116,9 +143,8 @@ def save_checkpoint(
     if world > 1:
         dist.barrier()
     if rank == 0:
-        tmp = out / f"meta_{step:06d}.json.tmp"
-        tmp.write_text(json.dumps({"step": step, **meta, "vocab": vocab_meta()}, indent=2) + "\n")
-        os.replace(tmp, out / f"meta_{step:06d}.json")  # written last: marks it complete
+        text = json.dumps({"step": step, **meta, "vocab": vocab_meta()}, indent=2) + "\n"
+        write_bytes_atomic(text.encode(), out / f"meta_{step:06d}.json")  # last: marks it done
     return out / f"model_{step:06d}.pt"
 
 

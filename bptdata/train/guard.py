@@ -8,7 +8,6 @@ step boundary with a checkpoint instead of losing the steps since the last one.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import threading
 from pathlib import Path
@@ -16,6 +15,7 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
+from ..dataset import write_bytes_atomic
 from .config import TrainConfig
 from .model import MeshTransformer, ModelConfig
 
@@ -60,9 +60,7 @@ def trim_log(path: Path, step: int) -> None:
                 keep.append(line)
         except (ValueError, KeyError, TypeError):
             continue  # a torn last line of a killed run
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(line + "\n" for line in keep))
-    os.replace(tmp, path)
+    write_bytes_atomic("".join(line + "\n" for line in keep).encode(), path)
 
 
 def pick_device(device: str | None, local_rank: int = 0) -> torch.device:

@@ -22,7 +22,14 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from .. import __version__
-from ..dataset import DatasetError, load_manifest, manifest_sha256, verify_dataset
+from ..dataset import (
+    DatasetError,
+    load_manifest,
+    manifest_sha256,
+    verify_dataset,
+    write_bytes_atomic,
+)
+from ..errors import named
 from .checkpoint import checkpoint_steps, read_checkpoint, save_checkpoint
 from .config import TrainConfig, load_config
 from .data import TokenStream, count_rows, describe_counts
@@ -275,9 +282,8 @@ def train(
     if is_main:
         out.mkdir(parents=True, exist_ok=True)
         trim_log(out / "log.jsonl", step)  # the steps after the checkpoint run again
-        (out / "config.json").write_text(
-            json.dumps({"model": mcfg.to_dict(), "train": asdict(tcfg)}, indent=2) + "\n"
-        )
+        cfg_text = json.dumps({"model": mcfg.to_dict(), "train": asdict(tcfg)}, indent=2) + "\n"
+        write_bytes_atomic(cfg_text.encode(), out / "config.json")
 
     raw_model = model
     if tcfg.compile:
@@ -310,7 +316,8 @@ def train(
     )
     losses: list[float] = []
     val_loss, ckpt = None, None
-    log_f = open(out / "log.jsonl", "a") if is_main else None  # noqa: SIM115
+    # line-buffered: a full disk fails the write of that line, not a close after an error
+    log_f = open(out / "log.jsonl", "a", buffering=1) if is_main else None  # noqa: SIM115
     train_stream = _stream(data_dir, mcfg, tcfg, "train", rank, world, skip=step)
     batches = iter(_loader(train_stream, tcfg.num_workers, dev, tcfg.seed))
     t0, tok_window, start_step = time.time(), 0, step
@@ -394,6 +401,8 @@ def train(
                 where = f"checkpoint {out / f'model_{step:06d}.pt'}" if step else "no step done"
                 say(f"stopped at step {step}; {where}")
                 signals.reraise()
+    except OSError as exc:  # a full disk under log.jsonl's writes, which name no file
+        raise named(exc, out / "log.jsonl") from exc
     finally:
         if log_f:
             log_f.close()

@@ -26,6 +26,8 @@ import torch
 
 from ..codec import decode, triangles_to_mesh
 from ..constants import DEFAULT_VOCAB, NUM_POINTS
+from ..dataset import write_bytes_atomic
+from ..errors import named
 from ..io.load import load_mesh
 from ..points import sample_surface
 from ..quantize import dequantize, normalize, preprocess
@@ -341,6 +343,8 @@ def sample(
                 trimesh.Trimesh(v, f, process=False).export(res["output"])
                 res["faces"], res["tokens"] = int(len(f)), int(len(tokens))
                 say(f"{res['input']} -> {res['output']}: {len(f)} faces, {len(tokens)} tokens")
+            except OSError as exc:  # a full or read-only disk stops the run: every write fails
+                raise named(exc, res["output"]) from exc
             except Exception as exc:
                 res["error"], res["output"] = f"{type(exc).__name__}: {exc}", None
                 say(f"error: {res['input']}: {res['error']}")
@@ -349,6 +353,8 @@ def sample(
         group = ready[b : b + batch_size]
         try:
             run(group, seed + b)
+        except OSError:
+            raise
         except Exception as exc:  # e.g. out of memory: retry one by one
             say(f"batch of {len(group)} failed ({type(exc).__name__}: {exc}); one at a time")
             for j, item in enumerate(group):
@@ -366,5 +372,5 @@ def sample(
         "seed": seed,
         "samples": results,
     }
-    (out / "samples.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_bytes_atomic((json.dumps(summary, indent=2) + "\n").encode(), out / "samples.json")
     return results
