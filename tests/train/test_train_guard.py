@@ -25,7 +25,7 @@ from bptdata.train.guard import check_memory, pick_device  # noqa: E402
 from bptdata.train.loop import train  # noqa: E402
 from bptdata.train.model import ModelConfig  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # train_helpers
 from train_helpers import (  # noqa: E402
     make_train_dataset,
     one_torch_thread,
@@ -159,7 +159,7 @@ def test_bundled_configs_set_every_field(name):
 
 
 def test_readme_chain_trains_on_every_row_it_tokenized():
-    readme = (Path(__file__).parent.parent / "README.md").read_text()
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
     max_len = int(re.search(r"bptdata tokenize .*--max-len (\d+)", readme).group(1))
     config = re.search(r"bptdata train .*--config (\w+)", readme).group(1)
     model, _ = load_config(config)
