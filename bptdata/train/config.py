@@ -1,5 +1,5 @@
-"""Training configs: a ``[model]`` and a ``[train]`` table, bundled (``tiny``, ``paper``) or a
-TOML file that names a bundled ``base`` and overrides some of its fields."""
+"""Training configs: a ``[model]`` and a ``[train]`` table, bundled (``tiny``, ``paper``,
+``release``) or a TOML file that names a bundled ``base`` and overrides some of its fields."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from importlib import resources
 from pathlib import Path
 
 from .model import ModelConfig
+from .release import ReleaseConfig
 
 #: the bundled training configs (tiny, paper), inside the installed package
 CONFIG_DIR = Path(str(resources.files("bptdata.train") / "configs"))
@@ -83,7 +84,10 @@ def _merge(base: dict, overrides: dict, where: str) -> dict:
         part = overrides.get(table, {})
         if not isinstance(part, dict):
             raise ValueError(f"{where}: [{table}] is not a table")
-        out[table] = {**base.get(table, {}), **part}
+        under = base.get(table, {})
+        if table == "model" and part.get("kind", under.get("kind")) != under.get("kind"):
+            under = {}  # another architecture: none of the base's model fields apply
+        out[table] = {**under, **part}
     return out
 
 
@@ -107,29 +111,39 @@ def resolve_config(config: str | os.PathLike | dict | None = None) -> dict:
                 f"{config}: no such config file or bundled config {bundled_names()}"
             )
         d, where = _read_toml(path), str(path)
-    _merge({}, d, where)  # unknown tables first: the more specific error
+    _merge({}, d, where)  # unknown tables and keys first: the more specific errors
+    base = d.get("base")
+    known = isinstance(base, str) and base in bundled_names()
+    under = _bundled(base) if known else {}
+    kind = d.get("model", {}).get("kind", under.get("model", {}).get("kind"))
     for table in ("model", "train"):
-        cls = ModelConfig if table == "model" else TrainConfig
+        cls = _model_class({"kind": kind}) if table == "model" else TrainConfig
         unknown = set(d.get(table, {})) - {f.name for f in fields(cls)}
         if unknown:
             raise ValueError(f"unknown {table} config keys: {sorted(unknown)}")
-    base = d.get("base")
     if not isinstance(base, str):
         raise ValueError(
             f'{where}: names no base; start it with base = "tiny" (or one of '
             f"{bundled_names()}): its tables then override only the fields they set"
         )
-    if base not in bundled_names():
+    if not known:
         raise ValueError(f"{where}: base {base!r} is not a bundled config {bundled_names()}")
-    return _merge(_bundled(base), d, where)
+    return _merge(under, d, where)
+
+
+def _model_class(model: dict) -> type:
+    """``kind = "release"``: the authors' architecture (sizes usually from the --init file)."""
+    return ReleaseConfig if model.get("kind") == "release" else ModelConfig
 
 
 def load_config(config: str | os.PathLike | dict | None = None) -> tuple[ModelConfig, TrainConfig]:
-    """Model and train configs from a bundled name (``tiny``, ``paper``), a TOML file or a dict.
+    """Model and train configs from a bundled name (``tiny``, ``paper``, ``release``), a TOML
+    file or a dict.
 
     See :func:`resolve_config`: a file or dict names a bundled ``base`` and overrides fields of
-    its ``[model]`` (:class:`~bptdata.train.model.ModelConfig`) and ``[train]``
-    (:class:`TrainConfig`) tables.
+    its ``[model]`` (:class:`~bptdata.train.model.ModelConfig`, or with ``kind = "release"``
+    :class:`~bptdata.train.release.ReleaseConfig`) and ``[train]`` (:class:`TrainConfig`)
+    tables.
     """
     d = resolve_config(config)
-    return ModelConfig.from_dict(d["model"]), TrainConfig.from_dict(d["train"])
+    return _model_class(d["model"]).from_dict(d["model"]), TrainConfig.from_dict(d["train"])

@@ -17,7 +17,7 @@ import torch.distributed as dist
 
 from ..dataset import write_bytes_atomic
 from .config import TrainConfig
-from .model import MeshTransformer, ModelConfig
+from .model import NUM_IDS, ModelConfig
 
 
 class TrainInterrupted(KeyboardInterrupt):
@@ -94,12 +94,17 @@ def estimate_memory(mcfg: ModelConfig, tcfg: TrainConfig, bf16: bool) -> tuple[i
     token and layer (Korthikanti et al. 2022), in 2 bytes under bf16 else 4, one layer's worth
     when gradient checkpointing; and the logits with their gradient, in fp32.
     """
+    from .checkpoint import build_model
+
     with torch.device("meta"):  # shapes only: no memory
-        params = MeshTransformer(mcfg).num_params()
+        params = build_model(mcfg).num_params()
     width = 2 if bf16 else 4
-    layers = 1 if mcfg.grad_checkpoint else mcfg.n_layer
-    act = tcfg.batch_tokens * mcfg.n_embd * 34 * width * layers
-    logits = tcfg.batch_tokens * mcfg.vocab_out * 4 * 2
+    # bptdata's sizes, or the release architecture's (depth blocks of width dim)
+    depth = getattr(mcfg, "n_layer", None) or getattr(mcfg, "depth", 1)
+    embd = getattr(mcfg, "n_embd", None) or getattr(mcfg, "dim", 0)
+    layers = 1 if mcfg.grad_checkpoint else depth
+    act = tcfg.batch_tokens * embd * 34 * width * layers
+    logits = tcfg.batch_tokens * getattr(mcfg, "vocab_out", NUM_IDS) * 4 * 2
     return params, 16 * params + act + logits
 
 

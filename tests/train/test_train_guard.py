@@ -24,6 +24,7 @@ from bptdata.train.config import CONFIG_DIR, TrainConfig, load_config  # noqa: E
 from bptdata.train.guard import check_memory, pick_device  # noqa: E402
 from bptdata.train.loop import train  # noqa: E402
 from bptdata.train.model import ModelConfig  # noqa: E402
+from bptdata.train.release import ReleaseConfig  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # train_helpers
 from train_helpers import (  # noqa: E402
@@ -153,7 +154,8 @@ def test_a_config_names_its_base(tmp_path):
 @pytest.mark.parametrize("name", sorted(p.stem for p in CONFIG_DIR.glob("*.toml")))
 def test_bundled_configs_set_every_field(name):
     d = tomllib.loads((CONFIG_DIR / f"{name}.toml").read_text())
-    for table, cls in (("model", ModelConfig), ("train", TrainConfig)):
+    model = ReleaseConfig if d["model"].get("kind") == "release" else ModelConfig
+    for table, cls in (("model", model), ("train", TrainConfig)):
         missing = {f.name for f in fields(cls)} - set(d[table])
         assert not missing, f"{name}.toml [{table}] leaves {sorted(missing)} to the defaults"
 
