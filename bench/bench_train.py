@@ -63,6 +63,7 @@ def end_to_end(data: Path, config: str, steps: int, augment: bool) -> float:
     cfg = load_config(config)
     run = Path(tempfile.mkdtemp(prefix="bench-run-"))
     raw = {
+        "base": "tiny",  # every field is set below: the base only has to be named
         "model": vars(cfg[0]),
         "train": {
             **vars(cfg[1]),
