@@ -2,51 +2,36 @@
 
 from __future__ import annotations
 
-import signal
 import sys
-import threading
-from collections.abc import Iterator
-from contextlib import contextmanager
 
 import click
 import numpy as np
 
 from . import __version__
+from .runner import DEBUG_ENV, OneLineErrors, held_sigint, resumable
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=OneLineErrors, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="bptdata")
-def main():
+@click.option(
+    "--debug",
+    is_flag=True,
+    help=f"Show the traceback of a failure (as {DEBUG_ENV}=1 does), not just its one line.",
+)
+def main(debug):
     """Turn folders of 3D assets into BPT training data, and train and sample the model.
 
     \b
     Typical run:
       bptdata ingest assets/ --out data/meshes
-      bptdata tokenize data/meshes --out data/train --max-len 9600
+      bptdata tokenize data/meshes --out data/train --max-len 1022
       bptdata stats data/train --report report/
-      bptdata train data/train --out runs/tiny
+      bptdata train data/train --out runs/tiny --config tiny
     """
+    if debug:
+        import os
 
-
-@contextmanager
-def held_sigint() -> Iterator[None]:
-    """Hold Ctrl-C while the block runs, then deliver it: trimesh's imports catch BaseException
-    (an optional part that fails becomes a placeholder), so a Ctrl-C during them was lost and
-    left part of trimesh broken. Python runs handlers in the main thread, so only there."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    held: list = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: held.append(frame))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, signal.SIG_DFL if previous is None else previous)
-        if held:
-            if callable(previous):  # Python's default raises KeyboardInterrupt here
-                previous(signal.SIGINT, held[0])
-            elif previous in (signal.SIG_DFL, None):
-                signal.raise_signal(signal.SIGINT)
+        os.environ[DEBUG_ENV] = "1"
 
 
 def run() -> None:
@@ -54,34 +39,6 @@ def run() -> None:
     with held_sigint():
         import trimesh  # noqa: F401  (imported once here; the commands find it loaded)
     main()
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM (``kill``, ``timeout``, a scheduler ending a job), stopped as Ctrl-C is."""
-
-
-@contextmanager
-def resumable(stage: str) -> Iterator[None]:
-    """Run a resumable stage: Ctrl-C or SIGTERM stops it (its children killed, what is done
-    kept), says how to go on, and exits 130 or 143 as shells expect."""
-    previous, termed = None, []
-    if threading.current_thread() is threading.main_thread():
-
-        def stop(signum, frame):
-            termed.append(signum)  # Ray turns the exception into a KeyboardInterrupt
-            raise Terminated()
-
-        previous = signal.signal(signal.SIGTERM, stop)
-    try:
-        yield
-    except KeyboardInterrupt as exc:
-        term = isinstance(exc, Terminated) or bool(termed)
-        what = "terminated" if term else "interrupted"
-        click.echo(f"\n{stage} {what}: run the same command again to resume", err=True)
-        sys.exit(143 if term else 130)
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
 
 
 def engine_options(fn):
@@ -211,7 +168,13 @@ def decode(tokens, out, lenient):
     type=click.IntRange(min=1),
     help="Surface points (with normals) stored per mesh.",
 )
-@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1))
+@click.option(
+    "--workers",
+    default=1,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="Processes tokenizing units in parallel (same shards for any number).",
+)
 @engine_options
 @click.option(
     "--shard-rows",
@@ -317,7 +280,12 @@ def ingest(sources, out, pipeline, workers, engine, address):
     type=click.IntRange(1),
     help="Processes reading shards in parallel (same result for any number).",
 )
-def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed, workers):
+@click.option(
+    "--no-verify",
+    is_flag=True,
+    help="Skip checking the shards against the sha256 the manifest records.",
+)
+def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed, workers, no_verify):
     """Statistics of a meshes or training DATASET: outcomes, sizes, compression, AVD@t.
 
     \b
@@ -332,6 +300,13 @@ def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed, worker
     from .dataset import DatasetError
     from .stats import compute_stats, render_terminal, to_json
 
+    if report_dir:
+        from .stats.report import check_report_folder
+
+        try:
+            check_report_folder(report_dir)  # before the statistics, which may take long
+        except ValueError as exc:
+            raise click.ClickException(str(exc)) from exc
     try:
         result = compute_stats(
             dataset,
@@ -340,6 +315,7 @@ def stats(dataset, as_json, report_dir, no_compare, limit, samples, seed, worker
             samples=samples,
             seed=seed,
             workers=workers,
+            verify=not no_verify,
         )
     except DatasetError as exc:
         raise click.ClickException(str(exc)) from exc
@@ -413,7 +389,8 @@ def demo(out, seed, workers, engine, address, steps, num_points):
     "config",
     default="tiny",
     show_default=True,
-    help="TOML config file, or a bundled name (tiny, paper, release).",
+    help="A bundled config (tiny, paper, release) or a TOML file that names one as its base "
+    '(base = "tiny") and overrides some fields.',
 )
 @click.option("--max-steps", type=int, help="Optimizer steps (overrides the config).")
 @click.option("--resume", is_flag=True, help="Continue from the run folder's latest checkpoint.")
@@ -439,12 +416,15 @@ def train(data, out, config, max_steps, resume, device, init):
     from .dataset import DatasetError
     from .train.loop import train as run_train
 
-    try:
-        r = run_train(
-            data, out, config=config, max_steps=max_steps, resume=resume, device=device, init=init
-        )
-    except (FileNotFoundError, ValueError, DatasetError) as exc:
-        raise click.ClickException(str(exc)) from exc
+    hint = "run the same command with --resume to continue from the checkpoint"
+    with resumable("train", hint):
+        try:
+            r = run_train(
+                data, out, config=config, max_steps=max_steps, resume=resume, device=device,
+                init=init,
+            )  # fmt: skip
+        except (FileNotFoundError, ValueError, DatasetError) as exc:
+            raise click.ClickException(str(exc)) from exc
     if os.environ.get("RANK", "0") != "0":
         return  # under torchrun, rank 0 reports
     val = f", val loss {r['val_loss']:.4f}" if r["val_loss"] is not None else ""
@@ -469,7 +449,7 @@ def train(data, out, config, max_steps, resume, device, init):
 @click.option("--top-k", default=50, show_default=True, help="0 turns it off.")
 @click.option("--top-p", default=0.95, show_default=True, help="1 turns it off.")
 @click.option("--max-tokens", type=int, help="Longest stream (default: the model's context).")
-@click.option("--seed", default=0, show_default=True)
+@click.option("--seed", default=0, show_default=True, help="Seed of the point draw and decoding.")
 @click.option("--step", type=int, help="Checkpoint step (default: the latest).")
 @click.option("--device", help="Torch device (default: cuda if present, else cpu).")
 @click.option("--no-grammar", is_flag=True, help="Draw as the authors do: no grammar mask.")
@@ -540,16 +520,19 @@ def export(run, fmt, out, step, bf16):
 
 @main.command("eval")
 @click.argument("generated_dir", type=click.Path(exists=True, file_okay=False))
-@click.argument("reference_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("reference_dir", required=False, type=click.Path(exists=True, file_okay=False))
 @click.option("--num-points", default=1024, show_default=True, help="Points per surface.")
-@click.option("--seed", default=0, show_default=True)
+@click.option("--seed", default=0, show_default=True, help="Seed of the surface point sampling.")
 @click.option("--json", "as_json", type=click.Path(dir_okay=False), help="Also write results.")
 def eval_cmd(generated_dir, reference_dir, num_points, seed, as_json):
-    """Chamfer and Hausdorff distance of GENERATED_DIR/*.obj to same-named references.
+    """Chamfer and Hausdorff distance of GENERATED_DIR/*.obj to their references.
 
     \b
+    A reference is the same-named mesh in REFERENCE_DIR or anywhere in its tree, else the
+    input samples.json records for the sample (so `bptdata eval samples/` needs no copies).
     Both meshes are normalized as training data is; distances in that [-1, 1] frame.
-    Example:
+    Examples:
+      bptdata eval samples/
       bptdata eval samples/ references/ --json eval.json
     """
     import json

@@ -32,6 +32,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from .errors import named
 from .record import MeshRecord
 from .schema import REJECT_SCHEMA, column_to_arrays
 
@@ -178,17 +179,25 @@ def write_parquet_atomic(
         use_dictionary=use_dictionary,
     )
     data = sink.getvalue()
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
+    write_bytes_atomic(data, path)
     return hashlib.sha256(data).hexdigest()
 
 
-def write_json_atomic(obj, path: Path) -> None:
+def write_bytes_atomic(data: bytes, path: Path) -> None:
+    """Write ``data`` to ``path`` through a temporary name and a rename. A failed write (a
+    full disk) removes its temporary file and raises the OSError with ``path`` named."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise named(exc, path) from exc
     os.replace(tmp, path)
+
+
+def write_json_atomic(obj, path: Path) -> None:
+    write_bytes_atomic((json.dumps(obj, indent=2, sort_keys=True) + "\n").encode(), path)
 
 
 def rejects_table(rows: list[dict]) -> pa.Table:
@@ -287,7 +296,12 @@ def write_marker(out: str | os.PathLike, marker: dict) -> None:
 
 
 def done_units(out: str | os.PathLike) -> dict[int, dict]:
-    """Done markers of the units a previous run finished, by unit index."""
+    """Done markers of the units a previous run finished, by unit index.
+
+    A unit whose shard is missing or no longer has the sha256 its marker records (truncated,
+    a flipped byte) is left out, so a re-run redoes it: that is how the stage that made a
+    damaged dataset repairs it.
+    """
     d = Path(out) / UNITS_DIR
     found = {}
     if d.is_dir():
@@ -296,9 +310,18 @@ def done_units(out: str | os.PathLike) -> dict[int, dict]:
                 m = json.loads(p.read_text())
             except (OSError, json.JSONDecodeError):
                 continue  # torn marker: the unit runs again
-            if isinstance(m, dict) and "unit" in m and "rejects" in m:
+            if isinstance(m, dict) and "unit" in m and "rejects" in m and _intact(out, m):
                 found[int(m["unit"])] = m
     return found
+
+
+def _intact(out: str | os.PathLike, marker: dict) -> bool:
+    """Whether a done unit's shard (if it wrote one) is on disk with its recorded sha256."""
+    shard = marker.get("shard")
+    if not shard:
+        return True
+    digest = _digest(Path(out) / shard["path"])
+    return digest is not None and digest == shard.get("sha256")
 
 
 def _check_writable_here(out: Path) -> None:
@@ -459,6 +482,10 @@ def finalize(
     for m in markers.values():
         reasons.update(m["reasons"])
     shards = [markers[i]["shard"] for i in range(num_units) if markers[i]["shard"]]
+    names = {s["path"] for s in shards}
+    for stale in out.glob("shard-*.parquet"):  # of a redone unit that keeps no row now
+        if stale.name not in names:
+            stale.unlink()
     manifest = dict(manifest)
     manifest["counts"] = {
         "discovered": sum(m["discovered"] for m in markers.values()),
@@ -489,12 +516,39 @@ def merged_counters(out: str | os.PathLike, markers: dict | None = None) -> dict
 # ---------------------------------------------------------------------------- reading
 
 
+#: what re-makes a damaged dataset of each kind: its stage, re-run with the same arguments
+REMAKE = {
+    "meshes": "re-run the bptdata ingest command that made it (it redoes the damaged unit)",
+    "train": "re-run the bptdata tokenize command that made it (it redoes the damaged unit)",
+}
+
+
+def remake_hint(manifest: dict | None) -> str:
+    """What to do about a damaged dataset folder: re-run the stage that made it."""
+    kind = (manifest or {}).get("kind")
+    return REMAKE.get(kind, "re-run the bptdata command that made it")
+
+
 def load_manifest(path: str | os.PathLike) -> dict:
-    """The manifest of a finished dataset folder."""
+    """The manifest of a finished dataset folder.
+
+    Raises
+    ------
+    DatasetError
+        When there is none, or it is not a JSON object with a list of shards (truncated).
+    """
     p = Path(path) / MANIFEST
     if not p.exists():
         raise DatasetError(f"{path}: no {MANIFEST}; is it a bptdata dataset (finished run)?")
-    return json.loads(p.read_text())
+    try:
+        m = json.loads(p.read_text())
+        if not isinstance(m, dict) or not isinstance(m.get("shards"), list):
+            raise ValueError("not a dataset manifest (no list of shards)")
+    except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError too
+        raise DatasetError(
+            f"{p}: damaged ({exc}); re-run the command that made {path} to rewrite it"
+        ) from None
+    return m
 
 
 def manifest_sha256(path: str | os.PathLike) -> str:
@@ -508,8 +562,66 @@ def shard_paths(path: str | os.PathLike) -> list[Path]:
     return [Path(path) / s["path"] for s in m["shards"]]
 
 
+#: shards verified in this process: (path, size, mtime_ns) -> sha256, so each file is hashed once
+_VERIFIED: dict[tuple[str, int, int], str] = {}
+
+
+def _digest(p: Path) -> str | None:
+    """sha256 of a file, hashed once per process while its size and mtime stay; None if absent."""
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        return None
+    key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _VERIFIED:
+        _VERIFIED[key] = sha256_file(p)
+    return _VERIFIED[key]
+
+
+def verify_shard(path: str | os.PathLike, want: str, manifest: dict | None = None) -> None:
+    """Check one shard file against the sha256 its manifest records (once per file and process).
+
+    Raises
+    ------
+    DatasetError
+        Naming the shard and what to do, when it is missing or its bytes differ.
+    """
+    p = Path(path)
+    digest = _digest(p)
+    if digest is None:
+        raise DatasetError(f"{p}: shard missing; {remake_hint(manifest)}")
+    if digest != want:
+        raise DatasetError(
+            f"{p}: damaged (its sha256 is not the one manifest.json records); "
+            f"{remake_hint(manifest)}"
+        )
+
+
+def verify_dataset(path: str | os.PathLike, manifest: dict | None = None) -> dict:
+    """Check every shard (and the rejects table) of a dataset against its manifest's sha256;
+    return the manifest. Raises :class:`DatasetError` naming the first damaged file."""
+    m = load_manifest(path) if manifest is None else manifest
+    for s in m["shards"]:
+        verify_shard(Path(path) / s["path"], s.get("sha256"), m)
+    rej = m.get("rejects")
+    if isinstance(rej, dict) and rej.get("sha256"):
+        verify_shard(Path(path) / rej.get("path", REJECTS), rej["sha256"], m)
+    return m
+
+
+def damaged(path: str | os.PathLike, exc: Exception, manifest: dict | None = None) -> DatasetError:
+    """The error for a Parquet file that failed to read: its name, the cause, what to do."""
+    return DatasetError(f"{path}: damaged ({exc}); {remake_hint(manifest)}")
+
+
 def read_rejects(path: str | os.PathLike) -> pa.Table:
-    return pq.read_table(Path(path) / REJECTS)
+    p = Path(path) / REJECTS
+    try:
+        return pq.read_table(p)
+    except (OSError, pa.ArrowException) as exc:
+        if isinstance(exc, OSError) and exc.errno is not None:
+            raise
+        raise damaged(p, exc) from None
 
 
 #: numpy dtype of each array column as the readers return it
@@ -573,10 +685,20 @@ def mesh_records(batch: pa.RecordBatch | pa.Table) -> list[MeshRecord]:
 def iter_batches(
     path: str | os.PathLike, columns: list[str] | None = None, batch_rows: int = ROW_GROUP_ROWS
 ) -> Iterator[pa.RecordBatch]:
-    """Stream a dataset's rows as Arrow record batches (memory bounded by ``batch_rows``)."""
-    for shard in shard_paths(path):
-        pf = pq.ParquetFile(shard)
-        yield from pf.iter_batches(batch_size=batch_rows, columns=columns)
+    """Stream a dataset's rows as Arrow record batches (memory bounded by ``batch_rows``).
+
+    Each shard is checked against the manifest's sha256 before it is read (once per file and
+    process), so a damaged shard raises :class:`DatasetError` naming it instead of bad rows.
+    """
+    m = load_manifest(path)
+    for s in m["shards"]:
+        shard = Path(path) / s["path"]
+        if s.get("sha256"):
+            verify_shard(shard, s["sha256"], m)
+        try:
+            yield from pq.ParquetFile(shard).iter_batches(batch_size=batch_rows, columns=columns)
+        except pa.ArrowException as exc:
+            raise damaged(shard, exc, m) from None
 
 
 def iter_records(path: str | os.PathLike, columns: list[str] | None = None) -> Iterator[dict]:

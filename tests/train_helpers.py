@@ -121,8 +121,9 @@ def make_train_dataset(
 
 
 def tiny_config(**train) -> dict:
-    """A very small model and loop for tests (seconds on one CPU core)."""
+    """A very small model and loop for tests (seconds on one CPU core), over the tiny base."""
     cfg = {
+        "base": "tiny",
         "model": {
             "n_layer": 2,
             "n_head": 2,
@@ -151,3 +152,16 @@ def tiny_config(**train) -> dict:
     }
     cfg["train"].update(train)
     return cfg
+
+
+def write_toml(path: Path, cfg: dict) -> Path:
+    """Write a config of :func:`tiny_config`'s shape as the TOML ``bptdata train --config``
+    reads; return ``path``."""
+    import json
+
+    lines = [f'base = "{cfg["base"]}"']
+    for table in ("model", "train"):
+        lines.append(f"[{table}]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in cfg[table].items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path

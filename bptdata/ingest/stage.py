@@ -35,6 +35,7 @@ from ..dataset import (
     prepare_output,
     write_unit,
 )
+from ..errors import pack_os_error, raise_packed
 from ..io.open import inside
 from ..record import MeshRecord, Reject
 from ..run.child import memory_budget
@@ -87,6 +88,7 @@ def ingest_unit(
         with pool.borrow() as box:
             out, step = box.supervise(_unit_in_child, args, timeout, cfg.load.timeout_s)
         if out.status == "ok":
+            raise_packed(out.value)  # a full or read-only disk: its own one line, with errno
             return out.value
         writing = step == len(unit.items)
         if out.status in ("timeout", "crashed") and step is not None and not writing:
@@ -143,7 +145,10 @@ def _unit_in_child(
         table = records_table(records)
     counters = {k: float(v) for k, v in sorted(timer.t.items())}
     result = UnitResult(table, rejects, counters, len(unit.items))
-    marker = write_unit(stage, unit.index, result, timer="write")
+    try:
+        marker = write_unit(stage, unit.index, result, timer="write")
+    except OSError as exc:
+        return pack_os_error(exc)
     # for the commit pass, not on disk: the kept rows' uids and sources (as details name
     # them), so that it need not read them back from the shard
     labels = [source_label(r.source, r.root, len(roots)) for r in records]
@@ -179,6 +184,24 @@ def _schedule(todo: list[Unit], roots: list[str], workers: int) -> list[Unit]:
     cut = sum(size.values()) / (4 * workers)
     big = sorted((u for u in ordered if size[u.index] > cut), key=lambda u: -size[u.index])
     return big + [u for u in ordered if size[u.index] <= cut]
+
+
+#: reject reasons a re-run retries: an optional package installed since may read the file
+RETRIED = frozenset({"missing_package"})
+
+
+def retry_missing_packages(final: dict, staged: dict) -> tuple[dict, dict]:
+    """The done markers to keep: those of units before the first one with a ``RETRIED``
+    reject. A mesh read now may be a copy of a later unit's kept row, which an uninterrupted
+    run would have rejected as the duplicate, so every final unit from there on is redone
+    (staged ones hold no cross-unit decisions and stay, unless they retry themselves)."""
+    retry = [i for i, m in {**final, **staged}.items() if RETRIED & set(m.get("reasons", {}))]
+    if not retry:
+        return final, staged
+    first = min(retry)
+    final = {i: m for i, m in final.items() if i < first}
+    staged = {i: m for i, m in staged.items() if i not in retry}
+    return final, staged
 
 
 def ingest(
@@ -253,7 +276,7 @@ def ingest(
     with claim_output(out):  # one run at a time writes a folder
         out = prepare_output(out, fingerprint)
         stage = prepare_output(out / STAGE_DIR, fingerprint, own=True)
-        final, staged = done_units(out), done_units(stage)
+        final, staged = retry_missing_packages(done_units(out), done_units(stage))
         todo = [u for u in units if u.index not in final and u.index not in staged]
         todo = _schedule(todo, roots, workers)  # the output does not depend on the order
         for name in preload(cfg):  # once here, so every forked worker and child has them

@@ -19,11 +19,42 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from ..dataset import MANIFEST, load_manifest, read_rows, rows_of, shard_paths
+from ..errors import named
 from .render import save_thumbnail
 from .shard import LABELS, TOKEN_LIMITS
 from .terminal import render_terminal
 
 IMG = "img"
+#: the file that marks a folder as a report bptdata wrote (a re-run may then replace it)
+MARK = ".bptdata-report"
+
+
+def check_report_folder(out: str | os.PathLike) -> Path:
+    """Refuse ``out`` unless it is missing, empty or a report bptdata wrote, as ingest refuses
+    a folder it did not write: a report replaces ``index.html`` and ``img/``, a user's own.
+
+    Raises
+    ------
+    ValueError
+        Naming the folder and a file in it.
+    """
+    out = Path(out)
+    if not out.exists():
+        return out
+    if not out.is_dir():
+        raise ValueError(f"{out}: exists and is not a folder; give a new --report folder")
+    if (out / MARK).is_file():
+        return out
+    index = out / "index.html"
+    if index.is_file() and "<title>bptdata stats:" in index.read_text(errors="replace")[:4096]:
+        return out  # a report written before the mark existed
+    entries = sorted(p.name for p in out.iterdir())
+    if entries:
+        raise ValueError(
+            f"{out}: is not empty and is no bptdata report (e.g. {entries[0]}); give a new or "
+            "empty --report folder"
+        )
+    return out
 
 
 # ---------------------------------------------------------------------------- geometry look-up
@@ -287,10 +318,26 @@ def write_report(
     Returns
     -------
     Path of ``index.html``.
+
+    Raises
+    ------
+    ValueError
+        When ``out`` is a folder that is not empty and no bptdata report
+        (:func:`check_report_folder`).
+    OSError
+        With the file (else ``out``) named, when the disk is full or read-only.
     """
-    out = Path(out)
+    out = check_report_folder(out)
+    try:
+        return _write(stats, out, thumb_size, max_reject_thumbs)
+    except OSError as exc:  # matplotlib's and PIL's writes name no file
+        raise named(exc, out) from exc
+
+
+def _write(stats: dict, out: Path, thumb_size: int, max_reject_thumbs: int) -> Path:
     img = out / IMG
     img.mkdir(parents=True, exist_ok=True)
+    (out / MARK).write_text("written by bptdata stats --report; a re-run replaces this folder\n")
     dataset = Path(stats["dataset"])
     esc = html.escape
     parts = [

@@ -1,5 +1,5 @@
 """Training configs: a ``[model]`` and a ``[train]`` table, bundled (``tiny``, ``paper``,
-``release``) or any TOML file with the same tables."""
+``release``) or a TOML file that names a bundled ``base`` and overrides some of its fields."""
 
 from __future__ import annotations
 
@@ -54,32 +54,96 @@ class TrainConfig:
         return cls(**d)
 
 
-def load_config(config: str | os.PathLike | dict | None = None) -> tuple[ModelConfig, TrainConfig]:
-    """Model and train configs from a TOML file, a bundled name (``tiny``, ``paper``,
-    ``release``) or a dict.
+def bundled_names() -> list[str]:
+    """Names of the bundled configs (``tiny``, ``paper``, ...), the bases a config may name."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
 
-    The TOML (or dict) has a ``[model]`` table of :class:`~bptdata.train.model.ModelConfig`
-    fields (or, with ``kind = "release"``, of :class:`~bptdata.train.release.ReleaseConfig`
-    fields) and a ``[train]`` table of :class:`TrainConfig` fields; missing fields keep their
-    defaults.
+
+def _read_toml(path: Path) -> dict:
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML ({exc})") from None
+
+
+def _bundled(name: str) -> dict:
+    path = CONFIG_DIR / f"{name}.toml"
+    if not path.is_file():
+        raise FileNotFoundError(f"{name}: no such config file or bundled config {bundled_names()}")
+    return _read_toml(path)
+
+
+def _merge(base: dict, overrides: dict, where: str) -> dict:
+    """The base's tables with the overrides' fields replacing theirs."""
+    unknown = set(overrides) - {"model", "train", "base"}
+    if unknown:
+        raise ValueError(f"{where}: unknown tables {sorted(unknown)} (want [model] and [train])")
+    out = {}
+    for table in ("model", "train"):
+        part = overrides.get(table, {})
+        if not isinstance(part, dict):
+            raise ValueError(f"{where}: [{table}] is not a table")
+        under = base.get(table, {})
+        if table == "model" and part.get("kind", under.get("kind")) != under.get("kind"):
+            under = {}  # another architecture: none of the base's model fields apply
+        out[table] = {**under, **part}
+    return out
+
+
+def resolve_config(config: str | os.PathLike | dict | None = None) -> dict:
+    """The ``{"model": ..., "train": ...}`` tables a config means, its base's fields overridden.
+
+    A bundled name (``tiny``, ``paper``) is a base as it is. Any other config, a TOML file or a
+    dict, names its base (``base = "tiny"`` at the top of the file) and overrides only the
+    fields it sets: a model or loop is never made of the dataclasses' defaults by omission.
     """
     if config is None:
         config = "tiny"
     if isinstance(config, dict):
-        d = config
+        d, where = config, "config"
     else:
         path = Path(config)
-        if not path.exists() and (CONFIG_DIR / f"{config}.toml").exists():
-            path = CONFIG_DIR / f"{config}.toml"
-        if not path.exists():
-            names = sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
-            raise FileNotFoundError(f"{config}: no such config file or bundled config {names}")
-        with open(path, "rb") as fh:
-            d = tomllib.load(fh)
-    unknown = set(d) - {"model", "train"}
-    if unknown:
-        raise ValueError(f"config: unknown tables {sorted(unknown)} (want [model] and [train])")
-    model = d.get("model", {})
-    # kind "release": the authors' architecture (sizes usually come from the --init file)
-    cls = ReleaseConfig if model.get("kind") == "release" else ModelConfig
-    return cls.from_dict(model), TrainConfig.from_dict(d.get("train", {}))
+        if not path.exists() and "/" not in str(config) and not str(config).endswith(".toml"):
+            return _merge({}, _bundled(str(config)), str(config))
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"{config}: no such config file or bundled config {bundled_names()}"
+            )
+        d, where = _read_toml(path), str(path)
+    _merge({}, d, where)  # unknown tables and keys first: the more specific errors
+    base = d.get("base")
+    known = isinstance(base, str) and base in bundled_names()
+    under = _bundled(base) if known else {}
+    kind = d.get("model", {}).get("kind", under.get("model", {}).get("kind"))
+    for table in ("model", "train"):
+        cls = _model_class({"kind": kind}) if table == "model" else TrainConfig
+        unknown = set(d.get(table, {})) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown {table} config keys: {sorted(unknown)}")
+    if not isinstance(base, str):
+        raise ValueError(
+            f'{where}: names no base; start it with base = "tiny" (or one of '
+            f"{bundled_names()}): its tables then override only the fields they set"
+        )
+    if not known:
+        raise ValueError(f"{where}: base {base!r} is not a bundled config {bundled_names()}")
+    return _merge(under, d, where)
+
+
+def _model_class(model: dict) -> type:
+    """``kind = "release"``: the authors' architecture (sizes usually from the --init file)."""
+    return ReleaseConfig if model.get("kind") == "release" else ModelConfig
+
+
+def load_config(config: str | os.PathLike | dict | None = None) -> tuple[ModelConfig, TrainConfig]:
+    """Model and train configs from a bundled name (``tiny``, ``paper``, ``release``), a TOML
+    file or a dict.
+
+    See :func:`resolve_config`: a file or dict names a bundled ``base`` and overrides fields of
+    its ``[model]`` (:class:`~bptdata.train.model.ModelConfig`, or with ``kind = "release"``
+    :class:`~bptdata.train.release.ReleaseConfig`) and ``[train]`` (:class:`TrainConfig`)
+    tables.
+    """
+    d = resolve_config(config)
+    return _model_class(d["model"]).from_dict(d["model"]), TrainConfig.from_dict(d["train"])

@@ -26,6 +26,8 @@ import torch
 
 from ..codec import decode, triangles_to_mesh
 from ..constants import DEFAULT_VOCAB, NUM_POINTS
+from ..dataset import write_bytes_atomic
+from ..errors import named
 from ..io.load import load_mesh
 from ..points import sample_surface
 from ..quantize import dequantize, normalize, preprocess
@@ -338,8 +340,9 @@ def sample(
     from .checkpoint import load_checkpoint
 
     say = log or (lambda s: print(s, file=sys.stderr, flush=True))
-    if device is None:
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+    from .guard import pick_device
+
+    device = str(pick_device(device))  # a bad --device named before the model loads
     model, meta = load_checkpoint(run_dir, step, device)
     model.eval()
     release = meta["model"].get("kind") == "release"
@@ -360,6 +363,7 @@ def sample(
     names: set[str] = set()
     for k, path in enumerate(inputs):
         res = {"input": str(path), "output": None, "faces": 0, "tokens": 0, "error": None}
+        res["input_path"] = str(Path(path).resolve())  # where bptdata eval finds the reference
         results.append(res)
         name = Path(path).stem + ".obj"
         try:
@@ -391,6 +395,8 @@ def sample(
                 trimesh.Trimesh(v, f, process=False).export(res["output"])
                 res["faces"], res["tokens"] = int(len(f)), int(len(tokens))
                 say(f"{res['input']} -> {res['output']}: {len(f)} faces, {len(tokens)} tokens")
+            except OSError as exc:  # a full or read-only disk stops the run: every write fails
+                raise named(exc, res["output"]) from exc
             except Exception as exc:
                 res["error"], res["output"] = f"{type(exc).__name__}: {exc}", None
                 say(f"error: {res['input']}: {res['error']}")
@@ -399,6 +405,8 @@ def sample(
         group = ready[b : b + batch_size]
         try:
             run(group, seed + b)
+        except OSError:
+            raise
         except Exception as exc:  # e.g. out of memory: retry one by one
             say(f"batch of {len(group)} failed ({type(exc).__name__}: {exc}); one at a time")
             for j, item in enumerate(group):
@@ -419,5 +427,5 @@ def sample(
         "seed": seed,
         "samples": results,
     }
-    (out / "samples.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_bytes_atomic((json.dumps(summary, indent=2) + "\n").encode(), out / "samples.json")
     return results
