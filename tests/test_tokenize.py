@@ -197,6 +197,11 @@ def test_quality_carried_into_the_shards(tmp_path):
     table = pq.read_table(shard)
     quality = pa.array([0.1 * k for k in range(6)], pa.float32())
     pq.write_table(table.append_column(pa.field("quality", pa.float32()), quality), shard)
+    manifest = json.loads((ds / "manifest.json").read_text())  # as an ingest with it would say
+    for s in manifest["shards"]:
+        if s["path"] == shard.name:
+            s["sha256"] = sha256_file(shard)
+    (ds / "manifest.json").write_text(json.dumps(manifest))
     tokenize_dataset(ds, tmp_path / "t", max_len=0, num_points=16)
     got = {r["source"]: r["quality"] for r in iter_records(tmp_path / "t", ["source", "quality"])}
     want = dict(zip(table.column("source").to_pylist(), quality.to_pylist()))
