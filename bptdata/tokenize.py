@@ -8,7 +8,7 @@ quantized mesh (so a trainer can augment and re-tokenize) and the points; column
 :data:`bptdata.schema.TRAIN_FIELDS`.
 
 Work is split into units of ``shard_rows`` consecutive input rows (the same units whatever the
-worker count); each unit writes one shard through :func:`bptdata.dataset.write_unit`, so a
+worker count); each unit writes one shard through :func:`bptdata.units.write_unit`, so a
 killed run re-run with the same arguments resumes and gives byte-identical shards.
 
 Points and normals are stored as float16 (as the authors' release does): 6 bytes a point instead
@@ -34,22 +34,9 @@ import pyarrow.parquet as pq
 from . import __version__
 from .codec import encode
 from .constants import MAX_TOKENS, NUM_POINTS, QUANT_BITS
-from .dataset import (
-    DatasetError,
-    Unit,
-    UnitResult,
-    claim_output,
-    done_units,
-    finalize,
-    manifest_sha256,
-    merged_counters,
-    mesh_records,
-    prepare_output,
-    read_rows,
-    verify_dataset,
-    write_unit,
-)
+from .dataset import DatasetError, manifest_sha256, mesh_records, read_rows, verify_dataset
 from .io.open import inside
+from .output import claim_output, finalize, prepare_output
 from .points import NoSurface, sample_surface, uid_seed
 from .record import MeshRecord, Reject
 from .run.engine import run_units
@@ -61,6 +48,7 @@ from .schema import (
     TRIPLE_I32,
     triples_column,
 )
+from .units import Unit, UnitResult, done_units, merged_counters, write_unit
 
 STAGE = "tokenize"
 #: input rows per unit, hence at most this many rows per training shard. With 50k float16

@@ -16,9 +16,10 @@ import pyarrow as pa
 import trimesh
 
 from bptdata import schema
-from bptdata.dataset import UnitResult, finalize, write_unit
+from bptdata.output import finalize
 from bptdata.quantize import Quantized, preprocess
 from bptdata.schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
+from bptdata.units import UnitResult, write_unit
 
 MESH_SCHEMA = pa.schema([*MESH_FIELDS, pa.field("collapsed", pa.int32())])
 

@@ -8,8 +8,9 @@ import json
 import pytest
 import trimesh
 
-from bptdata.dataset import DatasetError, claim_output
+from bptdata.dataset import DatasetError
 from bptdata.ingest.stage import ingest
+from bptdata.output import claim_output
 
 
 @pytest.fixture

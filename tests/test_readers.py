@@ -115,7 +115,7 @@ def test_arrow_without_pandas_skips_the_import_and_keeps_interop(tmp_path):
         import sys
         from pathlib import Path
         import pyarrow as pa
-        from bptdata.dataset import arrow_without_pandas, write_parquet_atomic
+        from bptdata.units import arrow_without_pandas, write_parquet_atomic
         arrow_without_pandas()
         write_parquet_atomic(pa.table({{"a": [1, 2]}}), Path({str(tmp_path / "t.parquet")!r}))
         assert "pandas" not in sys.modules

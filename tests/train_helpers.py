@@ -2,8 +2,8 @@
 
 The dataset is written the way ``bptdata tokenize`` writes one: reference preprocessing, BPT
 encode, surface points of the quantized mesh (:func:`bptdata.points.sample_surface`, seeded by
-the uid), rows of ``TRAIN_FIELDS`` written with :func:`bptdata.dataset.write_unit` and
-:func:`bptdata.dataset.finalize`.
+the uid), rows of ``TRAIN_FIELDS`` written with :func:`bptdata.units.write_unit` and
+:func:`bptdata.output.finalize`.
 """
 
 from __future__ import annotations
@@ -16,10 +16,11 @@ import pyarrow as pa
 import trimesh
 
 from bptdata.codec import encode
-from bptdata.dataset import UnitResult, finalize, write_unit
+from bptdata.output import finalize
 from bptdata.points import sample_surface, uid_seed
 from bptdata.quantize import preprocess
 from bptdata.schema import TRAIN_FIELDS, TRIPLE_F16, TRIPLE_I16, TRIPLE_I32, triples_column
+from bptdata.units import UnitResult, write_unit
 
 TRAIN_SCHEMA = pa.schema(TRAIN_FIELDS)
 

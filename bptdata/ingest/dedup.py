@@ -26,7 +26,12 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..dataset import (
+from ..errors import pack_os_error, raise_packed
+from ..record import MeshRecord, Reject
+from ..run.child import memory_budget
+from ..run.engine import run_units
+from ..schema import MESHES_SCHEMA, METRIC_NAMES
+from ..units import (
     UNITS_DIR,
     Unit,
     UnitResult,
@@ -36,11 +41,6 @@ from ..dataset import (
     write_marker,
     write_unit,
 )
-from ..errors import pack_os_error, raise_packed
-from ..record import MeshRecord, Reject
-from ..run.child import memory_budget
-from ..run.engine import run_units
-from ..schema import MESHES_SCHEMA, METRIC_NAMES
 from .config import Pipeline, load_pipeline
 from .pool import ingest_pool, write_timeout
 from .process import records_table

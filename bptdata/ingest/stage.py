@@ -23,25 +23,16 @@ import time
 import uuid
 
 from .. import __version__
-from ..dataset import (
-    DatasetError,
-    Unit,
-    UnitResult,
-    arrow_without_pandas,
-    claim_output,
-    done_units,
-    finalize,
-    merged_counters,
-    prepare_output,
-    write_unit,
-)
+from ..dataset import DatasetError
 from ..errors import pack_os_error, raise_packed
 from ..io.open import inside
+from ..output import claim_output, finalize, prepare_output
 from ..record import MeshRecord, Reject
 from ..run.child import memory_budget
 from ..run.engine import run_units
 from ..run.sandbox import close_pool
 from ..schema import MESHES_SCHEMA
+from ..units import Unit, UnitResult, arrow_without_pandas, done_units, merged_counters, write_unit
 from .config import Pipeline, load_pipeline
 from .dedup import commit_units, drop_duplicates, reject_order, source_label
 from .discover import discover

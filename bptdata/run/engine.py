@@ -1,7 +1,7 @@
 """Run a stage's units: in a local process pool (default) or as Ray tasks.
 
 Both engines call the same ``fn(unit, *args)``, which does the unit's work and writes its files
-with :func:`bptdata.dataset.write_unit`; the engine only schedules and reports progress, so both
+with :func:`bptdata.units.write_unit`; the engine only schedules and reports progress, so both
 give identical shards.
 """
 
@@ -14,7 +14,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolE
 
 from tqdm import tqdm
 
-from ..dataset import Unit
+from ..units import Unit
 from .child import die_with_parent
 
 ENGINES = ("local", "ray")

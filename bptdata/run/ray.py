@@ -1,7 +1,7 @@
 """Run a stage's units as Ray tasks: the same ``fn(unit, *args)`` the local engine calls.
 
 Each task calls ``fn(unit, *args)``, which writes the unit's shard, rejects and done marker with
-:func:`bptdata.dataset.write_unit` into the stage's output folder, and returns the marker. Ray only
+:func:`bptdata.units.write_unit` into the stage's output folder, and returns the marker. Ray only
 schedules; the bytes a unit writes depend on the unit alone, so the shards equal the local
 engine's.
 
@@ -22,7 +22,7 @@ import tempfile
 import threading
 from collections.abc import Callable, Iterator, Sequence
 
-from ..dataset import Unit
+from ..units import Unit
 
 #: object store of a Ray instance started here: tasks pass only unit lists and small markers
 LOCAL_OBJECT_STORE_BYTES = 128 << 20

@@ -22,14 +22,9 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from .. import __version__
-from ..dataset import (
-    DatasetError,
-    load_manifest,
-    manifest_sha256,
-    verify_dataset,
-    write_bytes_atomic,
-)
+from ..dataset import DatasetError, load_manifest, manifest_sha256, verify_dataset
 from ..errors import named
+from ..units import write_bytes_atomic
 from .checkpoint import build_model, checkpoint_steps, read_checkpoint, read_init, save_checkpoint
 from .config import TrainConfig, load_config
 from .data import TokenStream, count_rows, describe_counts

@@ -286,8 +286,8 @@ def test_units_run_in_index_order_and_big_ones_first(tmp_path):
     """One worker: index order. Several: the units over a quarter of a worker's share of the
     bytes first, largest first, then the others in index order (a discovery reject reads
     nothing)."""
-    from bptdata.dataset import Unit
     from bptdata.ingest.stage import _schedule
+    from bptdata.units import Unit
 
     units = []
     for i, kb in enumerate([10, 10, 60, 10, 20, 10, 100, 10]):

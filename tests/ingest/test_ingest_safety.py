@@ -311,8 +311,8 @@ def _greedy_on_huge(path, cfg, root=None, timer=None):
 
 
 def test_memory_exhaustion_costs_one_file(tmp_path):
-    from bptdata.dataset import Unit
     from bptdata.ingest.stage import ingest_unit
+    from bptdata.units import Unit
 
     root = tmp_path / "in"
     root.mkdir()
@@ -338,9 +338,9 @@ def _abort_on_bad(path, cfg, root=None, timer=None):
 
 
 def test_native_crash_costs_one_file(tmp_path):
-    from bptdata.dataset import Unit
     from bptdata.ingest.config import load_pipeline
     from bptdata.ingest.stage import ingest_unit
+    from bptdata.units import Unit
 
     root = tmp_path / "in"
     root.mkdir()
@@ -401,7 +401,7 @@ def test_ctrl_c_stops_units_in_flight(tmp_path):
         f"""
         import os, sys, time
         from bptdata.ingest import stage as I
-        from bptdata.dataset import Unit
+        from bptdata.units import Unit
         from bptdata.run.engine import run_units
         from bptdata.ingest.config import load_pipeline
         from bptdata.ingest.pool import ingest_pool
@@ -473,9 +473,9 @@ def test_memory_limit_costs_files_not_the_run(tmp_path):
 def test_a_slow_unit_write_is_not_a_timeout(tmp_path, monkeypatch):
     """load.timeout_s is a budget per file; writing the unit may take longer (up to
     bptdata.ingest.pool.write_timeout)."""
-    from bptdata.dataset import Unit
     from bptdata.ingest import stage as I
     from bptdata.run.sandbox import close_pool
+    from bptdata.units import Unit
 
     root = tmp_path / "in"
     root.mkdir()
@@ -610,10 +610,10 @@ def test_a_childs_start_is_not_a_files_timeout(tmp_path, monkeypatch):
     """The child's start-up (forking, importing its native modules) happens before the first
     file's clock starts: a child whose imports take 1 s still processes a file under a 0.5 s
     timeout_s."""
-    from bptdata.dataset import Unit
     from bptdata.ingest import pool as P
     from bptdata.ingest import stage as I
     from bptdata.run.sandbox import close_pool
+    from bptdata.units import Unit
 
     (tmp_path / "slow_native_module.py").write_text("import time\ntime.sleep(1.0)\n")
     monkeypatch.syspath_prepend(str(tmp_path))

@@ -14,10 +14,11 @@ import pytest
 import trimesh
 
 from bptdata.codec import encode
-from bptdata.dataset import Unit, UnitResult, finalize, prepare_output, write_unit
+from bptdata.output import finalize, prepare_output
 from bptdata.quantize import preprocess
 from bptdata.run.engine import run_units
 from bptdata.schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
+from bptdata.units import Unit, UnitResult, write_unit
 
 ray = pytest.importorskip("ray")
 
@@ -169,7 +170,8 @@ _SCRIPT = textwrap.dedent(
     sys.path.insert(0, {root!r})
     import ray
     from bptdata.run.engine import run_units
-    from bptdata.dataset import Unit, prepare_output, finalize
+    from bptdata.output import prepare_output, finalize
+    from bptdata.units import Unit
     from tests.run.test_ray_engine import tiny_unit
     out, address = sys.argv[1], (sys.argv[2] if len(sys.argv) > 2 else None)
     before = set(glob.glob("/tmp/bptray-*"))

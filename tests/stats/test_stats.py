@@ -16,7 +16,7 @@ from click.testing import CliRunner
 
 from bptdata.cli import main
 from bptdata.codec import encode
-from bptdata.dataset import UnitResult, finalize, write_unit
+from bptdata.output import finalize
 from bptdata.schema import (
     MESH_FIELDS,
     TRAIN_FIELDS,
@@ -28,6 +28,7 @@ from bptdata.schema import (
 from bptdata.stats import compute_stats, render_terminal
 from bptdata.stats.report import write_report
 from bptdata.tokenizers import amt, block_only
+from bptdata.units import UnitResult, write_unit
 
 from ..conftest import GOLDEN, golden_paths, need_shared
 
