@@ -180,7 +180,7 @@ def test_two_roots_holding_the_same_paths(tmp_path):
     import trimesh
 
     from bptdata.quantize import preprocess
-    from bptdata.stats.report import find_reject_geometry
+    from bptdata.stats.lookup import find_reject_geometry
     from bptdata.tokenize import tokenize_dataset
 
     x, y = trimesh.creation.box(extents=[1, 2, 3]), trimesh.creation.icosphere(1)

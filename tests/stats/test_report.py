@@ -17,8 +17,9 @@ from PIL import Image
 from bptdata.cli import main
 from bptdata.quantize import preprocess
 from bptdata.stats import compute_stats
+from bptdata.stats.lookup import find_reject_geometry
 from bptdata.stats.render import SPLAT_FACES, render_mesh
-from bptdata.stats.report import find_reject_geometry, write_report
+from bptdata.stats.report import write_report
 
 from .test_stats import write_dataset
 
