@@ -103,7 +103,7 @@ def test_sigterm_and_ctrl_c_stop_a_stage_with_a_way_on(capsys):
     import signal
     import time
 
-    from bptdata.runner import resumable
+    from bptdata.cli.runner import resumable
 
     before = signal.getsignal(signal.SIGTERM)
     with pytest.raises(SystemExit) as stop:

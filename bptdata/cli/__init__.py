@@ -9,9 +9,9 @@ from __future__ import annotations
 import click
 
 from .. import __version__
-from ..runner import DEBUG_ENV, OneLineErrors, held_sigint
 from .data import decode, demo, encode, ingest, stats, tokenize
 from .model import eval_cmd, export, sample, train
+from .runner import DEBUG_ENV, OneLineErrors, held_sigint
 
 
 @click.group(cls=OneLineErrors, context_settings={"help_option_names": ["-h", "--help"]})

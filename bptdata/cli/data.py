@@ -7,7 +7,7 @@ import sys
 import click
 import numpy as np
 
-from ..runner import resumable
+from .runner import resumable
 
 
 def engine_options(fn):

@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from ..runner import resumable
+from .runner import resumable
 
 
 @click.command()

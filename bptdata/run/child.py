@@ -152,7 +152,7 @@ def serve(
             pass
     memory_budget(max_memory_mb)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
-    # and SIGTERM kills (not the CLI's handler, bptdata.runner.resumable): a child sent it dies
+    # and SIGTERM kills (not the CLI's handler, bptdata.cli.runner.resumable): a child sent it dies
     # and costs its file (``crashed``), as any killed child
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     import faulthandler

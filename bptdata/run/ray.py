@@ -127,7 +127,7 @@ def _init(ray, **kwargs) -> None:
     """``ray.init``, keeping this process's own SIGTERM handler where it has one.
 
     Ray installs its own in the driver; ``bptdata ingest`` and ``tokenize`` have theirs
-    (:func:`bptdata.runner.resumable`: stop the run, say how to resume, exit 143), which Ray's
+    (:func:`bptdata.cli.runner.resumable`: stop the run, say how to resume, exit 143), which Ray's
     replaced (a dump of Ray's, exit 15). Without one of ours, Ray's stays.
     """
     main = threading.current_thread() is threading.main_thread()

@@ -83,7 +83,7 @@ def test_a_child_of_a_finished_thread_is_replaced_before_the_next_call():
 
 
 def test_sigterm_to_a_child_costs_its_call_not_the_run():
-    """The CLI turns SIGTERM into an exception (bptdata.runner.resumable); a child must not
+    """The CLI turns SIGTERM into an exception (bptdata.cli.runner.resumable); a child must not
     inherit that: killed, its call is ``crashed`` and the next call gets a fresh child."""
     from bptdata.run.sandbox import Sandbox
 

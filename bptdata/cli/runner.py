@@ -46,7 +46,7 @@ class OneLineErrors(click.Group):
         except Exception as exc:
             if debugging():
                 raise
-            from .errors import describe_error
+            from ..errors import describe_error
 
             again = AGAIN.get(ctx.invoked_subcommand, "run the same command again")
             raise click.ClickException(describe_error(exc, again)) from exc
