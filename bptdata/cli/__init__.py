@@ -11,6 +11,7 @@ import click
 from .. import __version__
 from .data import decode, demo, encode, ingest, stats, tokenize
 from .model import eval_cmd, export, sample, train
+from .review import review
 from .runner import DEBUG_ENV, OneLineErrors, held_sigint
 
 
@@ -29,6 +30,7 @@ def main(debug):
       bptdata ingest assets/ --out data/meshes
       bptdata tokenize data/meshes --out data/train --max-len 1022
       bptdata stats data/train --report report/
+      bptdata review data/meshes
       bptdata train data/train --out runs/tiny --config tiny
     """
     if debug:
@@ -44,5 +46,17 @@ def run() -> None:
     main()
 
 
-for _command in (encode, decode, tokenize, ingest, stats, demo, train, sample, export, eval_cmd):
+for _command in (
+    encode,
+    decode,
+    tokenize,
+    ingest,
+    stats,
+    review,
+    demo,
+    train,
+    sample,
+    export,
+    eval_cmd,
+):
     main.add_command(_command)

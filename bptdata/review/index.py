@@ -1,0 +1,282 @@
+"""What a review looks at: every kept row and filter reject of a dataset, as column arrays.
+
+:class:`ReviewIndex` reads only the small columns of the shards (never a mesh) and the rejects
+table, so it answers the first page of a large dataset without loading its meshes. Items are
+numbered kept rows first (shard order), then the filter rejects (rejects-table order); an item's
+number is the only handle the page has on it. The grid's order puts first the decisions worth
+most: rows whose ``quality`` is nearest the dataset's ``[filters] min_quality``, then by reason.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from ..dataset import DatasetError, load_manifest, read_rejects
+from ..ingest.config import FilterConfig
+
+#: the reject stage whose rows still have a mesh to look at (its file loaded and measured)
+REVIEWED_STAGES = ("filter", "review")
+#: the value of ``reason`` for a kept row
+KEPT = "kept"
+#: the small columns read of each shard: (name, type, value where a shard lacks it)
+_KEPT_COLUMNS = [
+    ("uid", pa.string(), ""),
+    ("source", pa.string(), ""),
+    ("root", pa.int32(), 0),
+    ("num_faces", pa.int32(), 0),
+    ("num_vertices", pa.int32(), 0),
+    ("quality", pa.float32(), math.nan),
+]
+_MESHES_COLUMNS = [("file_sha256", pa.string(), ""), ("review_overrode", pa.string(), "")]
+_TRAIN_COLUMNS = [("num_tokens", pa.int32(), -1)]
+
+
+def _from_metrics(metrics: pa.Array, key: str, number: bool) -> np.ndarray | list:
+    """One key of the rejects' JSON ``metrics`` column (written with sorted keys, NaN as
+    null), read with one regular expression over the column instead of parsing each row."""
+    value = r"-?[0-9][0-9.eE+-]*|null" if number else r'"[^"]*"'
+    got = pc.extract_regex(metrics, f'"{key}": (?P<v>{value})').field("v")
+    if not number:
+        return [v[1:-1] if v else "" for v in got.to_pylist()]
+    absent = pc.or_kleene(pc.equal(got, "null"), pc.equal(got, ""))  # "": the key is not there
+    got = pc.if_else(absent, pa.scalar(None, pa.string()), got)
+    return got.cast(pa.float64()).fill_null(math.nan).to_numpy(zero_copy_only=False)
+
+
+def _folder(source: str, root_name: str) -> str:
+    """The source folder a curator filters by: the input root's name and the first folder."""
+    head = source.split("/", 1)[0] if "/" in source else ""
+    return f"{root_name}/{head}" if head else root_name
+
+
+class ReviewIndex:
+    """The reviewable items of a meshes or training dataset, in column arrays.
+
+    Parameters
+    ----------
+    dataset : path-like
+        A finished meshes dataset (``bptdata ingest``) or training dataset (``bptdata
+        tokenize``; its file sha256s, rejects and input folders come from its meshes dataset).
+
+    Attributes
+    ----------
+    n : int
+        Items: kept rows, then filter rejects.
+    shard, row : (n,) int32
+        Where a kept item's mesh is (index into :attr:`shards`, row in it); -1 for rejects.
+    source, sha256, reason, detail, folder, uid : list of str, (n,)
+    root : (n,) int32
+        Index into :attr:`inputs`.
+    faces, vertices, tokens : (n,) int64
+        ``tokens`` is -1 where not known (a meshes dataset: counted with the thumbnail).
+    quality : (n,) float64
+        NaN where not measured.
+    threshold : float
+        The ``min_quality`` the dataset was filtered with.
+    order : (n,) int64
+        Item ids in the grid's order.
+    """
+
+    def __init__(self, dataset: str | os.PathLike, threads: int = 4):
+        self.path = Path(dataset)
+        self.manifest = load_manifest(self.path)
+        self.kind = self.manifest.get("kind", "meshes")
+        self.meshes_path = self.path
+        if self.kind == "train":
+            self.meshes_path = Path(self.manifest["inputs"]["meshes_dir"])
+        meshes = self.manifest if self.kind != "train" else load_manifest(self.meshes_path)
+        self.meshes_manifest = meshes
+        self.inputs = list(meshes.get("inputs") or [])
+        filters = (meshes.get("config") or {}).get("filters") or {}
+        self.threshold = float(filters.get("min_quality", FilterConfig().min_quality))
+        self.shards = [self.path / s["path"] for s in self.manifest["shards"]]
+        kept = self._kept(threads)
+        rej = self._rejects()
+        self.n = len(kept["source"]) + len(rej["source"])
+        cat = {k: _cat(kept[k], rej[k]) for k in kept}
+        self.shard, self.row = cat["shard"].astype(np.int32), cat["row"].astype(np.int32)
+        self.source, self.sha256, self.uid = cat["source"], cat["sha256"], cat["uid"]
+        self.reason, self.detail = cat["reason"], cat["detail"]
+        self.root = cat["root"].astype(np.int32)
+        self.faces, self.vertices = cat["faces"], cat["vertices"]
+        self.tokens, self.quality = cat["tokens"], cat["quality"]
+        self.review = cat["review"]
+        names = [Path(p).name or p for p in self.inputs] or ["input"]
+        self.folder = [_folder(s, names[r] if r < len(names) else "input")
+                       for s, r in zip(self.source, self.root.tolist())]  # fmt: skip
+        self.order = self._order()
+        self.reasons = sorted(set(self.reason))
+        self.folders = sorted(set(self.folder))
+        self._reason_codes = _codes(self.reason, self.reasons)
+        self._folder_codes = _codes(self.folder, self.folders)
+
+    # ------------------------------------------------------------------ reading
+    def _kept(self, threads: int) -> dict:
+        wanted = _KEPT_COLUMNS + (_TRAIN_COLUMNS if self.kind == "train" else _MESHES_COLUMNS)
+
+        def read(i: int) -> pa.Table:
+            try:
+                pf = pq.ParquetFile(self.shards[i])
+                have = set(pf.schema_arrow.names)
+                t = pf.read(columns=[c for c, _, _ in wanted if c in have], use_threads=False)
+            except (OSError, pa.ArrowException) as exc:
+                raise DatasetError(f"{self.shards[i]}: damaged or missing ({exc})") from None
+            for c, type_, default in wanted:  # a column older datasets lack
+                if c not in t.column_names:
+                    t = t.append_column(c, pa.array([default] * t.num_rows, type_))
+            return t.select([c for c, _, _ in wanted])
+
+        with ThreadPoolExecutor(max(1, threads)) as pool:  # pyarrow reads without the GIL
+            tables = list(pool.map(read, range(len(self.shards))))
+        counts = [t.num_rows for t in tables]
+        n = sum(counts)
+        t = (
+            pa.concat_tables(tables)
+            if tables
+            else pa.table({c: pa.array([], ty) for c, ty, _ in wanted})
+        )
+        col = lambda c: t.column(c).to_pylist()  # noqa: E731
+        ints = lambda c: t.column(c).cast(pa.int64()).fill_null(0).to_numpy()  # noqa: E731
+        sha = self._train_sha256(col("uid")) if self.kind == "train" else col("file_sha256")
+        return {
+            "shard": np.repeat(np.arange(len(tables)), counts),
+            "row": np.concatenate([np.arange(c) for c in counts]) if n else np.zeros(0),
+            "source": col("source"),
+            "uid": col("uid"),
+            "sha256": sha,
+            "reason": [KEPT] * n,
+            "detail": [""] * n,
+            "review": col("review_overrode") if self.kind != "train" else [""] * n,
+            "root": ints("root"),
+            "faces": ints("num_faces"),
+            "vertices": ints("num_vertices"),
+            "tokens": ints("num_tokens") if self.kind == "train" else np.full(n, -1),
+            "quality": t.column("quality").cast(pa.float64()).fill_null(math.nan).to_numpy(),
+        }
+
+    def _train_sha256(self, uids: list[str]) -> list[str]:
+        """A training dataset's rows' file sha256, from its meshes dataset (by uid)."""
+        by_uid: dict[str, str] = {}
+        for s in load_manifest(self.meshes_path)["shards"]:
+            t = pq.read_table(self.meshes_path / s["path"], columns=["uid", "file_sha256"])
+            by_uid.update(zip(t.column("uid").to_pylist(), t.column("file_sha256").to_pylist()))
+        return [by_uid.get(u, "") for u in uids]
+
+    def _rejects(self) -> dict:
+        try:
+            t = read_rejects(self.meshes_path)
+        except FileNotFoundError:
+            t = None
+        if t is not None:
+            t = t.filter(pc.is_in(t.column("stage"), pa.array(REVIEWED_STAGES)))
+        n = 0 if t is None else t.num_rows
+        if not n:
+            empty = np.zeros(0, np.int64)
+            return {"shard": empty, "row": empty, "source": [], "uid": [], "sha256": [],
+                    "reason": [], "detail": [], "review": [], "root": empty, "faces": empty,
+                    "vertices": empty, "tokens": empty, "quality": np.zeros(0)}  # fmt: skip
+        m = t.column("metrics").combine_chunks()
+        faces = _from_metrics(m, "num_faces", True)
+        verts = _from_metrics(m, "num_vertices", True)
+        return {
+            "shard": np.full(n, -1),
+            "row": np.arange(n),
+            "source": t.column("source").to_pylist(),
+            "uid": _from_metrics(m, "uid", False),
+            "sha256": _from_metrics(m, "file_sha256", False),
+            "reason": t.column("reason").to_pylist(),
+            "detail": t.column("detail").to_pylist(),
+            "review": [""] * n,
+            "root": t.column("root").to_numpy().astype(np.int64),
+            "faces": np.nan_to_num(faces, nan=0).astype(np.int64),
+            "vertices": np.nan_to_num(verts, nan=0).astype(np.int64),
+            "tokens": np.full(n, -1),
+            "quality": _from_metrics(m, "quality", True),
+        }
+
+    # ------------------------------------------------------------------ order and pages
+    def _order(self) -> np.ndarray:
+        """Nearest the threshold first (unmeasured last), then by reason, then by source."""
+        dist = np.abs(self.quality - self.threshold)
+        dist = np.where(np.isnan(dist), np.inf, dist)
+        reason = _codes(self.reason, sorted(set(self.reason)))
+        source = np.unique(np.asarray(self.source, dtype=object), return_inverse=True)[1]
+        return np.lexsort((source, reason, dist))
+
+    def select(
+        self,
+        reasons: list[str] | None = None,
+        folder: str | None = None,
+        score_min: float | None = None,
+        score_max: float | None = None,
+        decided: np.ndarray | None = None,
+        status: str = "all",
+    ) -> np.ndarray:
+        """Item ids in the grid's order that pass the filters.
+
+        ``reasons``: keep items with one of these reasons (``kept`` for kept rows); ``folder``:
+        one of :attr:`folders`; ``score_min``/``score_max``: a quality range (an unmeasured
+        item is outside any range); ``status``: ``all``, ``undecided`` or ``decided``, read
+        from ``decided`` ((n,) int8, 0 for no decision).
+        """
+        mask = np.ones(self.n, dtype=bool)
+        if reasons:
+            want = [self.reasons.index(r) for r in reasons if r in self.reasons]
+            mask &= np.isin(self._reason_codes, want)
+        if folder:
+            k = self.folders.index(folder) if folder in self.folders else -1
+            mask &= self._folder_codes == k
+        if score_min is not None:
+            mask &= self.quality >= score_min
+        if score_max is not None:
+            mask &= self.quality <= score_max
+        if decided is not None and status != "all":
+            mask &= (decided != 0) if status == "decided" else (decided == 0)
+        return self.order[mask[self.order]]
+
+    def item(self, i: int) -> dict:
+        """What a card shows of item ``i`` (JSON-able)."""
+        q = float(self.quality[i])
+        return {
+            "id": int(i),
+            "source": self.source[i],
+            "folder": self.folder[i],
+            "reason": self.reason[i],
+            "detail": self.detail[i],
+            "faces": int(self.faces[i]),
+            "vertices": int(self.vertices[i]),
+            "tokens": int(self.tokens[i]) if self.tokens[i] >= 0 else None,
+            "quality": None if math.isnan(q) else round(q, 4),
+            "sha256": self.sha256[i],
+            "overrode": self.review[i],
+        }
+
+    def input_path(self, i: int) -> tuple[str, str] | None:
+        """The input file of item ``i`` and its root folder, from the manifest (None: unknown)."""
+        r = int(self.root[i])
+        if r >= len(self.inputs):
+            return None
+        root = self.inputs[r]
+        folder = root if os.path.isdir(root) else os.path.dirname(root)
+        return os.path.join(folder, self.source[i]), folder
+
+
+def _cat(a, b):
+    if isinstance(a, list):
+        return list(a) + list(b)
+    return np.concatenate([np.asarray(a), np.asarray(b)]).astype(
+        np.float64 if np.asarray(a).dtype.kind == "f" else np.int64
+    )
+
+
+def _codes(values: list[str], vocab: list[str]) -> np.ndarray:
+    pos = {v: k for k, v in enumerate(vocab)}
+    return np.fromiter((pos[v] for v in values), dtype=np.int32, count=len(values))
