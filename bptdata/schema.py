@@ -76,7 +76,11 @@ METRIC_FIELDS = [
 ]
 METRIC_NAMES = [f.name for f in METRIC_FIELDS]
 #: provenance columns after the metrics
-SOURCE_FIELDS = [pa.field("file_sha256", pa.string())]  # sha256 of the input file's bytes
+SOURCE_FIELDS = [
+    pa.field("file_sha256", pa.string()),  # sha256 of the input file's bytes
+    pa.field("review", pa.string()),  # "keep": a curator kept the file (ingest --overrides)
+    pa.field("review_overrode", pa.string()),  # the filter reason that keep overrode, or ""
+]
 #: the columns of a meshes-dataset shard: MESH_FIELDS, the metrics, provenance
 MESHES_SCHEMA = pa.schema(MESH_FIELDS + METRIC_FIELDS + SOURCE_FIELDS)
 

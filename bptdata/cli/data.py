@@ -195,8 +195,14 @@ def tokenize(meshes_dir, out, max_len, num_points, workers, engine, address, sha
     help="Preset name in pipelines/ (default, reference) or a path to a TOML file.",
 )
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Workers.")
+@click.option(
+    "--overrides",
+    type=click.Path(exists=True, dir_okay=False),
+    help="A curator's decisions (bptdata review's DATASET/review.jsonl): rejected files are "
+    "rejected as reviewed_reject, kept ones kept despite a filter; matched by file sha256.",
+)
 @engine_options
-def ingest(sources, out, pipeline, workers, engine, address):
+def ingest(sources, out, pipeline, workers, overrides, engine, address):
     """Walk SOURCES and write a curated, de-duplicated meshes dataset to --out.
 
     \b
@@ -205,6 +211,7 @@ def ingest(sources, out, pipeline, workers, engine, address):
     Example:
       bptdata ingest assets/ more-assets/ --out data/meshes --workers 4
       bptdata ingest assets/ --out data/meshes-ref --pipeline reference
+      bptdata ingest assets/ --out data/meshes-2 --overrides data/meshes/review.jsonl
     """
     from ..dataset import DatasetError
     from ..ingest.config import PipelineError
@@ -216,6 +223,11 @@ def ingest(sources, out, pipeline, workers, engine, address):
     arrow_without_pandas()  # this process is the command's: no pandas needed
     with resumable("ingest"):
         try:
+            if overrides:  # the file's decisions now: the run applies what it holds at start
+                from ..ingest.config import load_pipeline
+                from ..ingest.overrides import with_overrides
+
+                pipeline = with_overrides(load_pipeline(pipeline), overrides)
             manifest = run_ingest(list(sources), out, pipeline, workers, engine, address)
         except (PipelineError, DatasetError, FileNotFoundError, EngineError) as exc:
             raise click.ClickException(str(exc)) from exc

@@ -121,6 +121,19 @@ class DedupConfig:
 
 
 @dataclass(frozen=True)
+class ReviewConfig:
+    """A curator's decisions (``bptdata review``) that ingest applies by file sha256.
+
+    ``overrides``: the decisions file (a TOML's relative path is relative to the TOML file);
+    ``decisions``: what it held when the run started, ``(sha256, keep or reject, note)``
+    sorted, filled by :func:`bptdata.ingest.overrides.with_overrides` (a resume compares them).
+    """
+
+    overrides: str = ""
+    decisions: tuple[tuple[str, str, str], ...] = ()
+
+
+@dataclass(frozen=True)
 class Pipeline:
     """A fully resolved ingest configuration (what the manifest records)."""
 
@@ -131,6 +144,7 @@ class Pipeline:
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     filters: FilterConfig = field(default_factory=FilterConfig)
     dedup: DedupConfig = field(default_factory=DedupConfig)
+    review: ReviewConfig = field(default_factory=ReviewConfig)
 
     def to_dict(self) -> dict:
         """The configuration as plain JSON-able data (tuples become lists)."""
@@ -144,6 +158,7 @@ _SECTIONS = {
     "metrics": MetricsConfig,
     "filters": FilterConfig,
     "dedup": DedupConfig,
+    "review": ReviewConfig,
 }
 
 
@@ -199,9 +214,10 @@ def _coerce(path: Path, section: str, cls, values: dict):
     fields = {f.name: f for f in dataclasses.fields(cls)}
     out = {}
     for key, value in values.items():
-        if key not in fields:
+        if key not in fields or (section, key) == ("review", "decisions"):
             raise PipelineError(
-                f"{path}: unknown key [{section}] {key}; known: {', '.join(fields)}"
+                f"{path}: unknown key [{section}] {key}; known: "
+                + ", ".join(f for f in fields if (section, f) != ("review", "decisions"))
             )
         default = getattr(cls(), key)
         if isinstance(default, tuple):
@@ -249,6 +265,10 @@ def load_pipeline(name_or_path: str | os.PathLike = "default") -> Pipeline:
             raise PipelineError(f"{path}: [{section}] must be a table")
         parts[section] = _coerce(path, section, _SECTIONS[section], values)
     cfg = Pipeline(name=str(name), **parts)
+    if cfg.review.overrides:  # read now: the run applies what the file holds when it starts
+        from .overrides import with_overrides
+
+        cfg = with_overrides(cfg, path.parent / cfg.review.overrides, where=path)
     from .filters import RULES  # late: filters imports nothing from here at module level
 
     unknown = [r for r in cfg.filters.rules if r not in RULES]

@@ -32,6 +32,7 @@ from ..schema import (
 )
 from .config import Pipeline
 from .filters import apply_filters
+from .overrides import apply_review
 
 #: per-file timing counters (seconds), summed over a unit; ``parse`` is a part of ``load``
 STAGES = ("precheck", "load", "parse", "quantize", "metrics", "filter", "hash", "write", "sandbox")
@@ -147,14 +148,16 @@ def process_file(path: str, cfg: Pipeline, root: str | None = None, timer=None):
     m["num_faces"] = len(q.faces)
     try:
         with step("filter"):  # the quality measures too, where a rule or the kept row needs them
-            verdict = apply_filters(m, cfg.filters, lambda: add_quality(m, q.vertices, q.faces))
+            measure_quality = lambda: add_quality(m, q.vertices, q.faces)  # noqa: E731
+            verdict = apply_filters(m, cfg.filters, measure_quality)
+            outcome = apply_review(verdict, file_sha256, m, cfg.review, measure_quality)
     except MemoryError:
         return Reject(path, "metrics", "out_of_memory", "over the memory limit while measuring")
     with step("hash"):
         uid = mesh_uid(q.vertices, q.faces)
     m["file_sha256"] = file_sha256
-    if verdict:
-        return Reject(path, "filter", verdict[0], verdict[1], m)
+    if outcome:
+        return Reject(path, outcome[0], outcome[1], outcome[2], m)
     return MeshRecord(uid, path, q.vertices, q.faces, m)
 
 
