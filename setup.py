@@ -10,7 +10,8 @@ Without a C compiler the install still succeeds and bptdata runs its pure-Python
 implementations (same tokens, same rows, slower).
 
 The ingest presets stay in the top-level ``pipelines/`` folder and ship inside the package as
-``bptdata.pipelines`` (read with importlib.resources), as do the training configs.
+``bptdata.pipelines`` (read with importlib.resources), as do the training configs and the review
+page's assets (``bptdata/review/static``).
 """
 
 from setuptools import Extension, find_packages, setup
@@ -22,6 +23,8 @@ setup(
         "bptdata": ["quality_model.json"],
         "bptdata.train": ["configs/*.toml"],
         "bptdata.pipelines": ["*.toml"],
+        # the review page and its WebGL viewer: served from the package, never from a CDN
+        "bptdata.review": ["static/*.html", "static/*.js", "static/*.css"],
     },
     ext_modules=[
         Extension("bptdata._bpt", ["bptdata/_bpt.c"], optional=True),

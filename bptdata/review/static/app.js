@@ -127,13 +127,15 @@
     return Promise.resolve();
   }
 
+  // decisions are sent one after another, so the file gets them in the order they were made
+  let sending = Promise.resolve();
   function decide(it, decision, record) {
-    return api("/api/decide", {
+    if (record) state.history.push([it, it.decision || "clear"]);
+    const send = () => api("/api/decide", {
       method: "POST",
       headers: { "Content-Type": "application/json" },
       body: JSON.stringify({ id: it.id, decision: decision, note: "" }),
     }).then((r) => r.json()).then((j) => {
-      if (record) state.history.push([it, it.decision || "clear"]);
       it.decision = decision === "clear" ? "" : decision;
       const el = $("grid").querySelector(`.card[data-id="${it.id}"]`);
       if (el) {
@@ -144,12 +146,15 @@
       showCounts(j.all);
       showError(null);
     }).catch(showError);
+    sending = sending.then(send);
+    return sending;
   }
 
   function decideSelected(decision) {
     const it = state.items[state.sel];
     if (!it) return;
-    decide(it, decision, true).then(() => move(1));
+    decide(it, decision, true);
+    move(1); // at once: the next key acts on the next card while this decision is sent
   }
 
   function undo() {
