@@ -25,6 +25,9 @@ def review(dataset, port, host):
     """
     from ..dataset import DatasetError
     from ..review import DecisionsError, ReviewServer
+    from ..units import arrow_without_pandas
+
+    arrow_without_pandas()  # this process is the command's: no pandas needed
 
     try:
         server = ReviewServer(dataset, host=host, port=port)
@@ -32,7 +35,7 @@ def review(dataset, port, host):
         raise click.ClickException(str(exc)) from exc
     except OSError as exc:
         raise click.ClickException(f"cannot listen on {host}:{port}: {exc.strerror}") from exc
-    click.echo(f"{server.index.n} meshes; decisions go to {server.log.path}", err=True)
+    click.echo(f"{len(server.index.shards)} shards; decisions go to {server.log.path}", err=True)
     click.echo(f"open {server.url}", err=True)
     try:
         server.serve_forever()

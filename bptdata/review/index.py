@@ -2,8 +2,9 @@
 
 :class:`ReviewIndex` reads only the small columns of the shards (never a mesh) and the rejects
 table, so it answers the first page of a large dataset without loading its meshes. Items are
-numbered kept rows first (shard order), then the filter rejects (rejects-table order); an item's
-number is the only handle the page has on it. The grid's order puts first the decisions worth
+numbered the filter rejects first (rejects-table order), then the kept rows (shard order), so
+that the shards can be read in the background while the page already shows what is read; an
+item's number is the only handle the page has on it. The grid's order puts first the decisions worth
 most: rows whose ``quality`` is nearest the dataset's ``[filters] min_quality``, then by reason.
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -19,8 +21,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from ..dataset import DatasetError, load_manifest, read_rejects
-from ..ingest.config import FilterConfig
+from ..dataset import REJECTS, DatasetError, load_manifest, remake_hint
 
 #: the reject stage whose rows still have a mesh to look at (its file loaded and measured)
 REVIEWED_STAGES = ("filter", "review")
@@ -69,7 +70,7 @@ class ReviewIndex:
     Attributes
     ----------
     n : int
-        Items: kept rows, then filter rejects.
+        Items: filter rejects, then kept rows (grows while :meth:`read_shards` runs).
     shard, row : (n,) int32
         Where a kept item's mesh is (index into :attr:`shards`, row in it); -1 for rejects.
     source, sha256, reason, detail, folder, uid : list of str, (n,)
@@ -85,7 +86,7 @@ class ReviewIndex:
         Item ids in the grid's order.
     """
 
-    def __init__(self, dataset: str | os.PathLike, threads: int = 4):
+    def __init__(self, dataset: str | os.PathLike, wait: bool = True, threads: int = 4):
         self.path = Path(dataset)
         self.manifest = load_manifest(self.path)
         self.kind = self.manifest.get("kind", "meshes")
@@ -96,30 +97,66 @@ class ReviewIndex:
         self.meshes_manifest = meshes
         self.inputs = list(meshes.get("inputs") or [])
         filters = (meshes.get("config") or {}).get("filters") or {}
-        self.threshold = float(filters.get("min_quality", FilterConfig().min_quality))
+        if "min_quality" in filters:
+            self.threshold = float(filters["min_quality"])
+        else:  # a dataset made without the key: the preset's default
+            from ..ingest.config import FilterConfig  # late: ingest imports trimesh
+
+            self.threshold = FilterConfig().min_quality
         self.shards = [self.path / s["path"] for s in self.manifest["shards"]]
-        kept = self._kept(threads)
-        rej = self._rejects()
-        self.n = len(kept["source"]) + len(rej["source"])
-        cat = {k: _cat(kept[k], rej[k]) for k in kept}
-        self.shard, self.row = cat["shard"].astype(np.int32), cat["row"].astype(np.int32)
-        self.source, self.sha256, self.uid = cat["source"], cat["sha256"], cat["uid"]
-        self.reason, self.detail = cat["reason"], cat["detail"]
-        self.root = cat["root"].astype(np.int32)
-        self.faces, self.vertices = cat["faces"], cat["vertices"]
-        self.tokens, self.quality = cat["tokens"], cat["quality"]
-        self.review = cat["review"]
-        names = [Path(p).name or p for p in self.inputs] or ["input"]
-        self.folder = [_folder(s, names[r] if r < len(names) else "input")
-                       for s, r in zip(self.source, self.root.tolist())]  # fmt: skip
-        self.order = self._order()
-        self.reasons = sorted(set(self.reason))
-        self.folders = sorted(set(self.folder))
-        self._reason_codes = _codes(self.reason, self.reasons)
-        self._folder_codes = _codes(self.folder, self.folders)
+        self.shards_read = 0
+        self.lock = threading.RLock()
+        self.on_grow: list = []  # called with (old n, new n) after items are added
+        self._roots = [Path(p).name or p for p in self.inputs] or ["input"]
+        self._cols: dict = {}
+        self._add(self._rejects())
+        if wait:
+            self.read_shards(threads)
+
+    @property
+    def complete(self) -> bool:
+        """Whether every shard has been read (:meth:`read_shards`)."""
+        return self.shards_read == len(self.shards)
+
+    def read_shards(self, threads: int = 4, first: int = 64) -> None:
+        """Read the shards' small columns, adding their rows in chunks of ``first`` shards,
+        then twice as many each time: a page asked for meanwhile sees what is read so far."""
+        chunk = first
+        while self.shards_read < len(self.shards):
+            stop = min(len(self.shards), self.shards_read + chunk)
+            self._add(self._kept(range(self.shards_read, stop), threads))
+            self.shards_read = stop
+            chunk *= 2
+
+    def _add(self, part: dict) -> None:
+        """Append items (ids of earlier items stay) and redo the order and the filters' codes."""
+        part["folder"] = [_folder(s, self._roots[r] if r < len(self._roots) else "input")
+                          for s, r in zip(part["source"], part["root"].tolist())]  # fmt: skip
+        cols = {k: _cat(self._cols[k], v) for k, v in part.items()} if self._cols else part
+        order = _order(cols, self.threshold)
+        reasons, folders = sorted(set(cols["reason"])), sorted(set(cols["folder"]))
+        reason_codes, folder_codes = (
+            _codes(cols["reason"], reasons),
+            _codes(cols["folder"], folders),
+        )
+        with self.lock:
+            old = getattr(self, "n", 0)
+            self._cols = cols
+            self.n = len(cols["source"])
+            self.shard, self.row = cols["shard"].astype(np.int32), cols["row"].astype(np.int32)
+            self.source, self.sha256, self.uid = cols["source"], cols["sha256"], cols["uid"]
+            self.reason, self.detail, self.folder = cols["reason"], cols["detail"], cols["folder"]
+            self.root = cols["root"].astype(np.int32)
+            self.faces, self.vertices = cols["faces"], cols["vertices"]
+            self.tokens, self.quality = cols["tokens"], cols["quality"]
+            self.review = cols["review"]
+            self.order, self.reasons, self.folders = order, reasons, folders
+            self._reason_codes, self._folder_codes = reason_codes, folder_codes
+            for fn in self.on_grow:
+                fn(old, self.n)
 
     # ------------------------------------------------------------------ reading
-    def _kept(self, threads: int) -> dict:
+    def _kept(self, shards: range, threads: int) -> dict:
         wanted = _KEPT_COLUMNS + (_TRAIN_COLUMNS if self.kind == "train" else _MESHES_COLUMNS)
 
         def read(i: int) -> pa.Table:
@@ -135,7 +172,7 @@ class ReviewIndex:
             return t.select([c for c, _, _ in wanted])
 
         with ThreadPoolExecutor(max(1, threads)) as pool:  # pyarrow reads without the GIL
-            tables = list(pool.map(read, range(len(self.shards))))
+            tables = list(pool.map(read, shards))
         counts = [t.num_rows for t in tables]
         n = sum(counts)
         t = (
@@ -147,7 +184,7 @@ class ReviewIndex:
         ints = lambda c: t.column(c).cast(pa.int64()).fill_null(0).to_numpy()  # noqa: E731
         sha = self._train_sha256(col("uid")) if self.kind == "train" else col("file_sha256")
         return {
-            "shard": np.repeat(np.arange(len(tables)), counts),
+            "shard": np.repeat(np.arange(shards.start, shards.stop), counts),
             "row": np.concatenate([np.arange(c) for c in counts]) if n else np.zeros(0),
             "source": col("source"),
             "uid": col("uid"),
@@ -171,10 +208,15 @@ class ReviewIndex:
         return [by_uid.get(u, "") for u in uids]
 
     def _rejects(self) -> dict:
-        try:
-            t = read_rejects(self.meshes_path)
+        p = self.meshes_path / REJECTS
+        try:  # ParquetFile, not read_rejects' read_table: that imports pyarrow.dataset (slow)
+            t = pq.ParquetFile(p).read()
         except FileNotFoundError:
             t = None
+        except (OSError, pa.ArrowException) as exc:
+            raise DatasetError(
+                f"{p}: damaged ({exc}); {remake_hint(self.meshes_manifest)}"
+            ) from None
         if t is not None:
             t = t.filter(pc.is_in(t.column("stage"), pa.array(REVIEWED_STAGES)))
         n = 0 if t is None else t.num_rows
@@ -203,14 +245,6 @@ class ReviewIndex:
         }
 
     # ------------------------------------------------------------------ order and pages
-    def _order(self) -> np.ndarray:
-        """Nearest the threshold first (unmeasured last), then by reason, then by source."""
-        dist = np.abs(self.quality - self.threshold)
-        dist = np.where(np.isnan(dist), np.inf, dist)
-        reason = _codes(self.reason, sorted(set(self.reason)))
-        source = np.unique(np.asarray(self.source, dtype=object), return_inverse=True)[1]
-        return np.lexsort((source, reason, dist))
-
     def select(
         self,
         reasons: list[str] | None = None,
@@ -227,6 +261,10 @@ class ReviewIndex:
         item is outside any range); ``status``: ``all``, ``undecided`` or ``decided``, read
         from ``decided`` ((n,) int8, 0 for no decision).
         """
+        with self.lock:
+            return self._select(reasons, folder, score_min, score_max, decided, status)
+
+    def _select(self, reasons, folder, score_min, score_max, decided, status) -> np.ndarray:
         mask = np.ones(self.n, dtype=bool)
         if reasons:
             want = [self.reasons.index(r) for r in reasons if r in self.reasons]
@@ -267,6 +305,15 @@ class ReviewIndex:
         root = self.inputs[r]
         folder = root if os.path.isdir(root) else os.path.dirname(root)
         return os.path.join(folder, self.source[i]), folder
+
+
+def _order(cols: dict, threshold: float) -> np.ndarray:
+    """Nearest the threshold first (unmeasured last), then by reason, then by source."""
+    dist = np.abs(cols["quality"] - threshold)
+    dist = np.where(np.isnan(dist), np.inf, dist)
+    reason = _codes(cols["reason"], sorted(set(cols["reason"])))
+    source = np.unique(np.asarray(cols["source"], dtype=object), return_inverse=True)[1]
+    return np.lexsort((source, reason, dist))
 
 
 def _cat(a, b):

@@ -77,26 +77,43 @@ class ReviewServer(ThreadingHTTPServer):
 
     def __init__(self, dataset, host: str = "127.0.0.1", port: int = 8765, token=None,
                  decisions=None):  # fmt: skip
-        self.index = ReviewIndex(dataset)
+        self.index = ReviewIndex(dataset, wait=False)  # the shards are read in the background
         self.store = MeshStore(self.index)
         self.log = DecisionLog(decisions or Path(dataset) / DECISIONS_FILE)
         self.token = token or secrets.token_urlsafe(24)
         self.assets = {name: asset_text(name) for name in ASSETS}
         self.page = asset_text("index.html")
-        self._lock = threading.Lock()
+        self.error = ""
         self._by_sha: dict[str, list[int]] = {}
-        for i, sha in enumerate(self.index.sha256):
-            if sha:
-                self._by_sha.setdefault(sha, []).append(i)
-        self.decided = np.zeros(self.index.n, dtype=np.int8)  # 0 none, 1 keep, 2 reject
+        self.decided = np.zeros(0, dtype=np.int8)  # per item: 0 none, 1 keep, 2 reject
         self.notes: dict[int, str] = {}
-        for sha, d in self.log.current().items():
-            self._mark(sha, d["decision"], d.get("note", ""))
+        self.index.on_grow.append(self._grow)
+        self._grow(0, self.index.n)
         super().__init__((host, port), Handler)
         self.host, self.port = self.server_address[0], self.server_address[1]
         names = {host, "127.0.0.1", "localhost"} | ({"[::1]"} if host in ("::1", "::") else set())
         self.hosts = {f"{h}:{self.port}" for h in names}
         self.origins = {f"http://{h}" for h in self.hosts}
+        self.reader = threading.Thread(target=self._read_shards, daemon=True)
+        self.reader.start()
+
+    def _read_shards(self) -> None:
+        try:
+            self.index.read_shards()
+        except Exception as exc:  # a damaged shard: the page says so, the rest still works
+            self.error = str(exc)
+
+    def _grow(self, old: int, new: int) -> None:
+        """Items ``old..new`` were added to the index (under its lock): their decisions."""
+        self.decided = np.concatenate([self.decided, np.zeros(new - old, np.int8)])
+        current = self.log.current()
+        for i in range(old, new):
+            sha = self.index.sha256[i]
+            if sha:
+                self._by_sha.setdefault(sha, []).append(i)
+                if sha in current:
+                    self.decided[i] = _CODES[current[sha]["decision"]]
+                    self.notes[i] = current[sha].get("note", "")
 
     @property
     def url(self) -> str:
@@ -116,7 +133,7 @@ class ReviewServer(ThreadingHTTPServer):
         sha = self.index.sha256[i]
         if not sha:
             raise ValueError("this item has no file sha256 to decide by")
-        with self._lock:
+        with self.index.lock:
             line = self.log.append(sha, self.index.source[i], decision, note)
             self._mark(sha, decision, note)
         return line
@@ -128,6 +145,10 @@ class ReviewServer(ThreadingHTTPServer):
 
     def page_json(self, q: dict) -> dict:
         """One page of the grid: the filtered items in order, from ``offset``, ``limit`` of them."""
+        with self.index.lock:  # the background reader adds items: one view of them
+            return self._page_json(q)
+
+    def _page_json(self, q: dict) -> dict:
         ix = self.index
         reasons = [r for r in q.get("reason", "").split(",") if r]
         ids = ix.select(reasons, q.get("folder") or None, _num(q.get("min")), _num(q.get("max")),
@@ -142,11 +163,19 @@ class ReviewServer(ThreadingHTTPServer):
             it["note"] = self.notes.get(i, "")
             items.append(it)
         return {"total": int(len(ids)), "offset": offset, "items": items,
-                "counts": self.counts(ids), "all": self.counts()}  # fmt: skip
+                "counts": self.counts(ids), "all": self.counts(), **self.progress()}  # fmt: skip
+
+    def progress(self) -> dict:
+        """How much of the dataset is read: ``{"complete", "shards_read", "shards", "error"}``."""
+        ix = self.index
+        return {"complete": ix.complete, "shards_read": ix.shards_read,
+                "shards": len(ix.shards), "error": self.error}  # fmt: skip
 
     def meta_json(self) -> dict:
         ix = self.index
-        reasons = {r: ix.reason.count(r) for r in ix.reasons}
+        with ix.lock:
+            reasons = dict(zip(*np.unique(np.asarray(ix.reason, dtype=object), return_counts=True)))
+        reasons = {str(k): int(v) for k, v in reasons.items()}
         return {
             "dataset": str(ix.path),
             "kind": ix.kind,
@@ -156,6 +185,7 @@ class ReviewServer(ThreadingHTTPServer):
             "folders": ix.folders,
             "decisions": str(self.log.path),
             "all": self.counts(),
+            **self.progress(),
         }
 
     def server_close(self) -> None:

@@ -217,19 +217,43 @@
   $("close").addEventListener("click", closeViewer);
   window.addEventListener("resize", () => viewer.draw());
 
-  api("/api/meta").then((r) => r.json()).then((m) => {
-    $("dataset").textContent = `${m.dataset} · ${m.items} meshes · threshold ${m.threshold}`;
-    for (const [reason, n] of Object.entries(m.reasons)) {
+  // the filters' choices, kept as they are while the options are rebuilt
+  function options(id, values, label) {
+    const sel = $(id), keep = sel.value;
+    while (sel.options.length > 1) sel.remove(1);
+    for (const v of values) {
       const o = document.createElement("option");
-      o.value = reason; o.textContent = `${reason} (${n})`;
-      $("f-reason").appendChild(o);
+      o.value = v; o.textContent = label(v);
+      sel.appendChild(o);
     }
-    for (const f of m.folders) {
-      const o = document.createElement("option");
-      o.value = f; o.textContent = f;
-      $("f-folder").appendChild(o);
-    }
+    sel.value = values.includes(keep) ? keep : "";
+  }
+
+  function applyMeta(m) {
+    const reading = m.complete ? "" : ` · reading the dataset: ${m.shards_read} of ${m.shards} shards`;
+    $("dataset").textContent = `${m.dataset} · ${m.items} meshes · threshold ${m.threshold}${reading}`;
+    $("dataset").dataset.complete = String(m.complete);
+    options("f-reason", Object.keys(m.reasons), (r) => `${r} (${m.reasons[r]})`);
+    options("f-folder", m.folders, (f) => f);
     showCounts(m.all);
+    if (m.error) showError(m.error);
+  }
+
+  // while the server still reads the shards, the grid shows what is read; once all is read
+  // it is shown again in the full order
+  function watchProgress() {
+    setTimeout(() => {
+      api("/api/meta").then((r) => r.json()).then((m) => {
+        applyMeta(m);
+        if (m.complete) return load(state.sel);
+        watchProgress();
+      }).catch(showError);
+    }, 1000);
+  }
+
+  api("/api/meta").then((r) => r.json()).then((m) => {
+    applyMeta(m);
+    if (!m.complete) watchProgress();
     return load(0);
   }).catch(showError);
 })();
