@@ -414,10 +414,16 @@ def measure(
 
 
 def add_quality(
-    m: dict, vertices: np.ndarray, faces: np.ndarray, impl: str = "auto", score: bool = True
+    m: dict,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    impl: str = "auto",
+    score: bool = True,
+    model: str = "",
 ) -> dict:
-    """Add bptdata.quality's measures and the ``quality`` score to ``m`` (measure()'s dict)."""
+    """Add bptdata.quality's measures and the ``quality`` score to ``m`` (measure()'s dict);
+    ``model``: the quality model file (default: the shipped one)."""
     m.update(measure_quality(vertices, faces, impl))
     nf = len(faces)
-    m["quality"] = quality_score({**m, "num_faces": nf}) if score and nf else math.nan
+    m["quality"] = quality_score({**m, "num_faces": nf}, model) if score and nf else math.nan
     return m

@@ -89,18 +89,25 @@ def score_features(x: np.ndarray, model: dict) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-np.clip(logit, -60.0, 60.0)))
 
 
-@lru_cache(maxsize=1)
-def load_model() -> dict:
-    """The shipped model; its feature list must be this module's (a stale file is an error)."""
-    model = json.loads(MODEL_PATH.read_text())
-    if model["features"] != FEATURES:
-        raise ValueError(f"{MODEL_PATH}: fitted on other features; rerun scripts/fit_quality.py")
+@lru_cache(maxsize=4)
+def load_model(path: str = "") -> dict:
+    """The shipped model, or the one in ``path`` (``[filters] quality_model``, written by
+    ``scripts/fit_quality.py --out``); its feature list must be this module's (a stale file is
+    an error)."""
+    where = path or MODEL_PATH
+    try:
+        model = json.loads(where.read_text() if not path else open(path).read())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{where}: cannot read the quality model ({exc})") from None
+    if model.get("features") != FEATURES:
+        raise ValueError(f"{where}: fitted on other features; rerun scripts/fit_quality.py")
     return model
 
 
-def quality_score(m: dict) -> float:
-    """0..1, higher is more artist-like, from one mesh's metrics (:func:`features`)."""
-    return float(score_features(np.array(features(m)), load_model())[0])
+def quality_score(m: dict, model: str = "") -> float:
+    """0..1, higher is more artist-like, from one mesh's metrics (:func:`features`);
+    ``model``: a model file's path (default: the shipped model)."""
+    return float(score_features(np.array(features(m)), load_model(model))[0])
 
 
 def explain(m: dict, top: int = 3, model: dict | None = None) -> str:

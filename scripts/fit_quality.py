@@ -11,7 +11,15 @@ file's remeshes, with the marching-cubes remesh of the same file in the corpus.
 Prints per-source and per-face-count tables of the held-out predictions, then fits on all of it
 and writes the coefficients. Deterministic (seeded; one process).
 
+With ``--decisions DATASET/review.jsonl`` (``bptdata review``'s decisions) the curator's meshes
+join the data: each decided file is found through the dataset (by its sha256), measured the same
+way, labelled 1 (keep) or 0 (reject), grouped by its folder, and given ``--decision-share`` of
+the total weight. The script then prints the held-out tables again with them, and the decided
+meshes' side of the threshold under the shipped model and held out after; ``--out FILE`` writes
+the refitted model where a pipeline TOML names it (``[filters] quality_model = "FILE"``).
+
 Usage: python scripts/fit_quality.py [--corpus ../shared/corpus] [--cache FILE] [--write]
+       python scripts/fit_quality.py --cache FILE --decisions DATASET/review.jsonl --out model.json
 """
 
 from __future__ import annotations
@@ -239,7 +247,7 @@ def weights(rows) -> np.ndarray:
     return w * len(rows)
 
 
-def loso(rows, x, y):
+def loso(rows, x, y, weigh=weights):
     """Held-out scores: each source's rows scored by a model fitted without that source."""
     groups = np.array([r["group"] for r in rows])
     out = np.zeros(len(rows))
@@ -247,9 +255,76 @@ def loso(rows, x, y):
     for g in sorted(set(groups)):
         held = groups == g
         train = [r for r, h in zip(rows, held) if not h]
-        models[g] = fit(x[~held], y[~held], weights(train))
+        models[g] = fit(x[~held], y[~held], weigh(train))
         out[held] = score_features(x[held], models[g])
     return out, models
+
+
+def decided_rows(decisions: Path, dataset: Path) -> list[dict]:
+    """The files a curator decided on, measured as the corpus files are: label 1 keep, 0 reject;
+    group ``review:<folder>`` (a folder's files are held out together)."""
+    import hashlib
+
+    from bptdata.review import ReviewIndex, read_decisions
+
+    index = ReviewIndex(dataset)
+    by_sha = {sha: i for i, sha in enumerate(index.sha256) if sha}
+    rows = []
+    for sha, (decision, _) in sorted(read_decisions(decisions).items()):
+        i = by_sha.get(sha)
+        where = index.input_path(i) if i is not None else None
+        if where is None:
+            print(f"  {sha[:12]}: not in {dataset}; left out", file=sys.stderr)
+            continue
+        path = Path(where[0])
+        if not path.is_file() or hashlib.sha256(path.read_bytes()).hexdigest() != sha:
+            print(f"  {path}: gone or changed since it was decided; left out", file=sys.stderr)
+            continue
+        raw = load_mesh(path)
+        m = quantized_row(raw.vertices, raw.faces)
+        folder = str(Path(index.source[i]).parent)
+        label = 1 if decision == "keep" else 0
+        if m is not None:
+            rows.append({**m, "label": label, "group": f"review:{folder}", "kind": "review",
+                         "target": -1, "name": index.source[i]})  # fmt: skip
+    return rows
+
+
+def weights_with_decisions(share: float):
+    """:func:`weights` for the corpus rows, scaled to 1 - ``share``; the decided rows split
+    ``share`` of the total weight equally."""
+
+    def weigh(rows) -> np.ndarray:
+        mine = np.array([r["kind"] == "review" for r in rows])
+        w = np.zeros(len(rows))
+        if (~mine).any():
+            w[~mine] = weights([r for r, m in zip(rows, mine) if not m]) / (~mine).sum()
+            w[~mine] *= 1 - share if mine.any() else 1.0
+        if mine.any():
+            w[mine] = share / mine.sum()
+        return w * len(rows)
+
+    return weigh
+
+
+def decided_table(rows, shipped, held_out, threshold) -> None:
+    """Per folder of decided meshes: the share on the curator's side of the threshold."""
+    by = defaultdict(list)
+    for i, r in enumerate(rows):
+        by[(r["label"], r["group"])].append(i)
+    print(f"\ndecided meshes: share on the curator's side of {threshold} (keep: >=, reject: <)")
+    print(f"{'folder':44s} {'n':>4s} {'shipped':>8s} {'held out':>9s}")
+    right = lambda s, ix, lab: (s[ix] >= threshold) if lab else (s[ix] < threshold)  # noqa: E731
+    for (lab, g), ix in sorted(by.items()):
+        name = ("keep   " if lab else "reject ") + g
+        print(f"{name[:44]:44s} {len(ix):4d} {_share(right(shipped, ix, lab)):>8s} "
+              f"{_share(right(held_out, ix, lab)):>9s}")  # fmt: skip
+    ix = list(range(len(rows)))
+    lab = np.array([r["label"] for r in rows]) == 1
+    both = lambda s: np.where(lab, s >= threshold, s < threshold)  # noqa: E731
+    print(
+        f"{'all decided':44s} {len(ix):4d} {_share(both(shipped)):>8s} {_share(both(held_out)):>9s}"
+    )
 
 
 def _share(ks) -> str:
@@ -308,6 +383,11 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", type=Path, help="read/write the measured samples here (JSON)")
     ap.add_argument("--threshold", type=float, default=FilterConfig().min_quality)
     ap.add_argument("--write", action="store_true", help="write bptdata/quality_model.json")
+    ap.add_argument("--decisions", type=Path, help="a curator's decisions (bptdata review)")
+    ap.add_argument("--dataset", type=Path, help="the dataset decided on [the decisions' folder]")
+    ap.add_argument("--decision-share", type=float, default=0.25,
+                    help="the decided meshes' share of the total weight")  # fmt: skip
+    ap.add_argument("--out", type=Path, help="write the fitted model here (for a pipeline TOML)")
     args = ap.parse_args(argv)
     if args.cache and args.cache.exists():
         rows = json.loads(args.cache.read_text())
@@ -319,19 +399,42 @@ def main(argv=None) -> int:
     y = np.array([r["label"] for r in rows], dtype=np.float64)
     print(f"{len(rows)} samples: {int(y.sum())} artist, {int(len(y) - y.sum())} poor")
     held_out, models = loso(rows, x, y)
+    weigh = weights
+    if args.decisions:
+        print("\n=== before: the corpus alone ===")
     tables(rows, held_out, args.threshold, models)
-    model = fit(x, y, weights(rows))
+    if args.decisions:
+        mine = decided_rows(args.decisions, args.dataset or args.decisions.parent)
+        if not mine:
+            print(f"{args.decisions}: no decided mesh could be measured", file=sys.stderr)
+            return 1
+        weigh = weights_with_decisions(args.decision_share)
+        n = len(rows)
+        rows = rows + mine
+        x = matrix(rows)
+        y = np.array([r["label"] for r in rows], dtype=np.float64)
+        print(f"\n=== after: with {len(mine)} decided meshes ({args.decisions}) ===")
+        held_out, models = loso(rows, x, y, weigh)
+        tables(rows[:n], held_out[:n], args.threshold, {g: models[g] for g in models})
+        shipped = score_features(x[n:], json.loads(MODEL_PATH.read_text()))
+        decided_table(rows[n:], shipped, held_out[n:], args.threshold)
+    model = fit(x, y, weigh(rows))
     terms = np.abs(np.array(model["w1"])) + np.bincount(
         np.triu_indices(len(FEATURES))[0], np.abs(model["w2"]), len(FEATURES)
     )
     print("\n|weights| per input, its own and its products' (all data):")
     for name, t in zip(FEATURES, terms):
         print(f"  {name:24s} {t:7.3f}")
+    model["threshold"] = args.threshold
+    model["fitted_by"] = "scripts/fit_quality.py" + (
+        f" --decisions {args.decisions}" if args.decisions else ""
+    )
     if args.write:
-        model["threshold"] = args.threshold
-        model["fitted_by"] = "scripts/fit_quality.py"
         MODEL_PATH.write_text(json.dumps(model, indent=1) + "\n")
         print(f"wrote {MODEL_PATH}")
+    if args.out:
+        args.out.write_text(json.dumps(model, indent=1) + "\n")
+        print(f"wrote {args.out} (name it in a pipeline TOML: [filters] quality_model = ...)")
     return 0 if all(math.isfinite(t) for t in model["w1"] + model["w2"]) else 1
 
 

@@ -113,6 +113,9 @@ class FilterConfig:
     overtessellated_max_edge_cv: float = 0.65
     quality_min_faces: int = 250
     min_quality: float = 0.5
+    # the quality model's file ("": the shipped one); scripts/fit_quality.py --out writes one
+    quality_model: str = ""
+    quality_model_sha256: str = ""  # filled when read: a resume compares the model's bytes
 
 
 @dataclass(frozen=True)
@@ -210,14 +213,43 @@ def _check_range(path: Path, section: str, key: str, value) -> None:
         raise PipelineError(f"{path}: [{section}] {key} must be {want}, not {value}")
 
 
+#: keys bptdata fills when it reads the file a key names; a TOML cannot set them
+_FILLED = {("review", "decisions"), ("filters", "quality_model_sha256")}
+
+
+def with_quality_model(
+    cfg: Pipeline, path: str | os.PathLike, where: str | os.PathLike | None = None
+) -> Pipeline:
+    """``cfg`` scoring with the quality model in ``path`` (its sha256 recorded).
+
+    Raises
+    ------
+    PipelineError
+        When the file cannot be read or was fitted on other features.
+    """
+    import hashlib
+
+    from ..quality_model import load_model  # late: numpy, only where a model is named
+
+    try:
+        load_model(os.fspath(path))
+        digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except (OSError, ValueError) as exc:
+        prefix = f"{where}: [filters] quality_model: " if where else ""
+        raise PipelineError(prefix + str(exc)) from None
+    filters = dataclasses.replace(cfg.filters, quality_model=os.fspath(path),
+                                  quality_model_sha256=digest)  # fmt: skip
+    return dataclasses.replace(cfg, filters=filters)
+
+
 def _coerce(path: Path, section: str, cls, values: dict):
     fields = {f.name: f for f in dataclasses.fields(cls)}
     out = {}
     for key, value in values.items():
-        if key not in fields or (section, key) == ("review", "decisions"):
+        if key not in fields or (section, key) in _FILLED:
             raise PipelineError(
                 f"{path}: unknown key [{section}] {key}; known: "
-                + ", ".join(f for f in fields if (section, f) != ("review", "decisions"))
+                + ", ".join(f for f in fields if (section, f) not in _FILLED)
             )
         default = getattr(cls(), key)
         if isinstance(default, tuple):
@@ -265,6 +297,8 @@ def load_pipeline(name_or_path: str | os.PathLike = "default") -> Pipeline:
             raise PipelineError(f"{path}: [{section}] must be a table")
         parts[section] = _coerce(path, section, _SECTIONS[section], values)
     cfg = Pipeline(name=str(name), **parts)
+    if cfg.filters.quality_model:  # a TOML's relative path is relative to the TOML file
+        cfg = with_quality_model(cfg, path.parent / cfg.filters.quality_model, where=path)
     if cfg.review.overrides:  # read now: the run applies what the file holds when it starts
         from .overrides import with_overrides
 

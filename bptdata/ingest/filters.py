@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-from ..quality_model import explain
+from ..quality_model import explain, load_model
 from .config import FilterConfig
 
 
@@ -137,7 +137,7 @@ def apply_filters(metrics: dict, cfg: FilterConfig, add_quality=None) -> tuple[s
                 f"{k}={_fmt(metrics[k])} ({th}={_fmt(getattr(cfg, th))})" for k, th in shown
             )
             if name in EXPLAIN:
-                detail += "; lowest: " + EXPLAIN[name](metrics)
+                detail += "; lowest: " + EXPLAIN[name](metrics, model=load_model(cfg.quality_model))
             return reason, detail
     if pending is not None:
         pending()

@@ -148,7 +148,8 @@ def process_file(path: str, cfg: Pipeline, root: str | None = None, timer=None):
     m["num_faces"] = len(q.faces)
     try:
         with step("filter"):  # the quality measures too, where a rule or the kept row needs them
-            measure_quality = lambda: add_quality(m, q.vertices, q.faces)  # noqa: E731
+            model = cfg.filters.quality_model
+            measure_quality = lambda: add_quality(m, q.vertices, q.faces, model=model)  # noqa: E731
             verdict = apply_filters(m, cfg.filters, measure_quality)
             outcome = apply_review(verdict, file_sha256, m, cfg.review, measure_quality)
     except MemoryError:
