@@ -130,3 +130,16 @@ def test_binds_loopback_by_default(dataset):
         assert s.url.startswith("http://127.0.0.1:") and s.token in s.url
     finally:
         s.server_close()
+
+
+def test_a_training_dataset_is_reviewed_through_its_meshes_dataset(reviewed, tmp_path):
+    from bptdata.tokenize import tokenize_dataset
+
+    meshes = reviewed[1]
+    train = tmp_path / "train"
+    tokenize_dataset(meshes, train, max_len=0, num_points=256)
+    ix, mx = ReviewIndex(train), ReviewIndex(meshes)
+    assert ix.kind == "train" and ix.reasons == mx.reasons  # the meshes dataset's rejects too
+    kept = [i for i in range(ix.n) if ix.reason[i] == "kept"]
+    sha = dict(zip(mx.source, mx.sha256))
+    assert all(ix.tokens[i] > 0 and ix.sha256[i] == sha[ix.source[i]] for i in kept)
