@@ -93,7 +93,10 @@ def test_review_in_a_browser_then_ingest_the_decisions(server, browser_page, rev
     page.keyboard.press("Escape")
     assert page.locator("#viewer").is_hidden()
 
-    # keep the first scan (the filters rejected it) with the keyboard
+    # keep the first scan (the filters rejected it) with the keyboard, with a note
+    page.keyboard.press("c")
+    page.keyboard.type("an artist's sculpt")
+    page.keyboard.press("Enter")
     page.keyboard.press("k")
     page.wait_for_selector(f'.card.keep[data-id="{scans[0][0]}"]')
 
@@ -125,7 +128,7 @@ def test_review_in_a_browser_then_ingest_the_decisions(server, browser_page, rev
     ix = server.index
     decisions = read_decisions(server.log.path)
     assert decisions == {
-        ix.sha256[scans[0][0]]: ("keep", ""),
+        ix.sha256[scans[0][0]]: ("keep", "an artist's sculpt"),
         ix.sha256[artist[0][0]]: ("reject", ""),
     }
     corpus = reviewed[0]

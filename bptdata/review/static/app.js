@@ -54,6 +54,7 @@
     r.textContent = reject ? "rejected: " + it.reason : (it.overrode ? "kept over " + it.overrode : "kept");
     r.classList.toggle("kept", !reject);
     el.querySelector(".detail").textContent = it.detail;
+    if (it.note) el.title = "note: " + it.note;
     el.addEventListener("click", () => { select(k); openViewer(); });
     return el;
   }
@@ -131,10 +132,12 @@
   let sending = Promise.resolve();
   function decide(it, decision, record) {
     if (record) state.history.push([it, it.decision || "clear"]);
+    const note = record ? $("note").value : "";
+    if (record) $("note").value = "";
     const send = () => api("/api/decide", {
       method: "POST",
       headers: { "Content-Type": "application/json" },
-      body: JSON.stringify({ id: it.id, decision: decision, note: "" }),
+      body: JSON.stringify({ id: it.id, decision: decision, note: note }),
     }).then((r) => r.json()).then((j) => {
       it.decision = decision === "clear" ? "" : decision;
       const el = $("grid").querySelector(`.card[data-id="${it.id}"]`);
@@ -203,12 +206,20 @@
       r: () => decideSelected("reject"), u: undo,
       n: () => move(1), ArrowRight: () => move(1), p: () => move(-1), ArrowLeft: () => move(-1),
       Enter: openViewer, v: openViewer, w: toggleWire, Escape: closeViewer,
+      c: () => $("note").focus(),
     };
     const fn = keys[e.key];
     if (fn) { e.preventDefault(); fn(); }
   });
-  $("filters").addEventListener("change", () => { state.offset = 0; load(0); });
+  $("filters").addEventListener("change", (e) => {
+    if (e.target.id === "note") return;
+    state.offset = 0;
+    load(0);
+  });
   $("filters").addEventListener("submit", (e) => e.preventDefault());
+  $("note").addEventListener("keydown", (e) => {
+    if (e.key === "Enter" || e.key === "Escape") { e.preventDefault(); $("note").blur(); }
+  });
   $("prev").addEventListener("click", () => { state.offset = Math.max(0, state.offset - state.limit); load(0); });
   $("next").addEventListener("click", () => {
     if (state.offset + state.limit < state.total) { state.offset += state.limit; load(0); }
