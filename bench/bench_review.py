@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -53,18 +54,19 @@ MEASURE = textwrap.dedent(
         return body
     page = json.loads(get("/api/page?limit=60"))
     t3 = time.perf_counter()
+    cpu = time.process_time()  # this process's CPU seconds to the first page (the host's load aside)
     kinds = [it["reason"] for it in page["items"][:24]]
     for it in page["items"][:24]:
         get(f"/api/thumb/{it['id']}")
     t4 = time.perf_counter()
-    while not json.loads(get("/api/meta"))["complete"]:
+    while sys.argv[2] == "1" and not json.loads(get("/api/meta"))["complete"]:
         time.sleep(0.05)
     t5 = time.perf_counter()
     page2 = json.loads(get("/api/page?limit=60"))
     t6 = time.perf_counter()
     s.shutdown(); s.server_close()
     print(json.dumps({"items": s.index.n, "import": t1 - t0, "start": t2 - t1,
-                      "first_page": t3 - t0, "read_at_first": page["shards_read"],
+                      "first_page": t3 - t0, "cpu": cpu, "read_at_first": page["shards_read"],
                       "thumbs24": t4 - t3, "rejects_in_24": sum(k != "kept" for k in kinds),
                       "all_read": t5 - t0, "full_page": t6 - t5}))
     """
@@ -123,9 +125,9 @@ def synthesize(out: Path, inputs: Path, rows: int, seed: int = 0) -> None:
     finalize(out, {"kind": "meshes", "config": config, "inputs": [str(inputs)]}, units)
 
 
-def measure(dataset: Path) -> dict:
-    out = subprocess.run([sys.executable, "-c", MEASURE, str(dataset)], capture_output=True,
-                         text=True, check=True)  # fmt: skip
+def measure(dataset: Path, all_read: bool) -> dict:
+    out = subprocess.run([sys.executable, "-c", MEASURE, str(dataset), str(int(all_read))],
+                         capture_output=True, text=True, check=True)  # fmt: skip
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -146,15 +148,22 @@ def main(argv=None) -> int:
             )
         shards = len(json.loads((dataset / "manifest.json").read_text())["shards"])
         print(f"dataset: {args.rows} kept rows + filter rejects, {shards} shards")
-        print(f"{'start':7s} {'import':>7s} {'server':>7s} {'1st page':>9s} {'shards read':>12s} "
-              f"{'24 thumbs':>10s} {'rejects':>8s} {'all read':>9s} {'page then':>10s} {'items':>7s}")  # fmt: skip
+        with open("/proc/loadavg") as fh:
+            load = fh.read().split()[0]
+        print(f"host: {os.cpu_count()} CPUs, load average {load} at the start")
+        print(f"{'start':7s} {'import':>7s} {'server':>7s} {'1st page':>9s} {'its CPU':>8s} "
+              f"{'shards read':>12s} {'24 thumbs':>10s} {'rejects':>8s} {'all read':>9s} "
+              f"{'page then':>10s}")  # fmt: skip
+        items = 0
         for name in ("cold", "cached"):  # the second finds the 24 thumbnails made
-            r = measure(dataset)
+            r = measure(dataset, all_read=name == "cold")
+            items = max(items, r["items"])
+            done = f"{r['all_read']:8.2f}s {r['full_page']:9.3f}s" if name == "cold" else ""
             print(f"{name:7s} {r['import']:6.2f}s {r['start']:6.2f}s {r['first_page']:8.2f}s "
-                  f"{r['read_at_first']:5d}/{shards:<6d} {r['thumbs24']:9.2f}s "
-                  f"{r['rejects_in_24']:8d} {r['all_read']:8.2f}s {r['full_page']:9.3f}s "
-                  f"{r['items']:7d}")  # fmt: skip
-        print("1st page: from the process's start (imports included) to the first page's JSON;")
+                  f"{r['cpu']:7.2f}s {r['read_at_first']:5d}/{shards:<6d} {r['thumbs24']:9.2f}s "
+                  f"{r['rejects_in_24']:8d} {done}")  # fmt: skip
+        print(f"items: {items}; 1st page: from the process's start (imports included) to")
+        print("the first page's JSON; its CPU: that process's CPU seconds by then;")
         print("shards read: how many the page had seen then (the rest are read in the background);")
         print("24 thumbs: the first page's first 24 thumbnails (3 of 16 are rejects, loaded again")
         print("from their input files in a sandbox child); all read: process start to every shard")

@@ -76,6 +76,10 @@ section "Stats, --no-compare" \
     "The same without the comparison, on larger datasets: memory stays flat as the dataset grows." \
     bench/bench_stats.py --rows 10000 40000 80000 --no-compare
 
+section "Review server" \
+    "\`bptdata review\` on a synthesized 100,000-row meshes dataset (7,693 shards as ingest lays them out, tiny meshes, filter rejects with input files): a fresh process from its start to the first page's JSON, the first 24 thumbnails, and every shard read." \
+    bench/bench_review.py
+
 section "Training (CPU)" \
     "The tiny config on the CPU: the model step on a synthetic batch, and \`train()\` end to end on a small generated dataset, with and without augmentation." \
     bench/bench_train.py
