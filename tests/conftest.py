@@ -12,9 +12,15 @@ import pytest
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
 ROOT = Path(__file__).resolve().parent.parent
-SHARED = ROOT.parent / "shared"
+#: the real-mesh corpus, golden outputs and release fixtures beside the project; BPTDATA_SHARED
+#: points elsewhere (CI runs the suite a second time with it naming a missing folder, as a
+#: fresh clone has none)
+SHARED = Path(os.environ.get("BPTDATA_SHARED") or ROOT.parent / "shared")
 CORPUS = SHARED / "corpus"
 GOLDEN = SHARED / "golden"
+#: the small golden set the repository holds (tests/data/golden/README.md): source meshes and
+#: the authors' outputs side by side, so token exactness is checked without ../shared
+REPO_GOLDEN = ROOT / "tests" / "data" / "golden"
 
 
 def need_shared():
@@ -23,13 +29,23 @@ def need_shared():
         pytest.skip("../shared/corpus and ../shared/golden are absent: corpus tests skipped")
 
 
-def golden_paths() -> list[str]:
-    """Corpus-relative paths of every golden file (empty when ../shared is absent)."""
-    index = GOLDEN / "index.csv"
+def golden_paths(golden: Path = GOLDEN) -> list[str]:
+    """Corpus-relative paths of every file of a golden set (``GOLDEN``: empty when ../shared is
+    absent; ``REPO_GOLDEN``: the repository's own, whose sources sit beside the outputs)."""
+    index = golden / "index.csv"
     if not index.exists():
         return []
     with open(index, newline="") as fh:
         return [row["path"] for row in csv.DictReader(fh)]
+
+
+def golden_sets() -> list[tuple[str, Path, Path]]:
+    """(name, corpus root, golden root) of each golden set present: the repository's always,
+    ../shared's when it is there."""
+    sets = [("repo", REPO_GOLDEN, REPO_GOLDEN)]
+    if (GOLDEN / "index.csv").exists() and (CORPUS / "labels.csv").exists():
+        sets.append(("shared", CORPUS, GOLDEN))
+    return sets
 
 
 def corpus_labels() -> dict[str, str]:

@@ -160,7 +160,7 @@ def test_rows_are_valid_quantized_meshes(corpus_run):
 def test_reference_preset_equals_golden(reference_run):
     rows = {r["source"]: r for r in iter_records(reference_run, ["source", "vertices", "faces"])}
     paths = golden_paths()
-    assert len(paths) == 223
+    assert len(paths) == 223 and len(rows) == sum(k == "artist" for k in corpus_labels().values())
     for rel in paths:
         g = np.load(GOLDEN / f"{rel}.npz")
         r = rows[rel.removeprefix("artist/")]
