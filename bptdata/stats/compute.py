@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -119,18 +120,78 @@ def compute_stats(
     shards = shard_paths(root)
     if verify:
         _verify(root, manifest, limit)
-    warnings: list[str] = []
-    schema = pq.read_schema(shards[0]) if shards else None
-    kind = _input_kind(manifest, schema)
+    kind = _input_kind(manifest, pq.read_schema(shards[0]) if shards else None)
+    kw = {"compare": compare, "max_t": max_t, "reservoir": reservoir, "samples": samples}
+    kw.update(batch_rows=batch_rows, seed=seed)
+    st = ShardState(max_t, reservoir, samples)
+    for part in shard_states(_jobs(shards, manifest, kind, kw, limit), workers):
+        st.merge(part)
+    rej = _read_rejects(root / REJECTS, seed, reject_samples)
+    rows, mc = st.totals["rows"], manifest.get("counts", {})
+    warnings = [*st.warnings, *_warnings(st, rej, mc, limit, rows)]
+    distributions, pm, pm_ratio = _distributions(st)
+    tot_faces = st.totals["faces"]
+    return {
+        "dataset": str(root),
+        "kind": kind,
+        "manifest": {
+            "stage": manifest.get("stage"),
+            "version": manifest.get("version", manifest.get("bptdata_version")),
+            "inputs": manifest.get("inputs"),
+        },
+        "counts": {
+            "discovered": mc.get("discovered"),
+            "kept": mc.get("kept"),
+            "rejected": mc.get("rejected"),
+            "reasons": dict(mc.get("reasons", {})) or dict(sorted(rej.reasons.items())),
+            "rows_read": rows,
+            "rejects_read": rej.rows,
+            "by_stage": {s: dict(sorted(c.items())) for s, c in sorted(rej.stages.items())},
+        },
+        "totals": {
+            "faces": tot_faces,
+            "vertices": st.totals["vertices"],
+            "tokens": st.totals["tokens"],
+        },
+        "ratio": {
+            "total": st.totals["tokens"] / (9 * tot_faces) if tot_faces else None,
+            "per_mesh": distributions["ratio"],
+        },
+        "distributions": distributions,
+        "quality": _quality(st, manifest),
+        "token_limits": [
+            {
+                "label": label,
+                "limit": lim,
+                "meshes": int(st.within[label]),
+                "share": st.within[label] / rows if rows else None,
+            }
+            for label, lim in TOKEN_LIMITS.items()
+        ],
+        **_comparison(st, compare, max_t),
+        "scatter": {
+            "faces": pm[:, 0].astype(np.int64).tolist(),
+            "tokens": pm[:, 2].astype(np.int64).tolist(),
+            "ratio": pm_ratio.tolist(),
+        },
+        "samples": {
+            "kept": st.kept.values(),
+            "rejected": {r: s.values() for r, s in sorted(rej.samples.items())},
+        },
+        "config": {
+            "compare": compare,
+            "max_t": max_t,
+            "reservoir": reservoir,
+            "samples": samples,
+            "seed": seed,
+            "limit": limit,
+        },
+        "warnings": warnings,
+    }
 
-    kw = dict(
-        compare=compare,
-        max_t=max_t,
-        reservoir=reservoir,
-        samples=samples,
-        batch_rows=batch_rows,
-        seed=seed,
-    )
+
+def _jobs(shards: list[Path], manifest: dict, kind: str, kw: dict, limit: int | None) -> list:
+    """One ``(shard, kind, options)`` job per shard read; ``limit`` rows at most in all."""
     jobs = []
     left = limit
     rows_of = {s["path"]: s.get("rows") for s in manifest.get("shards", [])}
@@ -141,48 +202,62 @@ def compute_stats(
         if left is not None:
             n = rows_of.get(shard.name)
             left -= n if n is not None else pq.ParquetFile(shard).metadata.num_rows
-    st = ShardState(max_t, reservoir, samples)
-    for part in shard_states(jobs, workers):
-        st.merge(part)
-    warnings.extend(st.warnings)
+    return jobs
+
+
+@dataclass
+class RejectCounts:
+    """What the rejects table holds: rows, per reason, per stage, and a sample per reason."""
+
+    path: Path
+    present: bool = False
+    rows: int = 0
+    reasons: Counter = field(default_factory=Counter)
+    stages: dict[str, Counter] = field(default_factory=dict)
+    samples: dict[str, BottomK] = field(default_factory=dict)
+
+
+def _read_rejects(path: Path, seed: int, per_reason: int) -> RejectCounts:
+    """Stream the rejects table (absent: empty counts, ``present`` False)."""
+    rej = RejectCounts(path, present=path.exists())
+    if not rej.present:
+        return rej
+    rpf = pq.ParquetFile(path)
+    has_root = "root" in rpf.schema_arrow.names  # not in datasets made before it was
+    columns = ["source", "stage", "reason", "detail"] + (["root"] if has_root else [])
+    for batch in rpf.iter_batches(batch_size=4096, columns=columns):
+        d = batch.to_pydict()
+        input_roots = d["root"] if has_root else [None] * batch.num_rows
+        for src, src_root, stage, reason, detail in zip(
+            d["source"], input_roots, d["stage"], d["reason"], d["detail"]
+        ):
+            rej.rows += 1
+            rej.reasons[reason] += 1
+            rej.stages.setdefault(stage, Counter())[reason] += 1
+            sample = rej.samples.setdefault(reason, BottomK(per_reason))
+            sample.add(
+                sample_key(seed, "reject", rej.rows),
+                {"source": src, "root": src_root, "stage": stage, "detail": detail},
+            )
+    return rej
+
+
+def _warnings(st: ShardState, rej: RejectCounts, mc: dict, limit, rows: int) -> list[str]:
+    """Where the comparison, the rejects table or the manifest's counts fall short."""
+    out = []
     if st.cmp["errors"] > len(st.warnings):
-        warnings.append(f"{st.cmp['errors']} meshes not compared in all")
-    rows = st.totals["rows"]
-
-    # rejects, streamed
-    rej_reasons: Counter = Counter()
-    rej_stages: dict[str, Counter] = {}
-    rej_samples: dict[str, BottomK] = {}
-    rej_rows = 0
-    rej_path = root / REJECTS
-    if rej_path.exists():
-        rpf = pq.ParquetFile(rej_path)
-        has_root = "root" in rpf.schema_arrow.names  # not in datasets made before it was
-        columns = ["source", "stage", "reason", "detail"] + (["root"] if has_root else [])
-        for batch in rpf.iter_batches(batch_size=4096, columns=columns):
-            d = batch.to_pydict()
-            input_roots = d["root"] if has_root else [None] * batch.num_rows
-            for src, src_root, stage, reason, detail in zip(
-                d["source"], input_roots, d["stage"], d["reason"], d["detail"]
-            ):
-                rej_rows += 1
-                rej_reasons[reason] += 1
-                rej_stages.setdefault(stage, Counter())[reason] += 1
-                if reason not in rej_samples:
-                    rej_samples[reason] = BottomK(reject_samples)
-                rej_samples[reason].add(
-                    sample_key(seed, "reject", rej_rows),
-                    {"source": src, "root": src_root, "stage": stage, "detail": detail},
-                )
-    else:
-        warnings.append(f"{rej_path}: missing; reject counts come from the manifest only")
-
-    mc = manifest.get("counts", {})
+        out.append(f"{st.cmp['errors']} meshes not compared in all")
+    if not rej.present:
+        out.append(f"{rej.path}: missing; reject counts come from the manifest only")
     if limit is None and "kept" in mc and mc["kept"] != rows:
-        warnings.append(f"manifest says {mc['kept']} kept rows, the shards hold {rows}")
-    if rej_path.exists() and "rejected" in mc and mc["rejected"] != rej_rows:
-        warnings.append(f"manifest says {mc['rejected']} rejected, {REJECTS} holds {rej_rows}")
+        out.append(f"manifest says {mc['kept']} kept rows, the shards hold {rows}")
+    if rej.present and "rejected" in mc and mc["rejected"] != rej.rows:
+        out.append(f"manifest says {mc['rejected']} rejected, {REJECTS} holds {rej.rows}")
+    return out
 
+
+def _distributions(st: ShardState) -> tuple[dict, np.ndarray, np.ndarray]:
+    """Faces, vertices, tokens and ratio summaries; the per-mesh sample (M, 3) and its ratios."""
     pm = np.asarray(st.per_mesh.values(), dtype=np.float64).reshape(-1, 3)
     exact = st.per_mesh.seen <= st.per_mesh.size
     pm_ratio = np.where(pm[:, 0] > 0, pm[:, 2] / (9 * np.maximum(pm[:, 0], 1)), 0.0)
@@ -193,7 +268,22 @@ def compute_stats(
         "tokens": summarize(h["tokens"], pm[:, 2], exact),
         "ratio": summarize(h["ratio"], pm_ratio[pm[:, 0] > 0], exact),
     }
+    return distributions, pm, pm_ratio
 
+
+def _quality(st: ShardState, manifest: dict) -> dict:
+    """The quality score of kept rows (bptdata.quality_model), where stored."""
+    h = st.hists["quality"]
+    seen_all = st.quality.seen <= st.quality.size
+    return {
+        "distribution": summarize(h, np.array(st.quality.values()), seen_all) if h.n else None,
+        "threshold": (manifest.get("config") or {}).get("filters", {}).get("min_quality"),
+        "lowest_kept": st.lowest.values(),
+    }
+
+
+def _comparison(st: ShardState, compare: bool, max_t: int) -> dict:
+    """The tokenizer comparison table and the AVD curves (empty without ``compare``)."""
     compared, cmp_faces = st.cmp["compared"], st.cmp["faces"]
     table = []
     avd = {"t": list(range(1, max_t + 1)), "pairs": {}, "meshes": {}}
@@ -216,79 +306,8 @@ def compute_stats(
             macro = st.avd_m[name] / np.where(n > 0, n, 1)
             macro[n == 0] = np.nan
             avd["meshes"][name] = _nan_to_none(macro)
-
-    tot_faces = st.totals["faces"]
-    return {
-        "dataset": str(root),
-        "kind": kind,
-        "manifest": {
-            "stage": manifest.get("stage"),
-            "version": manifest.get("version", manifest.get("bptdata_version")),
-            "inputs": manifest.get("inputs"),
-        },
-        "counts": {
-            "discovered": mc.get("discovered"),
-            "kept": mc.get("kept"),
-            "rejected": mc.get("rejected"),
-            "reasons": dict(mc.get("reasons", {})) or dict(sorted(rej_reasons.items())),
-            "rows_read": rows,
-            "rejects_read": rej_rows,
-            "by_stage": {s: dict(sorted(c.items())) for s, c in sorted(rej_stages.items())},
-        },
-        "totals": {
-            "faces": tot_faces,
-            "vertices": st.totals["vertices"],
-            "tokens": st.totals["tokens"],
-        },
-        "ratio": {
-            "total": st.totals["tokens"] / (9 * tot_faces) if tot_faces else None,
-            "per_mesh": distributions["ratio"],
-        },
-        "distributions": distributions,
-        "quality": {  # the quality score of kept rows (bptdata.quality_model), where stored
-            "distribution": summarize(
-                h["quality"], np.array(st.quality.values()), st.quality.seen <= st.quality.size
-            )
-            if h["quality"].n
-            else None,
-            "threshold": (manifest.get("config") or {}).get("filters", {}).get("min_quality"),
-            "lowest_kept": st.lowest.values(),
-        },
-        "token_limits": [
-            {
-                "label": label,
-                "limit": lim,
-                "meshes": int(st.within[label]),
-                "share": st.within[label] / rows if rows else None,
-            }
-            for label, lim in TOKEN_LIMITS.items()
-        ],
-        "tokenizers": {
-            "meshes": compared,
-            "faces": cmp_faces,
-            "errors": st.cmp["errors"],
-            "rows": table,
-        },
-        "avd": avd,
-        "scatter": {
-            "faces": pm[:, 0].astype(np.int64).tolist(),
-            "tokens": pm[:, 2].astype(np.int64).tolist(),
-            "ratio": pm_ratio.tolist(),
-        },
-        "samples": {
-            "kept": st.kept.values(),
-            "rejected": {r: s.values() for r, s in sorted(rej_samples.items())},
-        },
-        "config": {
-            "compare": compare,
-            "max_t": max_t,
-            "reservoir": reservoir,
-            "samples": samples,
-            "seed": seed,
-            "limit": limit,
-        },
-        "warnings": warnings,
-    }
+    tokenizers = {"meshes": compared, "faces": cmp_faces, "errors": st.cmp["errors"], "rows": table}
+    return {"tokenizers": tokenizers, "avd": avd}
 
 
 def _nan_to_none(x: np.ndarray) -> list:
