@@ -3,7 +3,9 @@ sampling and evaluation, on a generated corpus (:func:`~bptdata.demo.corpus.gene
 
 from __future__ import annotations
 
+import json
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +37,6 @@ class StageResult:
 
 def _clear_previous(out: Path) -> None:
     """Let ``run_demo`` write into ``out``: new, empty, or an earlier demo's (its outputs go)."""
-    import json
     import shutil
 
     if not out.exists() or not any(out.iterdir()):
@@ -129,140 +130,139 @@ def run_demo(
     >>> for r in run_demo("demo-out"):  # doctest: +SKIP
     ...     print(r.stage, r.output)
     """
-    import json
-    import time
+    demo = _Demo(Path(out_dir), seed, workers or os.cpu_count() or 1, engine, address, log or print)
+    demo.run("corpus", demo.corpus)
+    if demo.run("ingest", demo.ingest):
+        demo.run("stats (meshes)", lambda: demo.stats(demo.meshes, demo.out / "report-meshes"))
+        demo.run("tokenize", lambda: demo.tokenize(num_points))
+        demo.run("stats (train)", lambda: demo.stats(demo.train_dir, demo.out / "report-train"))
+        if demo.run("train", lambda: demo.train(train_steps)):
+            if demo.run("sample", lambda: demo.sample(samples, max_tokens)):
+                demo.run("eval", lambda: demo.eval(samples))
+    return demo.results
 
-    say = log or print
-    out = Path(out_dir)
-    _clear_previous(out)
-    out.mkdir(parents=True, exist_ok=True)
-    workers = workers or os.cpu_count() or 1
-    results: list[StageResult] = []
-    written: set[str] = set()
 
-    def run(stage: str, fn: Callable[[], tuple[Path | None, str]]) -> bool:
+class _Demo:
+    """One demo run: its folders, the settings every stage shares, and the results so far.
+
+    Each stage is a method returning ``(output path or None, one-line summary)``; :meth:`run`
+    times it, records it in :data:`DEMO_MARKER` (so a re-run may replace what it wrote) and
+    turns a missing extra into a skipped stage.
+    """
+
+    def __init__(self, out: Path, seed: int, workers: int, engine: str, address, say) -> None:
+        _clear_previous(out)
+        out.mkdir(parents=True, exist_ok=True)
+        self.out, self.seed, self.workers, self.say = out, seed, workers, say
+        self.where = {"workers": workers, "engine": engine, "address": address}
+        self.corpus_dir, self.meshes, self.train_dir = out / "corpus", out / "meshes", out / "train"
+        self.run_dir, self.samples_dir = out / "run", out / "samples"
+        self.results: list[StageResult] = []
+        self.written: set[str] = set()
+        self.generated = None  # the corpus, once made
+
+    def run(self, stage: str, fn: Callable[[], tuple[Path | None, str]]) -> bool:
+        """Run one stage; True when it ran (not skipped for a missing extra)."""
         t0 = time.perf_counter()
         try:
             output, summary = fn()
             ran = True
         except StageUnavailable as exc:
             output, summary, ran = None, f"skipped: {exc}", False
-        r = StageResult(
-            stage, None if output is None else str(output), summary, time.perf_counter() - t0, ran
+        seconds = time.perf_counter() - t0
+        self.results.append(
+            StageResult(stage, None if output is None else str(output), summary, seconds, ran)
         )
-        results.append(r)
         if output is not None:
-            written.add(Path(output).relative_to(out).parts[0])
-        (out / DEMO_MARKER).write_text(
-            json.dumps({"seed": seed, "outputs": sorted(written)}, indent=2) + "\n"
-        )
+            self.written.add(Path(output).relative_to(self.out).parts[0])
+        marker = {"seed": self.seed, "outputs": sorted(self.written)}
+        (self.out / DEMO_MARKER).write_text(json.dumps(marker, indent=2) + "\n")
         where = f"  -> {output}" if output is not None else ""
-        say(f"[demo] {stage}: {summary} ({r.seconds:.1f} s){where}")
+        self.say(f"[demo] {stage}: {summary} ({seconds:.1f} s){where}")
         return ran
 
-    corpus_dir, meshes, train_dir = out / "corpus", out / "meshes", out / "train"
-    run_dir, samples_dir = out / "run", out / "samples"
-    state: dict = {}
-
-    def corpus_stage():
-        c = generate_corpus(corpus_dir, seed=seed)
-        state["corpus"] = c
+    def corpus(self):
+        c = self.generated = generate_corpus(self.corpus_dir, seed=self.seed)
         return c.root, (
             f"{len(c.artist)} artist-like, {len(c.duplicate)} duplicate, {len(c.scan)} "
             f"scan-like and {len(c.broken)} broken files (labels.csv)"
         )
 
-    def ingest_stage():
+    def ingest(self):
         ingest = _need("ingest.stage", "bptdata ingest is not in this version")
-        m = ingest.ingest([corpus_dir], meshes, workers=workers, engine=engine, address=address)
-        c = m["counts"]
+        c = ingest.ingest([self.corpus_dir], self.meshes, **self.where)["counts"]
         reasons = ", ".join(f"{k} {v}" for k, v in c["reasons"].items())
-        return (
-            meshes,
-            f"{c['discovered']} files: {c['kept']} kept, {c['rejected']} rejected ({reasons})",
-        )
+        summary = f"{c['discovered']} files: {c['kept']} kept, {c['rejected']} rejected ({reasons})"
+        return self.meshes, summary
 
-    def tokenize_stage():
+    def tokenize(self, num_points: int):
         from ..tokenize import tokenize_dataset
 
         try:
             max_len = _max_len_for(DEMO_CONFIG)
         except StageUnavailable:
             max_len = 9600
-        m = tokenize_dataset(
-            meshes,
-            train_dir,
+        c = tokenize_dataset(
+            self.meshes,
+            self.train_dir,
             max_len=max_len,
             num_points=num_points,
-            workers=workers,
-            engine=engine,
-            address=address,
             shard_rows=16,
-        )
-        c = m["counts"]
-        return train_dir, (
+            **self.where,
+        )["counts"]
+        return self.train_dir, (
             f"{c['kept']} training sequences (up to {max_len} tokens), {c['rejected']} rejected"
         )
 
-    def stats_stage(dataset: Path, report: Path):
+    def stats(self, dataset: Path, report: Path):
         stats = _need("stats.compute", "bptdata stats is not in this version")
         reporting = _need("stats.report", "the stats HTML report is not in this version")
-        result = stats.compute_stats(dataset, samples=12, seed=seed)
-        index = reporting.write_report(result, report)
+        index = reporting.write_report(
+            stats.compute_stats(dataset, samples=12, seed=self.seed), report
+        )
         return report, f"report {index}"
 
-    def train_stage():
+    def train(self, steps: int):
         train = _need("train.loop", "training needs the train extra: pip install 'bptdata[train]'")
-        config = _demo_config()
+        log = lambda s: self.say(f"  {s}")  # noqa: E731
         r = train.train(
-            train_dir,
-            run_dir,
-            config=config,
-            max_steps=train_steps,
+            self.train_dir,
+            self.run_dir,
+            config=_demo_config(),
+            max_steps=steps,
             device="cpu",
-            log=lambda s: say(f"  {s}"),
+            log=log,
         )
         losses = r["losses"]
         first, last = (losses[0], losses[-1]) if losses else (float("nan"), float("nan"))
-        return run_dir, f"{r['step']} steps, loss {first:.2f} -> {last:.2f}, {r['checkpoint']}"
+        return self.run_dir, f"{r['step']} steps, loss {first:.2f} -> {last:.2f}, {r['checkpoint']}"
 
-    def sample_stage():
-        sampling = _need(
-            "train.sampler", "sampling needs the train extra: pip install 'bptdata[train]'"
-        )
-        inputs = [corpus_dir / p for p in state["corpus"].artist[:samples]]
+    def sample(self, n: int, max_tokens: int | None):
+        hint = "sampling needs the train extra: pip install 'bptdata[train]'"
+        sampling = _need("train.sampler", hint)
+        inputs = [self.corpus_dir / p for p in self.generated.artist[:n]]
         rows = sampling.sample(
-            run_dir,
+            self.run_dir,
             inputs,
-            samples_dir,
-            seed=seed,
+            self.samples_dir,
+            seed=self.seed,
             max_tokens=max_tokens,
-            log=lambda s: say(f"  {s}"),
+            log=lambda s: self.say(f"  {s}"),
         )
         ok = [r for r in rows if r.get("output")]
         faces = ", ".join(str(r.get("faces")) for r in ok)
-        return samples_dir, f"{len(ok)} of {len(rows)} sampled meshes decoded (faces: {faces})"
+        return self.samples_dir, f"{len(ok)} of {len(rows)} sampled meshes decoded (faces: {faces})"
 
-    def eval_stage():
+    def eval(self, n: int):
         evaluate = _need("train.eval", "bptdata eval is not in this version")
-        ref = out / "samples-reference"
+        ref = self.out / "samples-reference"
         ref.mkdir(exist_ok=True)
-        for p in state["corpus"].artist[:samples]:
-            src = corpus_dir / p
+        for p in self.generated.artist[:n]:
+            src = self.corpus_dir / p
             (ref / src.name).write_bytes(src.read_bytes())
-        res = evaluate.evaluate(samples_dir, ref)
-        (out / "eval.json").write_text(json.dumps(res, indent=2, default=str) + "\n")
-        return out / "eval.json", _eval_summary(res)
-
-    run("corpus", corpus_stage)
-    if run("ingest", ingest_stage):
-        run("stats (meshes)", lambda: stats_stage(meshes, out / "report-meshes"))
-        run("tokenize", tokenize_stage)
-        run("stats (train)", lambda: stats_stage(train_dir, out / "report-train"))
-        if run("train", train_stage):
-            if run("sample", sample_stage):
-                run("eval", eval_stage)
-    return results
+        res = evaluate.evaluate(self.samples_dir, ref)
+        (self.out / "eval.json").write_text(json.dumps(res, indent=2, default=str) + "\n")
+        return self.out / "eval.json", _eval_summary(res)
 
 
 def _eval_summary(res) -> str:
