@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from bptdata.output import finalize
+from bptdata.dataset.folder import finalize
+from bptdata.dataset.units import UnitResult, write_unit
 from bptdata.schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
-from bptdata.units import UnitResult, write_unit
 
 MEASURE = textwrap.dedent(
     """

@@ -151,7 +151,7 @@ def main():
             r = run_child(src, out, args.points, args.shard_rows, workers)
             assert r["kept"] == n, r
             peak = r["self_mb"] if workers == 1 else max(r["self_mb"], r["workers_mb"])
-            disk = sum(p.stat().st_size for p in out.glob("shard-*.parquet")) / 2**20 / n
+            disk = sum(p.stat().st_size for p in out.glob("data/shard-*.parquet")) / 2**20 / n
             print(
                 f"{n:>7} {workers:>7} {r['seconds']:>8.1f} {n / r['seconds']:>9.1f}"
                 f" {peak:>8.0f} {disk:>16.2f}"

@@ -10,6 +10,15 @@ from __future__ import annotations
 
 import errno
 
+
+class DatasetError(Exception):
+    """A dataset folder that cannot be read or resumed; the message says which and why."""
+
+
+class EngineError(RuntimeError):
+    """An engine that cannot run here (an unknown name, Ray not installed)."""
+
+
 #: what to do after each kind of OS error, by errno
 _OS_ADVICE = {
     errno.EROFS: "read-only file system; give a folder on a writable disk",
@@ -57,8 +66,6 @@ def describe_os_error(exc: OSError, again: str = "run the same command again") -
 def describe_error(exc: BaseException, again: str = "run the same command again") -> str:
     """The one line a command ends with for ``exc`` (no newline in it); ``again``: how the
     command resumes after a full disk."""
-    from .dataset import DatasetError
-
     if isinstance(exc, OSError) and exc.errno is not None:
         text = describe_os_error(exc, again)
     elif isinstance(exc, (DatasetError, ValueError, FileNotFoundError, KeyError, OSError)):

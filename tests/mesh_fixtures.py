@@ -16,10 +16,10 @@ import pyarrow as pa
 import trimesh
 
 from bptdata import schema
-from bptdata.output import finalize
+from bptdata.dataset.folder import finalize
+from bptdata.dataset.units import UnitResult, write_unit
 from bptdata.quantize import Quantized, preprocess
 from bptdata.schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
-from bptdata.units import UnitResult, write_unit
 
 MESH_SCHEMA = pa.schema([*MESH_FIELDS, pa.field("collapsed", pa.int32())])
 
@@ -86,7 +86,7 @@ def write_meshes_dataset(
     chunks = [items[i : i + shard_rows] for i in range(0, len(items), shard_rows)]
     for index, chunk in enumerate(chunks):
         write_unit(out, index, UnitResult(meshes_table(chunk), [], {}, discovered=len(chunk)))
-    finalize(out, {"kind": "meshes", "config": {"fixture": True}}, len(chunks))
+    finalize(out, {"kind": "meshes", "stage": "ingest", "config": {"fixture": True}}, len(chunks))
     return out
 
 

@@ -52,7 +52,7 @@ def test_a_flipped_byte_is_caught_by_stats_and_train_naming_the_shard(data, tmp_
     pytest.importorskip("torch")
     from bptdata.train.loop import train
 
-    shard = data / "shard-00001.parquet"
+    shard = data / "data" / "shard-00001.parquet"
     _flip(shard)
     want = r"shard-00001\.parquet: damaged .*re-run the bptdata tokenize command"
     with pytest.raises(DatasetError, match=want):
@@ -68,7 +68,7 @@ def test_a_flipped_byte_is_caught_by_stats_and_train_naming_the_shard(data, tmp_
 
 
 def test_a_truncated_manifest_and_garbage_rejects_are_named(data):
-    rejects = data / "rejects.parquet"
+    rejects = data / "rejects" / "rejects.parquet"
     rejects.write_bytes(b"not parquet at all")
     with pytest.raises(DatasetError, match=r"rejects\.parquet: damaged"):
         read_rejects(data)

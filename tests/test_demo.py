@@ -105,7 +105,7 @@ def test_ingest_default_preset_sorts_the_demo_corpus(corpus, tmp_path):
 
     manifest = ingest.ingest([corpus.root], tmp_path / "meshes", workers=2)
     kept = {r["source"] for r in iter_records(tmp_path / "meshes", columns=["source"])}
-    rejects = pq.read_table(tmp_path / "meshes" / "rejects.parquet").to_pylist()
+    rejects = pq.read_table(tmp_path / "meshes" / "rejects" / "rejects.parquet").to_pylist()
     reason = {r["source"]: r["reason"] for r in rejects}
     assert kept == set(corpus.artist)
     for rel in corpus.scan:

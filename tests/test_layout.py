@@ -1,4 +1,5 @@
-"""The package's layout: no import cycle between its modules (module-level imports)."""
+"""The package's layout: no import cycle between its modules, through imports at module level
+or inside functions (``if TYPE_CHECKING:`` blocks, which never run, are not imports)."""
 
 from __future__ import annotations
 
@@ -13,14 +14,39 @@ def _module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def import_graph() -> dict[str, set[str]]:
-    """Module -> the bptdata modules it imports at module level (not inside functions)."""
-    files = {_module_name(f): f for f in PACKAGE.rglob("*.py")}
+def _imports(tree: ast.AST):
+    """Every import statement in ``tree``, at any depth, less those under ``if TYPE_CHECKING``."""
+    for node in ast.iter_child_nodes(tree):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            yield from (n for child in node.orelse for n in _imports_of(child))
+            continue
+        yield from _imports_of(node)
+
+
+def _imports_of(node: ast.AST):
+    if isinstance(node, (ast.Import, ast.ImportFrom)):
+        yield node
+    yield from _imports(node)
+
+
+def import_graph(sources: dict[str, str] | None = None) -> dict[str, set[str]]:
+    """Module -> the bptdata modules it imports, at module level or in a function.
+
+    ``sources``: module name -> source text (a package ``__init__`` named as the package, its
+    path ending ``/__init__``); the package's own files when None.
+    """
+    if sources is None:
+        sources = {}
+        for f in PACKAGE.rglob("*.py"):
+            key = _module_name(f) + ("/__init__" if f.name == "__init__.py" else "")
+            sources[key] = f.read_text()
+    files = {k.removesuffix("/__init__") for k in sources}
     graph = {}
-    for name, path in files.items():
-        package = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+    for key, text in sources.items():
+        name = key.removesuffix("/__init__")
+        package = name.split(".") if key.endswith("/__init__") else name.split(".")[:-1]
         deps = set()
-        for node in ast.parse(path.read_text()).body:
+        for node in _imports(ast.parse(text)):
             if isinstance(node, ast.ImportFrom):
                 if node.level:
                     base = package[: len(package) - node.level + 1]
@@ -30,7 +56,7 @@ def import_graph() -> dict[str, set[str]]:
                 for alias in node.names:
                     sub = f"{target}.{alias.name}"
                     deps.add(sub if sub in files else target)
-            elif isinstance(node, ast.Import):
+            else:
                 deps.update(alias.name for alias in node.names)
         graph[name] = {d for d in deps if d in files and d != name}
     return graph
@@ -67,14 +93,40 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return found
 
 
+#: KNOWN PENDING, to delete at merge: two cycles that other branches fix, metrics <-> quality
+#: (issue 24: ``unique_edges``, through quality_model) and train/checkpoint <-> release_io
+#: (issue 27). Any other cycle, or one of these grown, fails. (train/release <->
+#: release_encoder goes back only under TYPE_CHECKING, which is no import.)
+KNOWN_PENDING = [
+    {"bptdata.metrics", "bptdata.quality", "bptdata.quality_model"},
+    {"bptdata.train.checkpoint", "bptdata.train.release_io"},
+]
+
+
 def test_the_cycle_finder_finds_a_cycle():
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
 
+def test_the_graph_counts_imports_inside_functions():
+    """A circle closed by an import inside a function is found; a TYPE_CHECKING one is not."""
+    sources = {
+        "p/__init__": "",
+        "p.a": "from . import b\n",
+        "p.b": "def late():\n    from .a import thing\n",
+        "p.c": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .d import T\n",
+        "p.d": "from .c import x\n",
+    }
+    graph = import_graph(sources)
+    assert graph["p.b"] == {"p.a"} and graph["p.c"] == set()
+    assert cycles(graph) == [["p.a", "p.b"]]
+
+
 def test_no_import_cycle_between_modules():
     graph = import_graph()
-    assert "bptdata.ingest.stage" in graph and "bptdata.dataset" in graph["bptdata.tokenize"]
-    assert cycles(graph) == []
+    assert "bptdata.ingest.stage" in graph and "bptdata.dataset" in graph["bptdata.tokenize.stage"]
+    assert "bptdata.run.ray" in graph["bptdata.run.engine"]  # a lazy import is counted
+    found = [c for c in cycles(graph) if set(c) not in KNOWN_PENDING]
+    assert found == []
 
 
 def test_every_import_the_docs_show_works():

@@ -133,7 +133,7 @@ def test_a_full_disk_is_one_line(made, tmp_path, command):
 
 def _files(out: Path) -> dict[str, bytes]:
     """Shards, rejects and manifest, less the manifest's path of the meshes dataset read."""
-    names = sorted(out.glob("shard-*.parquet")) + [out / "rejects.parquet"]
+    names = sorted(out.glob("data/shard-*.parquet")) + [out / "rejects" / "rejects.parquet"]
     files = {p.name: p.read_bytes() for p in names}
     manifest = json.loads((out / "manifest.json").read_text())
     if isinstance(manifest["inputs"], dict):  # tokenize's; ingest's is the input roots
@@ -151,13 +151,13 @@ def test_a_full_disk_mid_run_resumes_to_the_same_bytes(tmp_path):
     )
     tok = ("--points", 20000, "--max-len", 0, "--shard-rows", 1)  # points fill the disk
     assert _cli("tokenize", ref / "m", "--out", ref / "t", *tok).exit_code == 0
-    size = sum(p.stat().st_size for p in (ref / "t").glob("shard-*.parquet"))
+    size = sum(p.stat().st_size for p in (ref / "t").glob("data/shard-*.parquet"))
     with tmpfs(tmp_path / "disk", f"size={size // 2 // 4096 * 4096}") as disk:
         ingest = ("ingest", tmp_path / "assets", "--out", disk / "m", "--pipeline", pipe)
         assert _cli(*ingest).exit_code == 0  # meshes are tiny beside points: they fit
         line = _one_line(_cli("tokenize", disk / "m", "--out", disk / "t", *tok))
         assert "no space left on device" in line and "it resumes" in line
-        done = sorted(p.name for p in (disk / "t").glob("shard-*.parquet"))
+        done = sorted(p.name for p in (disk / "t").glob("data/shard-*.parquet"))
         assert 0 < len(done) < 8 and not list(disk.rglob("*.tmp"))
         remount = ["mount", "-o", "remount,size=64m", str(disk)]
         subprocess.run(remount, check=True)  # space freed

@@ -9,8 +9,8 @@ import pytest
 import trimesh
 
 from bptdata.dataset import DatasetError
+from bptdata.dataset.folder import claim_output
 from bptdata.ingest.stage import ingest
-from bptdata.output import claim_output
 
 
 @pytest.fixture
@@ -107,7 +107,8 @@ def test_a_stage_cut_short_while_removed_resumes(src, tmp_path):
     stage = out / "_stage"
     (stage / "_units").mkdir(parents=True)
     (stage / "_units" / "00000.json").write_text("{}")
-    (stage / "shard-00000.parquet").write_bytes(b"half")
+    (stage / "data").mkdir()
+    (stage / "data" / "shard-00000.parquet").write_bytes(b"half")
     ingest([src], out)
     assert _files(out) == before and not stage.exists()
 

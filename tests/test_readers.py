@@ -1,4 +1,4 @@
-"""Training shards read the same with pyarrow, pandas, polars, DuckDB, Hugging Face and our reader."""
+"""A dataset folder read by its path with pyarrow, pandas, polars, DuckDB, Hugging Face and ours."""
 
 from __future__ import annotations
 
@@ -6,7 +6,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from bptdata.dataset import iter_records, shard_paths
+from bptdata.dataset import iter_records, load_manifest, read_rejects, shard_paths
+from bptdata.schema import REJECT_SCHEMA
 from bptdata.tokenize import tokenize_dataset
 
 from .mesh_fixtures import synthetic_dataset
@@ -16,12 +17,20 @@ ARRAYS = {"vertices": np.int16, "faces": np.int32, "points": np.float32, "normal
 
 
 @pytest.fixture(scope="module")
-def train(tmp_path_factory):
+def base(tmp_path_factory):
     base = tmp_path_factory.mktemp("readers")
     meshes = synthetic_dataset(base / "meshes", 12, shard_rows=5)
-    out = base / "train"
-    tokenize_dataset(meshes, out, max_len=0, num_points=300, shard_rows=4, row_group_rows=2)
-    return out
+    # max_len rejects some rows: the rejects table is not empty, and must stay out of the rows
+    tokenize_dataset(
+        meshes, base / "train", max_len=60, num_points=300, shard_rows=4, row_group_rows=2
+    )
+    assert read_rejects(base / "train").num_rows > 0
+    return base
+
+
+@pytest.fixture(scope="module")
+def train(base):
+    return base / "train"
 
 
 def _canon(rows) -> list[dict]:
@@ -64,18 +73,26 @@ def reference(train):
     return _canon(rows)
 
 
+# Every reader is given the rows' folder, DIR/data, and nothing else: what a user types.
+
+
 def test_pandas(train, reference):
     import pandas as pd
 
-    df = pd.concat([pd.read_parquet(p) for p in shard_paths(train)], ignore_index=True)
+    df = pd.read_parquet(train / "data")
     _assert_same(_canon(df.to_dict("records")), reference)
+
+
+def test_pyarrow_dataset(train, reference):
+    import pyarrow.dataset as ds
+
+    _assert_same(_canon(ds.dataset(train / "data").to_table().to_pylist()), reference)
 
 
 def test_polars(train, reference):
     import polars as pl
 
-    df = pl.read_parquet([str(p) for p in shard_paths(train)])
-    _assert_same(_canon(df.to_dicts()), reference)
+    _assert_same(_canon(pl.read_parquet(train / "data").to_dicts()), reference)
 
 
 def test_duckdb(train, reference):
@@ -84,7 +101,7 @@ def test_duckdb(train, reference):
     con = duckdb.connect()
     rel = con.sql(
         "SELECT * EXCLUDE (filename, file_row_number) FROM read_parquet("
-        f"'{train}/shard-*.parquet', filename = true, file_row_number = true) "
+        f"'{train / 'data'}', filename = true, file_row_number = true) "
         "ORDER BY filename, file_row_number"
     )
     names = rel.columns
@@ -94,10 +111,63 @@ def test_duckdb(train, reference):
 def test_hugging_face_datasets(train, reference, tmp_path):
     datasets = pytest.importorskip("datasets")
     ds = datasets.load_dataset(
-        "parquet", data_files=f"{train}/shard-*.parquet", split="train", cache_dir=str(tmp_path)
+        "parquet", data_dir=str(train / "data"), split="train", cache_dir=str(tmp_path)
     )
     assert ds.num_rows == len(reference)
     _assert_same(_canon(ds), reference)
+
+
+def test_hugging_face_reads_the_folder_by_its_card(train, reference, tmp_path):
+    """``load_dataset(DIR)``: the card's configs give the rows alone, with the card's features."""
+    datasets = pytest.importorskip("datasets")
+    ds = datasets.load_dataset(str(train), split="train", cache_dir=str(tmp_path))
+    _assert_same(_canon(ds), reference)
+    rejects = datasets.load_dataset(str(train), "rejects", split="train", cache_dir=str(tmp_path))
+    assert rejects.num_rows == read_rejects(train).num_rows
+    assert set(rejects.column_names) == set(REJECT_SCHEMA.names)
+
+
+@pytest.mark.parametrize("kind", ["meshes", "train"])
+def test_the_card_carries_the_hub_metadata(base, kind):
+    """The card's features are what ``datasets`` itself derives from the shards' schema."""
+    datasets = pytest.importorskip("datasets")
+    yaml = pytest.importorskip("yaml")
+    text = (base / kind / "README.md").read_text()
+    meta = yaml.safe_load(text.split("---\n")[1])
+    assert [c["config_name"] for c in meta["configs"]] == ["default", "rejects"]
+    assert meta["configs"][0]["data_files"] == [{"split": "train", "path": "data/*.parquet"}]
+    schema = pq.read_schema(shard_paths(base / kind)[0])
+    info = {i["config_name"]: i["features"] for i in meta["dataset_info"]}
+    assert info["default"] == datasets.Features.from_arrow_schema(schema)._to_yaml_list()
+    want = datasets.Features.from_arrow_schema(REJECT_SCHEMA)._to_yaml_list()
+    assert info["rejects"] == want
+    assert meta["license"] == "unknown"  # no licence file among the inputs
+
+
+def test_every_reader_reads_a_meshes_dataset_by_its_folder(base, tmp_path):
+    import duckdb
+    import pandas as pd
+    import polars as pl
+    import pyarrow.dataset as ds
+
+    data = base / "meshes" / "data"
+    n = load_manifest(base / "meshes")["counts"]["kept"]
+    assert len(pd.read_parquet(data)) == ds.dataset(data).count_rows() == n
+    assert pl.read_parquet(data).height == n
+    assert duckdb.connect().sql(f"SELECT count(*) FROM read_parquet('{data}')").fetchall() == [(n,)]
+    datasets = pytest.importorskip("datasets")
+    hf = datasets.load_dataset(
+        "parquet", data_dir=str(data), split="train", cache_dir=str(tmp_path)
+    )
+    assert hf.num_rows == n
+
+
+def test_the_rejects_table_reads_by_its_folder(train):
+    import pandas as pd
+
+    got = pd.read_parquet(train / "rejects")
+    assert len(got) == read_rejects(train).num_rows > 0
+    assert set(got["reason"]) == {"too_long"}
 
 
 def test_iter_records(train, reference):
@@ -115,7 +185,7 @@ def test_arrow_without_pandas_skips_the_import_and_keeps_interop(tmp_path):
         import sys
         from pathlib import Path
         import pyarrow as pa
-        from bptdata.units import arrow_without_pandas, write_parquet_atomic
+        from bptdata.dataset.write import arrow_without_pandas, write_parquet_atomic
         arrow_without_pandas()
         write_parquet_atomic(pa.table({{"a": [1, 2]}}), Path({str(tmp_path / "t.parquet")!r}))
         assert "pandas" not in sys.modules

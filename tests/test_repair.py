@@ -21,7 +21,10 @@ files_per_unit = 1
 
 
 def dataset_bytes(out: Path) -> dict[str, bytes]:
-    files = sorted(out.glob("shard-*.parquet")) + [out / "rejects.parquet", out / "manifest.json"]
+    files = sorted(out.glob("data/shard-*.parquet")) + [
+        out / "rejects" / "rejects.parquet",
+        out / "manifest.json",
+    ]
     return {p.name: p.read_bytes() for p in files}
 
 
@@ -50,7 +53,7 @@ def test_a_rerun_of_ingest_repairs_a_truncated_shard(made, tmp_path):
     out = tmp_path / "meshes"
     ingest([src], out, pipe)
     assert dataset_bytes(out) == dataset_bytes(base / "meshes")
-    _truncate(out / "shard-00001.parquet")
+    _truncate(out / "data" / "shard-00001.parquet")
     with pytest.raises(
         DatasetError, match=r"shard-00001\.parquet: damaged .*re-run the bptdata ingest"
     ):
@@ -65,10 +68,10 @@ def test_a_rerun_of_tokenize_repairs_a_truncated_shard(made, tmp_path):
     out = tmp_path / "train"
     args = dict(max_len=0, num_points=64, shard_rows=1)
     tokenize_dataset(base / "meshes", out, **args)
-    raw = bytearray((out / "shard-00000.parquet").read_bytes())
+    raw = bytearray((out / "data" / "shard-00000.parquet").read_bytes())
     raw[len(raw) // 2] ^= 0xFF  # a flipped byte, as a truncation, makes the unit run again
-    (out / "shard-00000.parquet").write_bytes(bytes(raw))
-    _truncate(out / "shard-00002.parquet")
+    (out / "data" / "shard-00000.parquet").write_bytes(bytes(raw))
+    _truncate(out / "data" / "shard-00002.parquet")
     tokenize_dataset(base / "meshes", out, **args)
     assert dataset_bytes(out) == dataset_bytes(base / "train")
 

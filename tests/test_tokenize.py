@@ -39,7 +39,8 @@ POINTS = 2048
 
 def _files(d: Path) -> dict[str, bytes]:
     """Every file of a dataset folder except the per-unit markers (they hold timings)."""
-    return {p.name: p.read_bytes() for p in sorted(d.iterdir()) if p.is_file()}
+    files = (p for p in sorted(d.rglob("*")) if p.is_file() and "_units" not in p.parts)
+    return {p.relative_to(d).as_posix(): p.read_bytes() for p in files}
 
 
 def _bad_items():
@@ -176,7 +177,7 @@ def test_meshes_dataset_without_a_root_column(tmp_path):
     import pyarrow.parquet as pq
 
     ds = synthetic_dataset(tmp_path / "m", 6, shard_rows=4)
-    for shard in sorted(ds.glob("shard-*.parquet")):
+    for shard in sorted(ds.glob("data/shard-*.parquet")):
         pq.write_table(pq.read_table(shard).drop_columns(["root"]), shard)
     manifest = json.loads((ds / "manifest.json").read_text())
     for s in manifest["shards"]:  # as that older dataset recorded its own shards
@@ -193,13 +194,13 @@ def test_quality_carried_into_the_shards(tmp_path):
     import pyarrow.parquet as pq
 
     ds = synthetic_dataset(tmp_path / "m", 6, shard_rows=6)
-    shard = next(ds.glob("shard-*.parquet"))
+    shard = next(ds.glob("data/shard-*.parquet"))
     table = pq.read_table(shard)
     quality = pa.array([0.1 * k for k in range(6)], pa.float32())
     pq.write_table(table.append_column(pa.field("quality", pa.float32()), quality), shard)
     manifest = json.loads((ds / "manifest.json").read_text())  # as an ingest with it would say
     for s in manifest["shards"]:
-        if s["path"] == shard.name:
+        if s["path"] == shard.relative_to(ds).as_posix():
             s["sha256"] = sha256_file(shard)
     (ds / "manifest.json").write_text(json.dumps(manifest))
     tokenize_dataset(ds, tmp_path / "t", max_len=0, num_points=16)
@@ -227,9 +228,9 @@ def test_resume_after_lost_units_gives_identical_bytes(meshes, train, tmp_path):
     # a run killed mid-way: two units never finished, one left a half-written temporary shard
     for i in (2, 5):
         (d / "_units" / f"{i:05d}.json").unlink()
-        (d / f"shard-{i:05d}.parquet").unlink()
+        (d / "data" / f"shard-{i:05d}.parquet").unlink()
     (d / "manifest.json").unlink()
-    (d / "shard-00002.parquet.tmp").write_bytes(b"PAR1 half a shard")
+    (d / "data" / "shard-00002.parquet.tmp").write_bytes(b"PAR1 half a shard")
     tokenize_dataset(meshes, d, max_len=1500, num_points=POINTS, shard_rows=5)
     assert _files(d) == _files(out)
 
@@ -321,7 +322,7 @@ def test_sigkill_midway_and_rerun_gives_identical_bytes(tmp_path):
 
 def test_damaged_input_shard_names_the_file(tmp_path):
     meshes = synthetic_dataset(tmp_path / "m", 4, shard_rows=4)
-    shard = meshes / "shard-00000.parquet"
+    shard = meshes / "data" / "shard-00000.parquet"
     shard.write_bytes(shard.read_bytes()[:200])  # truncated after the manifest was written
     with pytest.raises(
         DatasetError, match=r"shard-00000.parquet: damaged .* re-run the bptdata ingest"

@@ -2,8 +2,8 @@
 
 The dataset is written the way ``bptdata tokenize`` writes one: reference preprocessing, BPT
 encode, surface points of the quantized mesh (:func:`bptdata.points.sample_surface`, seeded by
-the uid), rows of ``TRAIN_FIELDS`` written with :func:`bptdata.units.write_unit` and
-:func:`bptdata.output.finalize`.
+the uid), rows of ``TRAIN_FIELDS`` written with :func:`bptdata.dataset.units.write_unit` and
+:func:`bptdata.dataset.folder.finalize`.
 """
 
 from __future__ import annotations
@@ -16,11 +16,11 @@ import pyarrow as pa
 import trimesh
 
 from bptdata.codec import encode
-from bptdata.output import finalize
+from bptdata.dataset.folder import finalize
+from bptdata.dataset.units import UnitResult, write_unit
 from bptdata.points import sample_surface, uid_seed
 from bptdata.quantize import preprocess
 from bptdata.schema import TRAIN_FIELDS, TRIPLE_F16, TRIPLE_I16, TRIPLE_I32, triples_column
-from bptdata.units import UnitResult, write_unit
 
 TRAIN_SCHEMA = pa.schema(TRAIN_FIELDS)
 

@@ -207,11 +207,11 @@ def ingest(sources, out, pipeline, workers, engine, address):
       bptdata ingest assets/ --out data/meshes-ref --pipeline reference
     """
     from ..dataset import DatasetError
+    from ..dataset.write import arrow_without_pandas
     from ..ingest.config import PipelineError
     from ..ingest.stage import ingest as run_ingest
     from ..ingest.stage import summary_table
     from ..run.engine import EngineError
-    from ..units import arrow_without_pandas
 
     arrow_without_pandas()  # this process is the command's: no pandas needed
     with resumable("ingest"):

@@ -7,7 +7,7 @@ unknown key is an error naming the file and the key.
 
 Example
 -------
->>> from bptdata.pipeline import load_pipeline
+>>> from bptdata.ingest.config import load_pipeline
 >>> cfg = load_pipeline("reference")
 >>> cfg.quantize.drop_duplicate_faces, cfg.dedup.enabled, cfg.filters.rules
 (False, False, ())
@@ -249,7 +249,7 @@ def load_pipeline(name_or_path: str | os.PathLike = "default") -> Pipeline:
             raise PipelineError(f"{path}: [{section}] must be a table")
         parts[section] = _coerce(path, section, _SECTIONS[section], values)
     cfg = Pipeline(name=str(name), **parts)
-    from .filters import RULES  # late: filters imports nothing from here at module level
+    from .filters import RULES  # late: filters imports this module for its type hints only
 
     unknown = [r for r in cfg.filters.rules if r not in RULES]
     if unknown:

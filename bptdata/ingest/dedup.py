@@ -17,33 +17,65 @@ lower units hold; the bytes depend on the units' contents alone, never on the or
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import time
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import NamedTuple
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..dataset.layout import shard_name
+from ..dataset.units import (
+    DoneMarker,
+    Unit,
+    UnitResult,
+    done_units,
+    marker_path,
+    write_marker,
+    write_unit,
+)
+from ..dataset.write import arrow_without_pandas
 from ..errors import pack_os_error, raise_packed
 from ..record import MeshRecord, Reject
 from ..run.child import memory_budget
 from ..run.engine import run_units
 from ..schema import MESHES_SCHEMA, METRIC_NAMES
-from ..units import (
-    UNITS_DIR,
-    Unit,
-    UnitResult,
-    arrow_without_pandas,
-    done_units,
-    shard_name,
-    write_marker,
-    write_unit,
-)
 from .config import Pipeline, load_pipeline
 from .pool import ingest_pool, write_timeout
 from .process import records_table
+
+
+class KeptRow(NamedTuple):
+    """A kept row of a staged unit, as the commit needs it: its uid and how a detail names it
+    (:func:`source_label`)."""
+
+    uid: str
+    label: str
+
+
+@dataclass
+class StagedUnit:
+    """What :func:`~bptdata.ingest.stage.ingest_unit` returns: the unit's done marker in the
+    staging folder, and its kept rows in order (so the commit need not read the shard back)."""
+
+    marker: DoneMarker
+    rows: list[KeptRow]
+
+
+@dataclass
+class RewriteJob:
+    """A staged unit to write into the output without the rows an earlier unit kept.
+
+    ``dup_rows``: ``(row, detail)`` for each such row; ``kept``: uid -> the source kept for it,
+    for the uids of the unit's own duplicate rejects (their details are renamed).
+    """
+
+    marker: DoneMarker
+    dup_rows: list[tuple[int, str]]
+    kept: dict[str, str]
 
 
 def duplicate_detail(label: str) -> str:
@@ -51,7 +83,7 @@ def duplicate_detail(label: str) -> str:
     return f"same quantized mesh as {label} (kept)"
 
 
-def drop_duplicates(records: list[MeshRecord], roots: int, rejects: list) -> list:
+def drop_duplicates(records: list[MeshRecord], roots: int, rejects: list[Reject]) -> list:
     """A unit's kept records without repeats inside the unit (added to ``rejects``)."""
     first: dict[str, str] = {}
     dups = []
@@ -63,7 +95,7 @@ def drop_duplicates(records: list[MeshRecord], roots: int, rejects: list) -> lis
     return _drop_duplicates(records, dups, rejects)
 
 
-def _drop_duplicates(records: list[MeshRecord], dups: list[tuple], rejects: list) -> list:
+def _drop_duplicates(records: list[MeshRecord], dups: list[tuple], rejects: list[Reject]) -> list:
     """``records`` without the rows ``dups`` names (``(row, detail)``), which are added to
     ``rejects`` with their metrics as the shard would store them (float32)."""
     if not dups:
@@ -89,24 +121,24 @@ def _as_written(table: pa.Table) -> pa.Table:
     return pa.Table.from_arrays(cols, schema=MESHES_SCHEMA)
 
 
-def reject_order(row: dict) -> tuple:
-    """A unit's reject rows are stored in this order (input root, then source): the same
+def reject_order(r: Reject) -> tuple:
+    """A unit's rejects are stored in this order (input root, then source): the same
     whichever way a duplicate was found (by the unit's child, or by a rewrite)."""
-    return (row.get("root", 0), row["source"], row["stage"], row["reason"])
+    return (r.root, r.source, r.stage, r.reason)
 
 
 #: the columns a duplicate's reject row keeps as its metrics
 DUPLICATE_METRICS = ["uid", "num_vertices", "num_faces", *METRIC_NAMES, "file_sha256"]
 
 
-def _duplicate_rejects(picked: pa.Table, details: list[str]) -> list[dict]:
-    """Reject rows (stage ``dedup``) for the rows of ``picked``, one detail each."""
+def _duplicate_rejects(picked: pa.Table, details: list[str]) -> list[Reject]:
+    """Rejects (stage ``dedup``) for the rows of ``picked``, one detail each."""
     out = []
     for r, detail in zip(
         picked.select(["source", "root", *DUPLICATE_METRICS]).to_pylist(), details
     ):
         metrics = {k: r[k] for k in DUPLICATE_METRICS}
-        out.append(Reject(r["source"], "dedup", "duplicate", detail, metrics, r["root"]).as_row())
+        out.append(Reject(r["source"], "dedup", "duplicate", detail, metrics, r["root"]))
     return out
 
 
@@ -126,16 +158,15 @@ def _link(src: Path, dst: Path) -> None:
     os.replace(tmp, dst)
 
 
-def _with_details(marker: dict, seen: dict[str, str]) -> dict:
+def _with_details(marker: DoneMarker, seen: dict[str, str]) -> DoneMarker:
     """``marker`` with each duplicate reject naming the source ``seen`` keeps for its uid."""
     rejects = []
-    for r in marker["rejects"]:
-        if r["stage"] == "dedup":
-            uid = json.loads(r["metrics"]).get("uid")
-            if uid in seen:
-                r = {**r, "detail": duplicate_detail(seen[uid])}
+    for r in marker.rejects:
+        uid = r.metrics.get("uid") if r.stage == "dedup" else None
+        if uid in seen:
+            r = replace(r, detail=duplicate_detail(seen[uid]))
         rejects.append(r)
-    return {**marker, "rejects": rejects}
+    return replace(marker, rejects=rejects)
 
 
 def commit_units(
@@ -144,21 +175,20 @@ def commit_units(
     units: list[Unit],
     *,
     dedup: bool,
-    rows: dict | None = None,
-    final: dict | None = None,
-    staged: dict | None = None,
+    rows: dict[int, list[KeptRow]] | None = None,
+    final: dict[int, DoneMarker] | None = None,
+    staged: dict[int, DoneMarker] | None = None,
     cfg: Pipeline | None = None,
     workers: int = 1,
     run: str = "ingest",
     roots: int = 1,
-) -> dict[int, dict]:
+) -> dict[int, DoneMarker]:
     """Move staged units into ``out`` in unit order, rejecting later copies of a uid.
 
     A unit has already rejected the repeats inside it; here a row whose uid an earlier unit
     kept becomes a ``duplicate`` reject and its unit is rewritten. ``rows`` maps a unit index
-    to its kept rows' ``(uid, label)`` pairs where this run staged the unit (:func:`ingest_unit`
-    returns them; the label is :func:`source_label` of the row, ``roots`` the number of input
-    roots); other staged units are read from their shard. ``final`` and ``staged``: the
+    to its kept rows where this run staged the unit (:class:`StagedUnit`; ``roots`` is the
+    number of input roots, for the labels); other staged units are read from their shard. ``final`` and ``staged``: the
     done markers of ``out`` and ``stage`` when the caller has them (else they are read).
     The rewrites run side by side, ``workers`` at a time, each in a sandbox child of this
     process's pool ``run`` (one that has written shards already: its allocator is warm).
@@ -168,17 +198,17 @@ def commit_units(
     final = dict(done_units(out) if final is None else final)
     staged = done_units(stage) if staged is None else staged
     seen: dict[str, str] = {}
-    rewrites: list[Unit] = []  # units with rows an earlier unit kept
+    rewrites: list[Unit] = []  # units with rows an earlier unit kept, one RewriteJob each
     for u in units:
         i = u.index
         if i in final:
-            if dedup and final[i]["shard"]:
+            if dedup and final[i].shard:
                 for uid, label in _shard_rows(out / shard_name(i), roots):
                     seen.setdefault(uid, label)
             continue
         marker = staged[i]
         dup_rows = []
-        if dedup and marker["shard"]:
+        if dedup and marker.shard:
             pairs = rows[i] if i in rows else _shard_rows(stage / shard_name(i), roots)
             for j, (uid, src) in enumerate(pairs):
                 if uid in seen:
@@ -186,16 +216,17 @@ def commit_units(
                 else:
                     seen[uid] = src
         if not dup_rows:
-            if marker["shard"]:
+            if marker.shard:
+                (out / shard_name(i)).parent.mkdir(exist_ok=True)
                 _link(stage / shard_name(i), out / shard_name(i))
             fixed = _with_details(marker, seen) if dedup else marker
-            if fixed["rejects"] == marker["rejects"]:
-                _link(stage / UNITS_DIR / f"{i:05d}.json", out / UNITS_DIR / f"{i:05d}.json")
+            if fixed.rejects == marker.rejects:
+                _link(marker_path(stage, i), marker_path(out, i))
             else:  # its child dropped copies of a source that an earlier unit's copy precedes
                 write_marker(out, fixed)
             final[i] = fixed
             continue
-        rewrites.append(Unit(i, [(marker, dup_rows, _kept_sources(marker, seen))]))
+        rewrites.append(Unit(i, [RewriteJob(marker, dup_rows, _kept_sources(marker, seen))]))
     if rewrites:
         cfg = cfg or load_pipeline("default")
         for m in run_units(
@@ -208,7 +239,7 @@ def commit_units(
             desc="dedup",
             unit="unit",
         ):
-            final[m["unit"]] = m
+            final[m.unit] = m
     return final
 
 
@@ -218,32 +249,33 @@ def source_label(source: str, root: int, roots: int) -> str:
     return source if roots <= 1 else f"{source} in input {root}"
 
 
-def _shard_rows(path: Path, roots: int) -> list[tuple[str, str]]:
-    """The ``(uid, label)`` pairs of a shard's rows (:func:`source_label`)."""
+def _shard_rows(path: Path, roots: int) -> list[KeptRow]:
+    """The kept rows of a shard, as :class:`KeptRow` (:func:`source_label`)."""
     t = _read(path, ["uid", "source", "root"])
     src, root = t.column("source").to_pylist(), t.column("root").to_pylist()
-    return list(zip(t.column("uid").to_pylist(), map(source_label, src, root, [roots] * len(src))))
+    labels = map(source_label, src, root, [roots] * len(src))
+    return [KeptRow(u, label) for u, label in zip(t.column("uid").to_pylist(), labels)]
 
 
-def _kept_sources(marker: dict, seen: dict[str, str]) -> dict[str, str]:
+def _kept_sources(marker: DoneMarker, seen: dict[str, str]) -> dict[str, str]:
     """uid -> the source kept for it, for the uids of a unit's in-unit duplicate rejects."""
-    uids = (json.loads(r["metrics"]).get("uid") for r in marker["rejects"] if r["stage"] == "dedup")
+    uids = (r.metrics.get("uid") for r in marker.rejects if r.stage == "dedup")
     return {u: seen[u] for u in uids if u in seen}
 
 
-def _rewrite_job(job: Unit, out: str, stage: str, cfg: Pipeline, run: str) -> dict:
-    """Run :func:`_rewrite_unit` for ``job`` = Unit(i, [(marker, dup_rows, kept)]) in a child."""
-    ((marker, dup_rows, kept),) = job.items
-    args = (Path(out), Path(stage), job.index, marker, [tuple(d) for d in dup_rows], kept)
+def _rewrite_job(unit: Unit, out: str, stage: str, cfg: Pipeline, run: str) -> DoneMarker:
+    """Run :func:`_rewrite_unit` for the unit's one :class:`RewriteJob` in a sandbox child."""
+    (job,) = unit.items
+    args = (Path(out), Path(stage), unit.index, job.marker, job.dup_rows, job.kept)
     with ingest_pool(cfg, run).borrow() as box:
         res, _ = box.supervise(_rewrite_in_child, args, write_timeout(cfg))
     if res.status != "ok":
-        raise RuntimeError(f"rewriting unit {job.index}: {res.status}: {res.detail}")
+        raise RuntimeError(f"rewriting unit {unit.index}: {res.status}: {res.detail}")
     raise_packed(res.value)
     return res.value
 
 
-def _rewrite_in_child(*args) -> dict:
+def _rewrite_in_child(*args) -> DoneMarker | dict:
     *args, _progress = args
     memory_budget(0)  # bptdata's own work: no per-file limit
     arrow_without_pandas()
@@ -254,8 +286,8 @@ def _rewrite_in_child(*args) -> dict:
 
 
 def _rewrite_unit(
-    out: Path, stage: Path, i: int, marker: dict, dup_rows: list[tuple], seen: dict
-) -> dict:
+    out: Path, stage: Path, i: int, marker: DoneMarker, dup_rows: list[tuple], seen: dict
+) -> DoneMarker:
     """Write staged unit ``i`` to ``out`` without its duplicate rows, which become rejects.
 
     ``seen``: uid -> the source kept for it (the first in discovery order), for the uids of
@@ -264,18 +296,18 @@ def _rewrite_unit(
     """
     start = time.process_time()
     drop = {j for j, _ in dup_rows}
-    n = marker["shard"]["rows"]
+    n = marker.shard["rows"]
     # a unit left with no rows (a folder that repeats another) needs no meshes read back
     columns = None if len(drop) < n else ["source", "root", *DUPLICATE_METRICS]
     table = _read(stage / shard_name(i), columns, threads=False)  # a unit's: small
-    rejects = _with_details(marker, seen)["rejects"]
+    rejects = _with_details(marker, seen).rejects
     # rows picked by slicing, not with pyarrow.compute (whose first use costs ~0.2 s)
     picked = pa.concat_tables([table.slice(j, 1) for j, _ in dup_rows])
     rejects += _duplicate_rejects(picked, [d for _, d in dup_rows])
     rejects.sort(key=reject_order)
     kept = [table.slice(j, 1) for j in range(n) if j not in drop]
     kept = _as_written(pa.concat_tables(kept).combine_chunks()) if kept else None
-    counters = dict(marker["counters"])  # the rewrite's CPU time is part of the commit's
-    counters["commit"] = counters.get("commit", 0.0) + time.process_time() - start
-    result = UnitResult(kept, rejects, counters, marker["discovered"])
+    cpu = dict(marker.cpu_s)  # the rewrite's CPU time is part of the commit's
+    cpu["commit"] = cpu.get("commit", 0.0) + time.process_time() - start
+    result = UnitResult(kept, rejects, cpu, marker.discovered)
     return write_unit(out, i, result, timer="commit")

@@ -8,9 +8,23 @@ import hashlib
 import json
 import os
 import stat
+from typing import NamedTuple
 
 from ..io.open import inside
 from .config import DiscoverConfig
+
+
+class Entry(NamedTuple):
+    """One discovered entry: a unit item of ingest.
+
+    ``root`` is the index of its input root, ``source`` its path relative to it (POSIX);
+    ``reason`` is ``""`` for a file to load, else why it is rejected unopened, with ``detail``.
+    """
+
+    root: int
+    source: str
+    reason: str = ""
+    detail: str = ""
 
 
 def _has_extension(name: str, extensions: tuple[str, ...]) -> bool:
@@ -20,20 +34,20 @@ def _has_extension(name: str, extensions: tuple[str, ...]) -> bool:
 
 def discover(
     roots: list[str], cfg: DiscoverConfig, max_file_bytes: int, exclude: tuple[str, ...] = ()
-) -> tuple[list, str]:
+) -> tuple[list[Entry], str]:
     """Every entry under ``roots``, sorted, as unit items, and a fingerprint of what was seen.
 
-    An item is ``[root_index, relative_posix_path, reason, detail]``: ``reason`` is ``""`` for
-    a file to load, else why it is rejected without being opened (``unsupported_format``,
+    An item is an :class:`Entry`: ``reason`` is ``""`` for a file to load, else why it is
+    rejected without being opened (``unsupported_format``,
     ``not_a_file``, ``symlink_loop``, ``broken_symlink``, ``unsafe_reference``, ``empty_file``,
     ``too_large_file``, ``bad_filename``). Symlinked folders are not followed. Nothing under a
     root is skipped except the folders in ``exclude`` (real paths: the output folder).
     """
-    items: list = []
+    items: list[Entry] = []
     seen = hashlib.sha256()
 
     def add(ri, rel, reason="", detail="", st=None):
-        items.append([ri, rel, reason, detail])
+        items.append(Entry(ri, rel, reason, detail))
         seen.update(json.dumps([ri, rel, reason, st and (st.st_size, st.st_mtime_ns)]).encode())
 
     def visit_file(ri, root_real, path, rel, is_link):

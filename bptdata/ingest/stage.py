@@ -1,11 +1,12 @@
 """``bptdata ingest``: folders of 3D assets to a curated, de-duplicated meshes dataset.
 
-The stage of DESIGN.md section 1: discover files (sorted, :mod:`.discover`), then per unit of
+The first stage of the data flow (docs/pipeline.md): discover files (sorted, :mod:`.discover`), then per unit of
 ``files_per_unit`` entries, in a supervised sandbox child, each file loaded safely, quantized,
 measured and filtered (:mod:`.process`); the unit's copies dropped and its shard written
 atomically to ``OUT/_stage``; then the units committed in order, later copies of a mesh
-rejected as ``duplicate`` (:mod:`.dedup`), a manifest written and ``_stage`` removed. The
-output is the same for any worker count or engine, and across a kill and resume.
+rejected as ``duplicate`` (:mod:`.dedup`), a manifest written and ``_stage`` removed; the
+lifecycle is :func:`bptdata.run.stage.run_stage`'s. The output is the same for any worker count
+or engine, and across a kill and resume.
 
 Example
 -------
@@ -19,22 +20,23 @@ from __future__ import annotations
 import importlib
 import os
 import shutil
-import time
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 
-from .. import __version__
-from ..dataset import DatasetError
-from ..errors import pack_os_error, raise_packed
+from ..dataset.folder import prepare_output
+from ..dataset.units import DoneMarker, Unit, UnitResult, done_units, write_unit
+from ..dataset.write import arrow_without_pandas
+from ..errors import DatasetError, pack_os_error, raise_packed
 from ..io.open import inside
-from ..output import claim_output, finalize, prepare_output
 from ..record import MeshRecord, Reject
 from ..run.child import memory_budget
-from ..run.engine import run_units
 from ..run.sandbox import close_pool
+from ..run.stage import Stage, run_stage
 from ..schema import MESHES_SCHEMA
-from ..units import Unit, UnitResult, arrow_without_pandas, done_units, merged_counters, write_unit
 from .config import Pipeline, load_pipeline
-from .dedup import commit_units, drop_duplicates, reject_order, source_label
+from .dedup import KeptRow, StagedUnit, commit_units, drop_duplicates, reject_order, source_label
 from .discover import discover
 from .pool import ingest_pool, preload, write_timeout
 from .process import StepTimer, process_file, records_table
@@ -49,7 +51,7 @@ def ingest_unit(
     cfg: Pipeline,
     work=process_file,
     run: str = "ingest",
-) -> dict:
+) -> StagedUnit:
     """Process one unit's files and write them to the staging dataset ``stage`` (engine fn).
 
     The whole unit runs in this thread's sandbox child (:func:`_unit_in_child`): ``work(path,
@@ -92,27 +94,27 @@ def ingest_unit(
 
 def _unit_in_child(
     unit: Unit, stage: str, roots: list[str], cfg: Pipeline, work, failed: dict, progress
-) -> dict:
+) -> StagedUnit | dict:
     """The body of :func:`ingest_unit`, in the sandbox child; ``failed`` files are not run.
 
     Each file gets ``load.max_memory_mb`` beyond what the child holds when the file starts; the
-    unit's write, bptdata's own work, runs without that limit.
+    unit's write, bptdata's own work, runs without that limit. A full disk comes back as
+    :func:`~bptdata.errors.pack_os_error`'s value.
     """
     records: list[MeshRecord] = []
-    rejects: list[dict] = []
+    rejects: list[Reject] = []
     timer = StepTimer()
-    for root_i, rel, reason, detail in unit.items:
-        if reason:
-            rejects.append(Reject(rel, "discover", reason, detail, root=root_i).as_row())
+    for e in unit.items:
+        if e.reason:
+            rejects.append(Reject(e.source, "discover", e.reason, e.detail, root=e.root))
     for k, (root_i, rel, reason, _) in enumerate(unit.items):
         if reason:
             continue
         progress(k)
         if k in failed:
             status, detail = failed[k]
-            rejects.append(Reject(rel, "load", status, detail, root=root_i).as_row())
+            rejects.append(Reject(rel, "load", status, detail, root=root_i))
             continue
-        timer.t["files"] += 1
         with timer("sandbox"):  # the child's own cost per file
             memory_budget(cfg.load.max_memory_mb)
         try:
@@ -122,10 +124,7 @@ def _unit_in_child(
         except Exception as exc:
             res = Reject(rel, "load", "internal_error", f"{type(exc).__name__}: {exc}")
         res.source, res.root = rel, root_i
-        if isinstance(res, MeshRecord):
-            records.append(res)
-        else:
-            rejects.append(res.as_row())
+        (records if isinstance(res, MeshRecord) else rejects).append(res)
     progress(len(unit.items))  # writing
     memory_budget(0)
     arrow_without_pandas()
@@ -134,26 +133,28 @@ def _unit_in_child(
             records = drop_duplicates(records, len(roots), rejects)
         rejects.sort(key=reject_order)
         table = records_table(records)
-    counters = {k: float(v) for k, v in sorted(timer.t.items())}
-    result = UnitResult(table, rejects, counters, len(unit.items))
+    cpu = {k: float(v) for k, v in sorted(timer.t.items())}
+    result = UnitResult(table, rejects, cpu, len(unit.items))
     try:
         marker = write_unit(stage, unit.index, result, timer="write")
     except OSError as exc:
         return pack_os_error(exc)
     # for the commit pass, not on disk: the kept rows' uids and sources (as details name
     # them), so that it need not read them back from the shard
-    labels = [source_label(r.source, r.root, len(roots)) for r in records]
-    return {**marker, "rows": [(r.uid, label) for r, label in zip(records, labels)]}
+    rows = [KeptRow(r.uid, source_label(r.source, r.root, len(roots))) for r in records]
+    return StagedUnit(marker, rows)
 
 
 def _unit_bytes(unit: Unit, roots: list[str]) -> int:
     """Bytes of the files a unit will load (its expected cost)."""
     total = 0
-    for root_i, rel, reason, _ in unit.items:
-        if not reason:
-            root = roots[root_i]
+    for e in unit.items:
+        if not e.reason:
+            root = roots[e.root]
             try:
-                total += os.path.getsize(os.path.join(root, rel) if os.path.isdir(root) else root)
+                total += os.path.getsize(
+                    os.path.join(root, e.source) if os.path.isdir(root) else root
+                )
             except OSError:
                 pass
     return total
@@ -181,12 +182,14 @@ def _schedule(todo: list[Unit], roots: list[str], workers: int) -> list[Unit]:
 RETRIED = frozenset({"missing_package"})
 
 
-def retry_missing_packages(final: dict, staged: dict) -> tuple[dict, dict]:
+def retry_missing_packages(
+    final: dict[int, DoneMarker], staged: dict[int, DoneMarker]
+) -> tuple[dict[int, DoneMarker], dict[int, DoneMarker]]:
     """The done markers to keep: those of units before the first one with a ``RETRIED``
     reject. A mesh read now may be a copy of a later unit's kept row, which an uninterrupted
     run would have rejected as the duplicate, so every final unit from there on is redone
     (staged ones hold no cross-unit decisions and stay, unless they retry themselves)."""
-    retry = [i for i, m in {**final, **staged}.items() if RETRIED & set(m.get("reasons", {}))]
+    retry = [i for i, m in {**final, **staged}.items() if RETRIED & set(m.reasons)]
     if not retry:
         return final, staged
     first = min(retry)
@@ -222,7 +225,8 @@ def ingest(
     -------
     dict
         The manifest (``counts`` with ``discovered``, ``kept``, ``rejected`` and ``reasons``;
-        ``shards`` with rows and sha256), plus ``timings`` (seconds per stage, not on disk).
+        ``shards`` with rows and sha256), plus ``timings`` (not on disk): ``cpu_s`` per step
+        summed over the units (:func:`bptdata.run.stage.run_stage`).
 
     Raises
     ------
@@ -232,6 +236,90 @@ def ingest(
         When ``out`` holds a run with another configuration or input.
     """
     cfg = pipeline if isinstance(pipeline, Pipeline) else load_pipeline(pipeline)
+    stage = IngestStage(sources, out, cfg, workers)
+    return run_stage(stage, out, workers=workers, engine=engine, address=address)
+
+
+class IngestStage(Stage):
+    """The ingest stage for :func:`~bptdata.run.stage.run_stage`: units of discovered entries,
+    each run in a sandbox child into the staging folder ``OUT/_stage``, then committed into
+    ``OUT`` in order with the cross-unit de-duplication (:func:`.dedup.commit_units`)."""
+
+    name, kind, schema, item = "ingest", "meshes", MESHES_SCHEMA, "file"
+    threads = True  # a unit's work is in its sandbox child; a thread only supervises
+    unit_fn = staticmethod(ingest_unit)
+
+    def __init__(
+        self, sources: list[str | os.PathLike], out: str | os.PathLike, cfg: Pipeline, workers: int
+    ):
+        self.cfg, self.workers = cfg, workers
+        self.inputs = _input_roots(sources, out)
+        exclude = (os.path.realpath(out),)
+        self.entries, self.seen = discover(
+            self.inputs, cfg.discover, cfg.load.max_file_bytes, exclude
+        )
+        self.config = cfg.to_dict()
+        self.run = f"ingest-{uuid.uuid4().hex}"  # this call's sandbox pool: other runs keep theirs
+        self.stage_dir: Path | None = None
+        self.final: dict[int, DoneMarker] = {}
+        self.staged: dict[int, DoneMarker] = {}
+
+    def units(self) -> list[Unit]:
+        n, items = self.cfg.discover.files_per_unit, self.entries
+        return [Unit(k // n, items[k : k + n]) for k in range(0, len(items), n)]
+
+    def identity(self) -> dict:
+        return {"inputs": self.inputs, "entries": self.seen}
+
+    def prepare(self, out: Path, fingerprint: dict) -> dict[int, DoneMarker]:
+        self.stage_dir = prepare_output(out / STAGE_DIR, fingerprint, own=True)
+        self.final, self.staged = retry_missing_packages(
+            done_units(out), done_units(self.stage_dir)
+        )
+        return {**self.final, **self.staged}
+
+    def schedule(self, todo: list[Unit], workers: int) -> list[Unit]:
+        return _schedule(todo, self.inputs, workers)
+
+    def unit_args(self, out: Path) -> tuple:
+        folders = [r if os.path.isdir(r) else os.path.dirname(r) for r in self.inputs]
+        return (str(self.stage_dir), folders, self.cfg, process_file, self.run)
+
+    @contextmanager
+    def session(self) -> Iterator:
+        for name in preload(self.cfg):  # once here, so every forked worker and child has them
+            importlib.import_module(name)
+        pool = ingest_pool(self.cfg, self.run)
+        try:
+            yield pool.stop  # Ctrl-C or a failed unit: the children in flight die now
+        except BaseException:
+            pool.stop()
+            close_pool(pool)
+            raise
+        close_pool(pool, wait=False)  # idle: they exit on their own
+
+    def commit(self, out: Path, units: list[Unit], done: dict, results: list) -> dict:
+        self.staged.update((r.marker.unit, r.marker) for r in results)
+        return commit_units(
+            out,
+            self.stage_dir,
+            units,
+            dedup=self.cfg.dedup.enabled,
+            rows={r.marker.unit: r.rows for r in results},
+            final=self.final,
+            staged=self.staged,
+            cfg=self.cfg,
+            workers=self.workers,
+            run=self.run,
+            roots=len(self.inputs),
+        )
+
+    def finish(self, out: Path) -> None:
+        shutil.rmtree(self.stage_dir, ignore_errors=True)
+
+
+def _input_roots(sources: list[str | os.PathLike], out: str | os.PathLike) -> list[str]:
+    """The absolute input roots; refused when one is missing, not UTF-8, or holds ``out``."""
     roots = []
     for s in sources:
         if not os.path.lexists(s):
@@ -245,84 +333,12 @@ def ingest(
         roots.append(os.path.abspath(s))
     out_real = os.path.realpath(out)
     for s in roots:
-        real = os.path.realpath(s)
-        if inside(real, out_real):
+        if inside(os.path.realpath(s), out_real):
             raise DatasetError(
                 f"--out {out} is an input folder or holds one ({s}): give a folder outside "
                 "the inputs (one inside an input folder is fine: it is not read as input)"
             )
-    exclude = (out_real,)
-    items, seen = discover(roots, cfg.discover, cfg.load.max_file_bytes, exclude)
-    n = cfg.discover.files_per_unit
-    units = [Unit(k // n, items[k : k + n]) for k in range(0, len(items), n)]
-    config = cfg.to_dict()
-    fingerprint = {
-        "kind": "meshes",
-        "version": __version__,  # a resume never mixes units of two bptdata versions
-        "columns": MESHES_SCHEMA.names,  # nor two layouts of a shard
-        "config": config,
-        "inputs": roots,
-        "entries": seen,
-    }
-    with claim_output(out):  # one run at a time writes a folder
-        out = prepare_output(out, fingerprint)
-        stage = prepare_output(out / STAGE_DIR, fingerprint, own=True)
-        final, staged = retry_missing_packages(done_units(out), done_units(stage))
-        todo = [u for u in units if u.index not in final and u.index not in staged]
-        todo = _schedule(todo, roots, workers)  # the output does not depend on the order
-        for name in preload(cfg):  # once here, so every forked worker and child has them
-            importlib.import_module(name)
-        run = f"ingest-{uuid.uuid4().hex}"  # this call's sandbox pool: other runs keep theirs
-        pool = ingest_pool(cfg, run)
-        folders = [r if os.path.isdir(r) else os.path.dirname(r) for r in roots]
-        dedup = cfg.dedup.enabled
-        start, cpu = time.perf_counter(), time.process_time()
-        try:
-            markers = run_units(
-                ingest_unit,
-                todo,
-                (str(stage), folders, cfg, process_file, run),
-                workers=workers,
-                engine=engine,
-                address=address,
-                desc="ingest",
-                unit="file",
-                total_items=sum(len(u.items) for u in todo),
-                threads=True,  # a unit's work is in its sandbox child; a thread only supervises
-                on_abort=pool.stop,  # Ctrl-C or a failed unit: the children in flight die now
-            )
-            process_wall = time.perf_counter() - start
-            supervise = time.process_time() - cpu  # this process while the children worked
-            start, cpu = time.perf_counter(), time.process_time()
-            rows = {m["unit"]: m.pop("rows") for m in markers}
-            staged.update((m["unit"], m) for m in markers)
-            final = commit_units(
-                out, stage, units, dedup=dedup, rows=rows, final=final, staged=staged, cfg=cfg,
-                workers=workers, run=run, roots=len(roots),
-            )  # fmt: skip
-        except BaseException:  # Ctrl-C or an error: the children at work die now
-            pool.stop()
-            close_pool(pool)
-            raise
-        close_pool(pool, wait=False)  # idle: they exit on their own
-        manifest = {
-            "kind": "meshes",
-            "bptdata_version": __version__,
-            "pipeline": cfg.name,
-            "config": config,
-            "inputs": roots,
-            "columns": MESHES_SCHEMA.names,
-        }
-        manifest = finalize(out, manifest, len(units), final)
-        shutil.rmtree(stage, ignore_errors=True)
-        timings = merged_counters(out, final)
-        timings["wall_process"] = process_wall
-        timings["supervise"] = supervise
-        timings["wall_commit"] = time.perf_counter() - start
-        # dedup, links, manifest (this process) and the rewrites (in children, their markers)
-        timings["commit"] = timings.get("commit", 0.0) + time.process_time() - cpu
-        manifest["timings"] = timings
-        return manifest
+    return roots
 
 
 def summary_table(manifest: dict) -> str:

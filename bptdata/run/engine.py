@@ -1,7 +1,7 @@
 """Run a stage's units: in a local process pool (default) or as Ray tasks.
 
 Both engines call the same ``fn(unit, *args)``, which does the unit's work and writes its files
-with :func:`bptdata.units.write_unit`; the engine only schedules and reports progress, so both
+with :func:`bptdata.dataset.units.write_unit`; the engine only schedules and reports progress, so both
 give identical shards.
 """
 
@@ -14,14 +14,12 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolE
 
 from tqdm import tqdm
 
-from ..units import Unit
+from ..dataset.units import Unit
+from ..errors import EngineError
 from .child import die_with_parent
 
 ENGINES = ("local", "ray")
-
-
-class EngineError(RuntimeError):
-    """An engine that cannot run here (an unknown name, Ray not installed)."""
+__all__ = ["ENGINES", "EngineError", "run_units"]
 
 
 def run_units(
@@ -37,18 +35,15 @@ def run_units(
     unit: str = "file",
     threads: bool = False,
     on_abort: Callable[[], None] | None = None,
-    on_result: Callable[[Unit, dict], None] | None = None,
-) -> list[dict]:
-    """Run ``fn(unit, *args)`` for every unit and return the markers it returned, in unit order.
+) -> list:
+    """Run ``fn(unit, *args)`` for every unit and return what it returned, in unit order.
 
     Progress goes to stderr in items (``len(unit.items)``) per second. ``threads``: the local
     engine runs ``fn`` in ``workers`` threads of this process instead of worker processes, for
     an ``fn`` that only supervises its own child process (ingest's sandbox) and so holds the GIL
     for little: no worker processes to start, and nothing pickled to them. ``on_abort``: called
     when the run stops early (a unit failed, Ctrl-C) before waiting for the units in flight,
-    to make them end now (ingest kills its sandbox children). ``on_result(unit, marker)``:
-    called in this thread as each unit finishes, in the order they finish (ingest starts its
-    cross-unit dedup while the others run).
+    to make them end now (ingest kills its sandbox children).
     """
     if engine not in ENGINES:
         raise EngineError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
@@ -56,7 +51,7 @@ def run_units(
         raise EngineError(f"an address ({address}) is for the ray engine (--engine ray)")
     total = total_items if total_items is not None else sum(len(u.items) for u in units)
     bar = tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True, disable=None)
-    results: dict[int, dict] = {}
+    results: dict[int, object] = {}
     try:
         if engine == "ray":
             from .ray import run_units_ray
@@ -64,14 +59,10 @@ def run_units(
             for u, marker in run_units_ray(fn, units, args, workers=workers, address=address):
                 results[u.index] = marker
                 bar.update(len(u.items))
-                if on_result is not None:
-                    on_result(u, marker)
         elif workers <= 1:
             for u in units:
                 results[u.index] = fn(u, *args)
                 bar.update(len(u.items))
-                if on_result is not None:
-                    on_result(u, results[u.index])
         else:
             if threads:
                 pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="bptdata-unit")
@@ -94,8 +85,6 @@ def run_units(
                             u = futures[fut]
                             results[u.index] = fut.result()
                             bar.update(len(u.items))
-                            if on_result is not None:
-                                on_result(u, results[u.index])
                 except BaseException:
                     for fut in pending:
                         fut.cancel()  # the queued units never start

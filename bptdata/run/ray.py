@@ -1,7 +1,7 @@
 """Run a stage's units as Ray tasks: the same ``fn(unit, *args)`` the local engine calls.
 
 Each task calls ``fn(unit, *args)``, which writes the unit's shard, rejects and done marker with
-:func:`bptdata.units.write_unit` into the stage's output folder, and returns the marker. Ray only
+:func:`bptdata.dataset.units.write_unit` into the stage's output folder, and returns the marker. Ray only
 schedules; the bytes a unit writes depend on the unit alone, so the shards equal the local
 engine's.
 
@@ -22,7 +22,8 @@ import tempfile
 import threading
 from collections.abc import Callable, Iterator, Sequence
 
-from ..units import Unit
+from ..dataset.units import Unit
+from ..errors import EngineError
 
 #: object store of a Ray instance started here: tasks pass only unit lists and small markers
 LOCAL_OBJECT_STORE_BYTES = 128 << 20
@@ -32,8 +33,6 @@ def _import_ray():
     try:
         import ray
     except ImportError as exc:
-        from .engine import EngineError
-
         raise EngineError(
             f"--engine ray needs Ray ({exc}): pip install 'bptdata[ray]' (or pip install ray)"
         ) from exc

@@ -20,7 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .. import tokenizers as tk
-from ..dataset import REJECTS, load_manifest, shard_paths, verify_shard
+from ..dataset import load_manifest, rejects_path, shard_paths, verify_shard
 from .shard import (
     AVD_TOKENIZERS,
     COMPARISON,
@@ -53,8 +53,8 @@ def _verify(root: Path, manifest: dict, limit: int | None) -> None:
             verify_shard(root / s["path"], s["sha256"], manifest)
         left = None if left is None else left - int(s.get("rows") or 0)
     rej = manifest.get("rejects")
-    if isinstance(rej, dict) and rej.get("sha256") and (root / REJECTS).exists():
-        verify_shard(root / REJECTS, rej["sha256"], manifest)
+    if isinstance(rej, dict) and rej.get("sha256") and rejects_path(root, manifest).exists():
+        verify_shard(rejects_path(root, manifest), rej["sha256"], manifest)
 
 
 def compute_stats(
@@ -154,7 +154,7 @@ def compute_stats(
     rej_stages: dict[str, Counter] = {}
     rej_samples: dict[str, BottomK] = {}
     rej_rows = 0
-    rej_path = root / REJECTS
+    rej_path = rejects_path(root, manifest)
     if rej_path.exists():
         rpf = pq.ParquetFile(rej_path)
         has_root = "root" in rpf.schema_arrow.names  # not in datasets made before it was
@@ -181,7 +181,9 @@ def compute_stats(
     if limit is None and "kept" in mc and mc["kept"] != rows:
         warnings.append(f"manifest says {mc['kept']} kept rows, the shards hold {rows}")
     if rej_path.exists() and "rejected" in mc and mc["rejected"] != rej_rows:
-        warnings.append(f"manifest says {mc['rejected']} rejected, {REJECTS} holds {rej_rows}")
+        warnings.append(
+            f"manifest says {mc['rejected']} rejected, {rej_path.name} holds {rej_rows}"
+        )
 
     pm = np.asarray(st.per_mesh.values(), dtype=np.float64).reshape(-1, 3)
     exact = st.per_mesh.seen <= st.per_mesh.size

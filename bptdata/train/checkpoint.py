@@ -19,8 +19,8 @@ import torch
 import torch.distributed as dist
 
 from ..constants import BLOCK_SIZE, OFFSET_SIZE, VOCAB_SIZE
+from ..dataset.write import write_bytes_atomic
 from ..errors import named
-from ..units import write_bytes_atomic
 from .model import BOS, EOS, NUM_IDS, PAD, MeshTransformer, ModelConfig
 
 

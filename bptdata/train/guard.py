@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from ..units import write_bytes_atomic
+from ..dataset.write import write_bytes_atomic
 from .config import TrainConfig
 from .model import NUM_IDS, ModelConfig
 

@@ -23,8 +23,8 @@ from torch.utils.data import DataLoader
 
 from .. import __version__
 from ..dataset import DatasetError, load_manifest, manifest_sha256, verify_dataset
+from ..dataset.write import write_bytes_atomic
 from ..errors import named
-from ..units import write_bytes_atomic
 from .checkpoint import build_model, checkpoint_steps, read_checkpoint, read_init, save_checkpoint
 from .config import TrainConfig, load_config
 from .data import TokenStream, count_rows, describe_counts

@@ -26,11 +26,11 @@ import torch
 
 from ..codec import decode, triangles_to_mesh
 from ..constants import DEFAULT_VOCAB, NUM_POINTS
+from ..dataset.write import write_bytes_atomic
 from ..errors import named
 from ..io.load import load_mesh
 from ..points import sample_surface
 from ..quantize import dequantize, normalize, preprocess
-from ..units import write_bytes_atomic
 from .model import EOS, PAD
 
 _NB = DEFAULT_VOCAB.num_blocks  # 512

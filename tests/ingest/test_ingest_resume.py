@@ -55,7 +55,10 @@ def run_in_order(monkeypatch, order: list[int]) -> None:
 
 def dataset_bytes(out: Path) -> dict[str, bytes]:
     """Every final file of a dataset folder (shards, rejects, manifest) by name."""
-    files = sorted(out.glob("shard-*.parquet")) + [out / "rejects.parquet", out / "manifest.json"]
+    files = sorted(out.glob("data/shard-*.parquet")) + [
+        out / "rejects" / "rejects.parquet",
+        out / "manifest.json",
+    ]
     return {p.name: p.read_bytes() for p in files}
 
 
@@ -78,10 +81,10 @@ def test_rerun_skips_and_keeps_bytes(small_input, tmp_path):
     src, pipe, reference = small_input
     out = tmp_path / "again"
     shutil.copytree(reference, out)
-    before = {p: p.stat().st_mtime_ns for p in out.glob("shard-*.parquet")}
+    before = {p: p.stat().st_mtime_ns for p in out.glob("data/shard-*.parquet")}
     m = ingest([src], out, pipe, workers=1)
-    assert m["timings"].get("wall_process", 0) < 5
-    assert {p: p.stat().st_mtime_ns for p in out.glob("shard-*.parquet")} == before
+    assert m["timings"]["wall_s"]["units"] < 5
+    assert {p: p.stat().st_mtime_ns for p in out.glob("data/shard-*.parquet")} == before
     assert dataset_bytes(out) == dataset_bytes(reference)
 
 
@@ -286,16 +289,17 @@ def test_units_run_in_index_order_and_big_ones_first(tmp_path):
     """One worker: index order. Several: the units over a quarter of a worker's share of the
     bytes first, largest first, then the others in index order (a discovery reject reads
     nothing)."""
+    from bptdata.dataset.units import Unit
+    from bptdata.ingest.discover import Entry
     from bptdata.ingest.stage import _schedule
-    from bptdata.units import Unit
 
     units = []
     for i, kb in enumerate([10, 10, 60, 10, 20, 10, 100, 10]):
         (tmp_path / f"{i}.obj").write_bytes(b"#" * kb * 1024)
-        items = [(0, f"{i}.obj", "", "")]
+        items = [Entry(0, f"{i}.obj")]
         if i == 4:  # a big file that discovery rejected costs nothing
             (tmp_path / "big.obj").write_bytes(b"#" * 200 * 1024)
-            items.append((0, "big.obj", "too_large_file", ""))
+            items.append(Entry(0, "big.obj", "too_large_file"))
         units.append(Unit(i, items))
     shuffled = units[::-1]
     order = lambda w: [u.index for u in _schedule(shuffled, [str(tmp_path)], w)]  # noqa: E731

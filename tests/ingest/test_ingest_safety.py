@@ -311,8 +311,9 @@ def _greedy_on_huge(path, cfg, root=None, timer=None):
 
 
 def test_memory_exhaustion_costs_one_file(tmp_path):
+    from bptdata.dataset.units import Unit
+    from bptdata.ingest.discover import Entry
     from bptdata.ingest.stage import ingest_unit
-    from bptdata.units import Unit
 
     root = tmp_path / "in"
     root.mkdir()
@@ -320,10 +321,10 @@ def test_memory_exhaustion_costs_one_file(tmp_path):
         trimesh.creation.box(extents=[1, 2 + k, 2]).export(root / name)
     pipe = tmp_path / "tight.toml"
     pipe.write_text("[load]\nmax_memory_mb = 512\n")
-    unit = Unit(0, [[0, name, "", ""] for name in ["a.obj", "huge.obj", "c.obj"]])
+    unit = Unit(0, [Entry(0, name) for name in ["a.obj", "huge.obj", "c.obj"]])
     cfg = load_pipeline(pipe)
-    marker = ingest_unit(unit, str(tmp_path / "stage"), [str(root)], cfg, _greedy_on_huge)
-    assert marker["kept"] == 2 and marker["reasons"] == {"out_of_memory": 1}
+    marker = ingest_unit(unit, str(tmp_path / "stage"), [str(root)], cfg, _greedy_on_huge).marker
+    assert marker.kept == 2 and marker.reasons == {"out_of_memory": 1}
     rej = json.loads((tmp_path / "stage" / "_units" / "00000.json").read_text())["rejects"]
     assert rej[0]["source"] == "huge.obj" and "MemoryError" in rej[0]["detail"]
 
@@ -338,17 +339,18 @@ def _abort_on_bad(path, cfg, root=None, timer=None):
 
 
 def test_native_crash_costs_one_file(tmp_path):
+    from bptdata.dataset.units import Unit
+    from bptdata.ingest.discover import Entry
     from bptdata.ingest.config import load_pipeline
     from bptdata.ingest.stage import ingest_unit
-    from bptdata.units import Unit
 
     root = tmp_path / "in"
     root.mkdir()
     for k, name in enumerate(["a.obj", "bad.obj", "c.obj"]):  # three different meshes
         trimesh.creation.box(extents=[1, 2 + k, 2]).export(root / name)
-    unit = Unit(0, [[0, name, "", ""] for name in ["a.obj", "bad.obj", "c.obj"]])
-    marker = ingest_unit(unit, str(tmp_path / "stage"), [str(root)], load_pipeline(), _abort_on_bad)
-    assert marker["kept"] == 2 and marker["reasons"] == {"crashed": 1}
+    unit = Unit(0, [Entry(0, name) for name in ["a.obj", "bad.obj", "c.obj"]])
+    staged = ingest_unit(unit, str(tmp_path / "stage"), [str(root)], load_pipeline(), _abort_on_bad)
+    assert staged.marker.kept == 2 and staged.marker.reasons == {"crashed": 1}
     rej = json.loads((tmp_path / "stage" / "_units" / "00000.json").read_text())["rejects"]
     assert rej[0]["source"] == "bad.obj" and "SIGABRT" in rej[0]["detail"]
 
@@ -401,7 +403,8 @@ def test_ctrl_c_stops_units_in_flight(tmp_path):
         f"""
         import os, sys, time
         from bptdata.ingest import stage as I
-        from bptdata.units import Unit
+        from bptdata.dataset.units import Unit
+        from bptdata.ingest.discover import Entry
         from bptdata.run.engine import run_units
         from bptdata.ingest.config import load_pipeline
         from bptdata.ingest.pool import ingest_pool
@@ -410,7 +413,7 @@ def test_ctrl_c_stops_units_in_flight(tmp_path):
 
         cfg = load_pipeline()
         pool = ingest_pool(cfg, "ctrl-c")
-        units = [Unit(k, [[0, f"m{{k}}.obj", "", ""]]) for k in range(4)]
+        units = [Unit(k, [Entry(0, f"m{{k}}.obj")]) for k in range(4)]
         args = ({str(tmp_path / "stage")!r}, [{str(root)!r}], cfg, _sleep_then_process,
                 "ctrl-c")
         print("started", flush=True)
@@ -473,9 +476,10 @@ def test_memory_limit_costs_files_not_the_run(tmp_path):
 def test_a_slow_unit_write_is_not_a_timeout(tmp_path, monkeypatch):
     """load.timeout_s is a budget per file; writing the unit may take longer (up to
     bptdata.ingest.pool.write_timeout)."""
+    from bptdata.dataset.units import Unit
+    from bptdata.ingest.discover import Entry
     from bptdata.ingest import stage as I
     from bptdata.run.sandbox import close_pool
-    from bptdata.units import Unit
 
     root = tmp_path / "in"
     root.mkdir()
@@ -493,9 +497,9 @@ def test_a_slow_unit_write_is_not_a_timeout(tmp_path, monkeypatch):
     cfg = load_pipeline(pipe)
     pool = ingest_pool(cfg, "slow-write")
     try:
-        unit = Unit(0, [[0, f"m{k}.obj", "", ""] for k in range(2)])
+        unit = Unit(0, [Entry(0, f"m{k}.obj") for k in range(2)])
         marker = I.ingest_unit(unit, str(tmp_path / "stage"), [str(root)], cfg, run="slow-write")
-        assert marker["kept"] == 2
+        assert marker.marker.kept == 2
     finally:
         close_pool(pool)
 
@@ -529,7 +533,7 @@ def test_two_ingests_at_once_in_one_process(tmp_path):
     assert not errors
     for r in range(2):  # the same bytes as a run alone
         ingest([roots[r]], tmp_path / f"alone{r}", pipe, workers=1)
-        for name in ["rejects.parquet", "manifest.json", "shard-00000.parquet"]:
+        for name in ["rejects/rejects.parquet", "manifest.json", "data/shard-00000.parquet"]:
             both = (tmp_path / f"both{r}" / name).read_bytes()
             assert both == (tmp_path / f"alone{r}" / name).read_bytes(), name
 
@@ -610,10 +614,11 @@ def test_a_childs_start_is_not_a_files_timeout(tmp_path, monkeypatch):
     """The child's start-up (forking, importing its native modules) happens before the first
     file's clock starts: a child whose imports take 1 s still processes a file under a 0.5 s
     timeout_s."""
+    from bptdata.dataset.units import Unit
+    from bptdata.ingest.discover import Entry
     from bptdata.ingest import pool as P
     from bptdata.ingest import stage as I
     from bptdata.run.sandbox import close_pool
-    from bptdata.units import Unit
 
     (tmp_path / "slow_native_module.py").write_text("import time\ntime.sleep(1.0)\n")
     monkeypatch.syspath_prepend(str(tmp_path))
@@ -626,9 +631,9 @@ def test_a_childs_start_is_not_a_files_timeout(tmp_path, monkeypatch):
     cfg = load_pipeline(pipe)
     pool = ingest_pool(cfg, "tight-start")
     try:
-        unit = Unit(0, [[0, "box.obj", "", ""]])
+        unit = Unit(0, [Entry(0, "box.obj")])
         marker = I.ingest_unit(unit, str(tmp_path / "stage"), [str(root)], cfg, run="tight-start")
-        assert marker["kept"] == 1
+        assert marker.marker.kept == 1
     finally:
         close_pool(pool)
 

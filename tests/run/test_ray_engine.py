@@ -14,11 +14,12 @@ import pytest
 import trimesh
 
 from bptdata.codec import encode
-from bptdata.output import finalize, prepare_output
+from bptdata.dataset.folder import finalize, prepare_output
+from bptdata.dataset.units import Unit, UnitResult, write_unit
 from bptdata.quantize import preprocess
+from bptdata.record import Reject
 from bptdata.run.engine import run_units
 from bptdata.schema import MESH_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
-from bptdata.units import Unit, UnitResult, write_unit
 
 ray = pytest.importorskip("ray")
 
@@ -50,7 +51,7 @@ def tiny_unit(unit: Unit, out: str) -> dict:
     for seed in unit.items:
         rng = np.random.default_rng(seed)
         if seed % 5 == 0:
-            rejects.append({"source": f"s{seed}", "stage": "filter", "reason": "fifth"})
+            rejects.append(Reject(f"s{seed}", "filter", "fifth"))
             continue
         mesh = (
             trimesh.creation.box(extents=rng.uniform(0.2, 2.0, 3))
@@ -80,7 +81,7 @@ def tiny_unit(unit: Unit, out: str) -> dict:
             ],
             schema=pa.schema([*MESH_FIELDS, pa.field("tokens", pa.list_(pa.int16()))]),
         )
-    res = UnitResult(table, rejects, counters={}, discovered=len(unit.items))
+    res = UnitResult(table, rejects, discovered=len(unit.items))
     return write_unit(out, unit.index, res)
 
 
@@ -170,8 +171,8 @@ _SCRIPT = textwrap.dedent(
     sys.path.insert(0, {root!r})
     import ray
     from bptdata.run.engine import run_units
-    from bptdata.output import prepare_output, finalize
-    from bptdata.units import Unit
+    from bptdata.dataset.folder import prepare_output, finalize
+    from bptdata.dataset.units import Unit
     from tests.run.test_ray_engine import tiny_unit
     out, address = sys.argv[1], (sys.argv[2] if len(sys.argv) > 2 else None)
     before = set(glob.glob("/tmp/bptray-*"))
@@ -215,7 +216,8 @@ def test_ray_connects_to_a_running_cluster_and_starts_its_own(tmp_path, ray_sess
 
 def _dataset_files(d: Path) -> dict[str, bytes]:
     """A finished dataset's files (shards, rejects, manifest); unit markers hold timings."""
-    return {p.name: p.read_bytes() for p in sorted(d.iterdir()) if p.is_file()}
+    files = (p for p in sorted(d.rglob("*")) if p.is_file() and "_units" not in p.parts)
+    return {p.relative_to(d).as_posix(): p.read_bytes() for p in files}
 
 
 def test_tokenize_ray_equals_local(tmp_path, ray_session):

@@ -115,8 +115,8 @@ def _death_signal(unit, *args):
 def test_engine_worker_processes_die_with_their_parent():
     """tokenize's worker processes (the local engine's pool) were left running after a
     SIGKILL of the run, writing into a folder a resumed run then held."""
+    from bptdata.dataset.units import Unit
     from bptdata.run.engine import run_units
-    from bptdata.units import Unit
 
     got = run_units(_death_signal, [Unit(0, [0]), Unit(1, [1])], workers=2)
     assert [m["signal"] for m in got] == [signal.SIGKILL, signal.SIGKILL]

@@ -16,7 +16,9 @@ from click.testing import CliRunner
 
 from bptdata.cli import main
 from bptdata.codec import encode
-from bptdata.output import finalize
+from bptdata.dataset.folder import finalize
+from bptdata.dataset.units import UnitResult, write_unit
+from bptdata.record import Reject
 from bptdata.schema import (
     MESH_FIELDS,
     TRAIN_FIELDS,
@@ -28,7 +30,6 @@ from bptdata.schema import (
 from bptdata.stats import compute_stats, render_terminal
 from bptdata.stats.report import write_report
 from bptdata.tokenizers import amt, block_only
-from bptdata.units import UnitResult, write_unit
 
 from ..conftest import GOLDEN, golden_paths, need_shared
 
@@ -92,7 +93,7 @@ def write_dataset(
     for u, chunk in enumerate(chunks):
         tok = None if tokens is None else tokens[u * unit_rows : u * unit_rows + len(chunk)]
         table = mesh_table(chunk, kind, tok) if chunk else None
-        rej = rejects if u == 0 else []
+        rej = [Reject(**r) for r in rejects] if u == 0 else []
         write_unit(out, u, UnitResult(table, rej, discovered=len(chunk) + len(rej)))
     manifest = {"kind": kind, "stage": "test"}
     if inputs is not None:

@@ -1,23 +1,12 @@
-"""Dataset folders and reading them: the manifest, shards checked against its sha256, rows.
+"""Reading a dataset folder: shards checked against the manifest's sha256, rows as numpy or
+:class:`~bptdata.record.MeshRecord`.
 
-Layout of a dataset folder::
-
-    shard-00000.parquet ...   kept rows, one shard per unit that kept any
-    rejects.parquet           every rejected input with stage, reason, detail, metrics
-    manifest.json             version, full configuration, inputs, counts, shards with sha256
-    _units/                   per-unit done markers (JSON, with the unit's rejects); what a
-                              resume reads
-
-Stages write them through :mod:`bptdata.units` (a unit's shard, rejects and marker, atomically)
-and :mod:`bptdata.output` (the folder claimed by one run, then finished with its manifest).
-Readers here check each shard once per process against the manifest's sha256 and name a
-damaged file with the command that remakes it.
+Each shard is checked once per process against the sha256 its manifest records, and a damaged
+file is named with the command that remakes it. Where the files are: :mod:`.layout`.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 from collections.abc import Iterator
 from pathlib import Path
@@ -26,75 +15,17 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .record import MeshRecord
-from .schema import column_to_arrays
-
-MANIFEST = "manifest.json"
-REJECTS = "rejects.parquet"
-#: rows per Parquet row group: small enough for random access to one mesh
-ROW_GROUP_ROWS = 64
-
-
-class DatasetError(Exception):
-    """A dataset folder that cannot be read or resumed; the message says which and why."""
-
-
-def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
-# ---------------------------------------------------------------------------- reading
-
-
-#: what re-makes a damaged dataset of each kind: its stage, re-run with the same arguments
-REMAKE = {
-    "meshes": "re-run the bptdata ingest command that made it (it redoes the damaged unit)",
-    "train": "re-run the bptdata tokenize command that made it (it redoes the damaged unit)",
-}
-
-
-def remake_hint(manifest: dict | None) -> str:
-    """What to do about a damaged dataset folder: re-run the stage that made it."""
-    kind = (manifest or {}).get("kind")
-    return REMAKE.get(kind, "re-run the bptdata command that made it")
-
-
-def load_manifest(path: str | os.PathLike) -> dict:
-    """The manifest of a finished dataset folder.
-
-    Raises
-    ------
-    DatasetError
-        When there is none, or it is not a JSON object with a list of shards (truncated).
-    """
-    p = Path(path) / MANIFEST
-    if not p.exists():
-        raise DatasetError(f"{path}: no {MANIFEST}; is it a bptdata dataset (finished run)?")
-    try:
-        m = json.loads(p.read_text())
-        if not isinstance(m, dict) or not isinstance(m.get("shards"), list):
-            raise ValueError("not a dataset manifest (no list of shards)")
-    except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError too
-        raise DatasetError(
-            f"{p}: damaged ({exc}); re-run the command that made {path} to rewrite it"
-        ) from None
-    return m
-
-
-def manifest_sha256(path: str | os.PathLike) -> str:
-    """sha256 of a dataset's manifest.json: names the exact dataset a later stage came from."""
-    return sha256_file(Path(path) / MANIFEST)
-
-
-def shard_paths(path: str | os.PathLike) -> list[Path]:
-    """Shard files of a finished dataset, in order."""
-    m = load_manifest(path)
-    return [Path(path) / s["path"] for s in m["shards"]]
-
+from ..errors import DatasetError
+from ..record import MeshRecord
+from ..schema import column_to_arrays
+from .layout import (
+    ROW_GROUP_ROWS,
+    load_manifest,
+    rejects_path,
+    remake_hint,
+    sha256_file,
+    shard_paths,
+)
 
 #: shards verified in this process: (path, size, mtime_ns) -> sha256, so each file is hashed once
 _VERIFIED: dict[tuple[str, int, int], str] = {}
@@ -139,7 +70,7 @@ def verify_dataset(path: str | os.PathLike, manifest: dict | None = None) -> dic
         verify_shard(Path(path) / s["path"], s.get("sha256"), m)
     rej = m.get("rejects")
     if isinstance(rej, dict) and rej.get("sha256"):
-        verify_shard(Path(path) / rej.get("path", REJECTS), rej["sha256"], m)
+        verify_shard(rejects_path(path, m), rej["sha256"], m)
     return m
 
 
@@ -149,7 +80,8 @@ def damaged(path: str | os.PathLike, exc: Exception, manifest: dict | None = Non
 
 
 def read_rejects(path: str | os.PathLike) -> pa.Table:
-    p = Path(path) / REJECTS
+    """The rejects table of a dataset folder (either format)."""
+    p = rejects_path(path)
     try:
         return pq.read_table(p)
     except (OSError, pa.ArrowException) as exc:

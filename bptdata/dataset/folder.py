@@ -1,6 +1,6 @@
 """The output folder of a stage: claimed by one run at a time (:func:`claim_output`), checked
-against the run's fingerprint (:func:`prepare_output`) and finished with its manifest
-(:func:`finalize`)."""
+against the run's fingerprint (:func:`prepare_output`) and finished with its manifest, rejects
+table and dataset card (:func:`finalize`, the one manifest writer)."""
 
 from __future__ import annotations
 
@@ -12,12 +12,18 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from .dataset import MANIFEST, REJECTS, DatasetError
-from .units import (
-    UNITS_DIR,
-    done_units,
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .. import __version__
+from ..errors import DatasetError
+from .card import licence_files, write_card
+from .layout import DATA_DIR, FORMAT, MANIFEST, REJECTS, REJECTS_DIR, UNITS_DIR
+from .units import DoneMarker, done_units
+from .write import (
     jsonable,
     rejects_table,
+    write_bytes_atomic,
     write_json_atomic,
     write_parquet_atomic,
 )
@@ -105,7 +111,7 @@ _CLAIMS_LOCK = threading.Lock()
 _FINGERPRINT_PARTS = {
     "kind": "the kind of dataset",
     "stage": "the stage",
-    "version": "the bptdata version",
+    "bptdata_version": "the bptdata version",
     "columns": "the shard columns",
     "config": "the configuration (pipeline)",
     "inputs": "the input folders",
@@ -151,52 +157,67 @@ def prepare_output(out: str | os.PathLike, fingerprint: dict, own: bool = False)
             )
     else:
         write_json_atomic(want, fp_path)
-    for tmp in out.glob("*.tmp"):
-        tmp.unlink()  # leftovers of a killed run
-    for tmp in (out / UNITS_DIR).glob("*.tmp"):
-        tmp.unlink()
+    for folder in (out, out / UNITS_DIR, out / DATA_DIR, out / REJECTS_DIR):
+        for tmp in folder.glob("*.tmp"):
+            tmp.unlink()  # leftovers of a killed run
     return out
 
 
 def finalize(
-    out: str | os.PathLike, manifest: dict, num_units: int, markers: dict | None = None
+    out: str | os.PathLike,
+    head: dict,
+    num_units: int,
+    markers: dict[int, DoneMarker] | None = None,
+    *,
+    schema: pa.Schema | None = None,
 ) -> dict:
-    """Merge the units' markers into ``manifest.json`` and ``rejects.parquet``.
+    """Write the finished dataset's rejects table, ``manifest.json`` and ``README.md``.
 
-    ``manifest`` holds the stage's own keys (kind, version, config, inputs...); counts, shards
-    and the rejects table are added here. Timings are not in the manifest, so its bytes are the
-    same on every run. ``markers``: the done markers of ``out`` when the caller has them (else
-    they are read).
+    ``head`` holds what the stage says of itself: ``kind`` (``meshes`` or ``train``), ``stage``,
+    ``config``, ``inputs``, optionally ``licences`` (of its inputs); ``format``,
+    ``bptdata_version``, ``columns`` (from ``schema``, the shards'), ``counts``, ``shards``,
+    ``rejects`` and the licence files found among the rejected inputs are added here, so every
+    stage's manifest has the same keys. Timings are not in it, so its bytes are the same on every run. ``markers``: the
+    done markers of ``out`` when the caller has them (else they are read).
     """
     out = Path(out)
     markers = done_units(out) if markers is None else markers
     missing = [i for i in range(num_units) if i not in markers]
     if missing:
         raise DatasetError(f"{out}: units {missing[:5]} not finished; re-run the same command")
-    rej = rejects_table([r for i in range(num_units) for r in markers[i]["rejects"]])
+    rej = rejects_table([r for i in range(num_units) for r in markers[i].rejects])
+    (out / REJECTS_DIR).mkdir(exist_ok=True)
     rejects_sha256 = write_parquet_atomic(
         rej, out / REJECTS, row_group_size=4096, compress_strings=True
     )
     reasons: Counter = Counter()
     for m in markers.values():
-        reasons.update(m["reasons"])
-    shards = [markers[i]["shard"] for i in range(num_units) if markers[i]["shard"]]
+        reasons.update(m.reasons)
+    shards = [markers[i].shard for i in range(num_units) if markers[i].shard]
     names = {s["path"] for s in shards}
-    for stale in out.glob("shard-*.parquet"):  # of a redone unit that keeps no row now
-        if stale.name not in names:
+    for stale in out.glob(f"{DATA_DIR}/shard-*.parquet"):  # of a redone unit that keeps none
+        if f"{DATA_DIR}/{stale.name}" not in names:
             stale.unlink()
-    manifest = dict(manifest)
+    if schema is None:
+        schema = pq.read_schema(out / shards[0]["path"]) if shards else pa.schema([])
+    manifest = {"format": FORMAT, "bptdata_version": __version__, **head}
+    manifest["columns"] = schema_columns(schema)
+    seen = licence_files([r.source for m in markers.values() for r in m.rejects])
+    manifest["licences"] = sorted({*head.get("licences", []), *seen})
     manifest["counts"] = {
-        "discovered": sum(m["discovered"] for m in markers.values()),
-        "kept": sum(m["kept"] for m in markers.values()),
-        "rejected": sum(m["rejected"] for m in markers.values()),
+        "discovered": sum(m.discovered for m in markers.values()),
+        "kept": sum(m.kept for m in markers.values()),
+        "rejected": sum(len(m.rejects) for m in markers.values()),
         "reasons": dict(sorted(reasons.items())),
     }
     manifest["shards"] = shards
-    manifest["rejects"] = {
-        "path": REJECTS,
-        "rows": rej.num_rows,
-        "sha256": rejects_sha256,
-    }
-    write_json_atomic(jsonable(manifest), out / MANIFEST)
+    manifest["rejects"] = {"path": REJECTS, "rows": rej.num_rows, "sha256": rejects_sha256}
+    manifest = jsonable(manifest)
+    write_json_atomic(manifest, out / MANIFEST)
+    write_card(out, manifest, schema, write_bytes_atomic)
     return manifest
+
+
+def schema_columns(schema) -> list[dict]:
+    """A shard schema as the manifest's ``columns``: ``[{"name", "type"}]``."""
+    return [{"name": f.name, "type": str(f.type)} for f in schema]

@@ -8,8 +8,9 @@ quantized mesh (so a trainer can augment and re-tokenize) and the points; column
 :data:`bptdata.schema.TRAIN_FIELDS`.
 
 Work is split into units of ``shard_rows`` consecutive input rows (the same units whatever the
-worker count); each unit writes one shard through :func:`bptdata.units.write_unit`, so a
-killed run re-run with the same arguments resumes and gives byte-identical shards.
+worker count); each unit writes one shard through :func:`bptdata.dataset.units.write_unit` and
+:func:`bptdata.run.stage.run_stage` runs the lifecycle, so a killed run re-run with the same
+arguments resumes and gives byte-identical shards.
 
 Points and normals are stored as float16 (as the authors' release does): 6 bytes a point instead
 of 12. float16 keeps 11 significant bits, so a value in ``[-1, 1]`` is rounded by at most
@@ -31,24 +32,22 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from . import __version__
-from .codec import encode
-from .constants import MAX_TOKENS, NUM_POINTS, QUANT_BITS
-from .dataset import DatasetError, manifest_sha256, mesh_records, read_rows, verify_dataset
-from .io.open import inside
-from .output import claim_output, finalize, prepare_output
-from .points import NoSurface, sample_surface, uid_seed
-from .record import MeshRecord, Reject
-from .run.engine import run_units
-from .schema import (
-    TRAIN_FIELDS,
-    TRAIN_SCHEMA,
-    TRIPLE_F16,
-    TRIPLE_I16,
-    TRIPLE_I32,
-    triples_column,
+from ..codec import encode
+from ..constants import MAX_TOKENS, NUM_POINTS, QUANT_BITS
+from ..dataset import (
+    DatasetError,
+    load_manifest,
+    manifest_sha256,
+    mesh_records,
+    read_rows,
+    verify_dataset,
 )
-from .units import Unit, UnitResult, done_units, merged_counters, write_unit
+from ..dataset.units import DoneMarker, Unit, UnitResult, write_unit
+from ..io.open import inside
+from ..points import NoSurface, sample_surface, uid_seed
+from ..record import MeshRecord, Reject
+from ..run.stage import Stage, run_stage
+from ..schema import TRAIN_SCHEMA, TRIPLE_F16, TRIPLE_I16, TRIPLE_I32, triples_column
 
 STAGE = "tokenize"
 #: input rows per unit, hence at most this many rows per training shard. With 50k float16
@@ -200,19 +199,19 @@ def _train_table(rows: list[MeshRecord]) -> pa.Table:
 
 def tokenize_unit(
     unit: Unit, shards: Sequence[InputShard], out: str, config: TokenizeConfig
-) -> dict:
+) -> DoneMarker:
     """Tokenize one unit (global input rows ``unit.items``) and write it; return its marker.
 
     Top-level and picklable: the local pool and the Ray engine both call it. Every input row
-    ends as a kept row or a reject row (stage ``tokenize``) whose metrics name its uid.
+    ends as a kept row or a reject (stage ``tokenize``) whose metrics name its uid. The marker's
+    ``cpu_s``: ``read``, ``encode_sample`` and ``write`` (CPU seconds, as ingest's steps).
     """
-    t0 = time.perf_counter()
     start, stop = unit.items[0], unit.items[-1] + 1
     kept: list[MeshRecord] = []
-    rejects: list[dict] = []
-    seconds = {"read_s": 0.0, "encode_sample_s": 0.0}
+    rejects: list[Reject] = []
+    cpu = {"read": 0.0, "encode_sample": 0.0}
     for path, lo, hi in _unit_slices(shards, start, stop):
-        t = time.perf_counter()
+        t = time.process_time()
         try:
             # a meshes dataset written before the root (quality) column existed: all from one root
             # (quality NaN)
@@ -224,8 +223,8 @@ def tokenize_unit(
                 f"{path}: cannot read rows {lo}..{hi - 1} ({exc}); re-run bptdata ingest"
             ) from exc
         records = mesh_records(table)
-        seconds["read_s"] += time.perf_counter() - t
-        t = time.perf_counter()
+        cpu["read"] += time.process_time() - t
+        t = time.process_time()
         for rec in records:
             try:
                 out_rec = tokenize_mesh(rec, config)
@@ -235,17 +234,23 @@ def tokenize_unit(
                     rec.source, STAGE, "tokenize_error", detail, {"uid": rec.uid}, rec.root
                 )
             if isinstance(out_rec, Reject):
-                rejects.append(out_rec.as_row())
+                rejects.append(out_rec)
             else:
                 kept.append(out_rec)
-        seconds["encode_sample_s"] += time.perf_counter() - t
+        cpu["encode_sample"] += time.process_time() - t
+    t = time.process_time()
     table = _train_table(kept) if kept else None
-    seconds["unit_s"] = time.perf_counter() - t0  # timings go to the marker, not the manifest
-    result = UnitResult(table, rejects, seconds, discovered=stop - start)
+    cpu["write"] = time.process_time() - t
+    result = UnitResult(table, rejects, cpu, discovered=stop - start)
     # no dictionary pages: every column but the small counts holds unique values, and without
-    # them a shard writes about 35% faster and 8% smaller (bench/bench_tokenize.py)
+    # them a shard writes faster and smaller (measured by bench/bench_tokenize.py)
     return write_unit(
-        out, unit.index, result, row_group_size=config.row_group_rows, use_dictionary=False
+        out,
+        unit.index,
+        result,
+        row_group_size=config.row_group_rows,
+        use_dictionary=False,
+        timer="write",
     )
 
 
@@ -319,55 +324,49 @@ def tokenize_dataset(
     if shard_rows < 1 or row_group_rows < 1:
         raise TokenizeError("shard_rows and row_group_rows must be >= 1")
     config = TokenizeConfig(max_len, num_points, shard_rows, row_group_rows, seed)
-    meshes_dir = Path(meshes_dir)
-    out_real = os.path.realpath(out)
-    if inside(os.path.realpath(meshes_dir), out_real):
-        raise TokenizeError(
-            f"--out {out} is the meshes dataset or holds it ({meshes_dir}): give another "
-            "folder (one inside the meshes dataset is fine)"
-        )
-    src = verify_dataset(meshes_dir)  # a damaged input named now, with "re-run ingest"
-    src_sha = manifest_sha256(meshes_dir)
-    shards = [InputShard(str(meshes_dir / s["path"]), int(s["rows"])) for s in src["shards"]]
-    total = sum(s.rows for s in shards)
-    units = plan_units(total, shard_rows)
-    fingerprint = {
-        "stage": STAGE,
-        "version": __version__,
-        "columns": TRAIN_SCHEMA.names,  # a resume never mixes two layouts of a shard
-        "config": asdict(config),
-        "meshes_manifest_sha256": src_sha,
-    }
-    with claim_output(out):  # one run at a time writes a folder
-        out = prepare_output(out, fingerprint)
-        done = done_units(out)
-        todo = [u for u in units if u.index not in done]
-        run_units(
-            tokenize_unit,
-            todo,
-            (shards, str(out), config),
-            workers=workers,
-            engine=engine,
-            address=address,
-            desc="tokenize",
-            total_items=sum(len(u.items) for u in todo),
-            unit="mesh",
-        )
-        manifest = {
-            "kind": "train",
-            "stage": STAGE,
-            "version": __version__,
-            "config": asdict(config),
-            "inputs": {
-                "meshes_dir": str(meshes_dir.resolve()),
-                "meshes_manifest_sha256": src_sha,
-                "rows": total,
-            },
-            "schema": [f"{f.name}: {f.type}" for f in TRAIN_FIELDS],
+    stage = TokenizeStage(Path(meshes_dir), out, config)
+    return run_stage(stage, out, workers=workers, engine=engine, address=address)
+
+
+class TokenizeStage(Stage):
+    """The tokenize stage for :func:`~bptdata.run.stage.run_stage`: units of ``shard_rows``
+    input rows, each run by :func:`tokenize_unit`."""
+
+    name, kind, schema, item = STAGE, "train", TRAIN_SCHEMA, "mesh"
+    unit_fn = staticmethod(tokenize_unit)
+
+    def __init__(self, meshes_dir: Path, out: str | os.PathLike, config: TokenizeConfig):
+        if inside(os.path.realpath(meshes_dir), os.path.realpath(out)):
+            raise TokenizeError(
+                f"--out {out} is the meshes dataset or holds it ({meshes_dir}): give another "
+                "folder (one inside the meshes dataset is fine)"
+            )
+        src = verify_dataset(meshes_dir)  # a damaged input named now, with "re-run ingest"
+        self.sha = manifest_sha256(meshes_dir)
+        self.shards = [
+            InputShard(str(meshes_dir / s["path"]), int(s["rows"])) for s in src["shards"]
+        ]
+        self.total = sum(s.rows for s in self.shards)
+        self.tcfg = config
+        self.config = asdict(config)
+        self.inputs = {
+            "meshes_dir": str(meshes_dir.resolve()),
+            "meshes_manifest_sha256": self.sha,
+            "rows": self.total,
         }
-        manifest = finalize(out, manifest, len(units))
-        manifest["timings"] = merged_counters(out)
-        return manifest
+        self.licences = list(load_manifest(meshes_dir).get("licences", []))
+
+    def units(self) -> list[Unit]:
+        return plan_units(self.total, self.tcfg.shard_rows)
+
+    def identity(self) -> dict:
+        return {"meshes_manifest_sha256": self.sha}  # not its path: the dataset may move
+
+    def unit_args(self, out: Path) -> tuple:
+        return (self.shards, str(out), self.tcfg)
+
+    def head(self) -> dict:
+        return {"licences": self.licences}
 
 
 def summary(manifest: dict) -> str:
@@ -379,10 +378,10 @@ def summary(manifest: dict) -> str:
     ]
     for reason, n in c["reasons"].items():
         lines.append(f"  rejected {reason}: {n}")
-    t = manifest.get("timings") or {}
+    t = (manifest.get("timings") or {}).get("cpu_s") or {}
     if t:
         lines.append(
-            "  seconds (summed over units): "
-            + ", ".join(f"{k[:-2]} {v:.1f}" for k, v in sorted(t.items()) if k.endswith("_s"))
+            "  CPU seconds (summed over units): "
+            + ", ".join(f"{k} {v:.1f}" for k, v in sorted(t.items()))
         )
     return "\n".join(lines)
