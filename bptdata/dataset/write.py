@@ -22,7 +22,7 @@ _LISTS = (pa.types.is_list, pa.types.is_large_list, pa.types.is_fixed_size_list)
 
 
 def arrow_without_pandas() -> None:
-    """Spare a process of bptdata's own pyarrow's lazy ``import pandas`` (~0.25 s of CPU).
+    """Spare a process of bptdata's own pyarrow's lazy ``import pandas`` (a costly import).
 
     The first ``pa.array`` of a process imports pandas, if installed, to recognise pandas
     input; bptdata never passes any. The import is made to fail once, which pyarrow remembers
@@ -69,9 +69,9 @@ def column_options(
 
     zstd for nested columns (meshes, tokens, points), where the bytes are, and their integer
     leaves delta-encoded (DELTA_BINARY_PACKED: sorted face indices and block-ordered
-    coordinates become small deltas; about 25% faster to write and 5% smaller than plain +
-    zstd). Scalar columns stay uncompressed: a shard's metric column holds a few dozen values,
-    and each zstd column costs a compression context (about 0.08 ms). ``strings``: compress
+    coordinates become small deltas: faster to write and smaller than plain + zstd).
+    Scalar columns stay uncompressed: a shard's metric column holds a few
+    dozen values, not worth a compression context each. ``strings``: compress
     string columns too (the rejects table: long JSON details, many rows).
     """
     compression, encoding = {}, {}

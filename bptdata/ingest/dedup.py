@@ -143,7 +143,7 @@ def _duplicate_rejects(picked: pa.Table, details: list[str]) -> list[Reject]:
 
 
 def _read(path: Path, columns: list[str] | None = None, threads: bool = True) -> pa.Table:
-    """One Parquet file as a table (without the dataset layer: 2-3x cheaper on small files)."""
+    """One Parquet file as a table (without the dataset layer, which costs more on small files)."""
     return pq.ParquetFile(path).read(columns=columns, use_threads=threads)
 
 
@@ -301,7 +301,7 @@ def _rewrite_unit(
     columns = None if len(drop) < n else ["source", "root", *DUPLICATE_METRICS]
     table = _read(stage / shard_name(i), columns, threads=False)  # a unit's: small
     rejects = _with_details(marker, seen).rejects
-    # rows picked by slicing, not with pyarrow.compute (whose first use costs ~0.2 s)
+    # rows picked by slicing, not with pyarrow.compute (whose first use is slow to load)
     picked = pa.concat_tables([table.slice(j, 1) for j, _ in dup_rows])
     rejects += _duplicate_rejects(picked, [d for _, d in dup_rows])
     rejects.sort(key=reject_order)

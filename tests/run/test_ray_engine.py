@@ -116,7 +116,7 @@ def run_tiny(out: Path, engine: str, workers: int, fn=tiny_unit) -> dict:
     units = [Unit(i, list(range(i * 4, i * 4 + 4))) for i in range(5)]
     prepare_output(out, {"stage": "tiny"})
     markers = run_units(fn, units, (str(out),), workers=workers, engine=engine)
-    assert [m["unit"] for m in markers] == list(range(5))
+    assert [m.unit for m in markers] == list(range(5))
     return finalize(out, {"kind": "tiny"}, len(units))
 
 
