@@ -109,7 +109,9 @@ def main() -> None:
         shutil.rmtree(tmp, ignore_errors=True)
     print(f"input: {a.src} ({a.repeat} repeats, alternated; tokenize with {a.points} points)")
     print(f"base: {trees['base']}  this: {trees['this']}")
-    print(f"{'step':<18} {'files':>5} {'bytes equal':>11} {'base CPU s':>11} {'this CPU s':>11} {'this/base':>9}")
+    print(
+        f"{'step':<18} {'files':>5} {'bytes equal':>11} {'base CPU s':>11} {'this CPU s':>11} {'this/base':>9}"
+    )
     rows = {}
     for step, _, _ in STEPS:
         b, t = statistics.median(cpu[("base", step)]), statistics.median(cpu[("this", step)])

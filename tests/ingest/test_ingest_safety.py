@@ -340,8 +340,8 @@ def _abort_on_bad(path, cfg, root=None, timer=None):
 
 def test_native_crash_costs_one_file(tmp_path):
     from bptdata.dataset.units import Unit
-    from bptdata.ingest.discover import Entry
     from bptdata.ingest.config import load_pipeline
+    from bptdata.ingest.discover import Entry
     from bptdata.ingest.stage import ingest_unit
 
     root = tmp_path / "in"
@@ -477,8 +477,8 @@ def test_a_slow_unit_write_is_not_a_timeout(tmp_path, monkeypatch):
     """load.timeout_s is a budget per file; writing the unit may take longer (up to
     bptdata.ingest.pool.write_timeout)."""
     from bptdata.dataset.units import Unit
-    from bptdata.ingest.discover import Entry
     from bptdata.ingest import stage as I
+    from bptdata.ingest.discover import Entry
     from bptdata.run.sandbox import close_pool
 
     root = tmp_path / "in"
@@ -615,9 +615,9 @@ def test_a_childs_start_is_not_a_files_timeout(tmp_path, monkeypatch):
     file's clock starts: a child whose imports take 1 s still processes a file under a 0.5 s
     timeout_s."""
     from bptdata.dataset.units import Unit
-    from bptdata.ingest.discover import Entry
     from bptdata.ingest import pool as P
     from bptdata.ingest import stage as I
+    from bptdata.ingest.discover import Entry
     from bptdata.run.sandbox import close_pool
 
     (tmp_path / "slow_native_module.py").write_text("import time\ntime.sleep(1.0)\n")
