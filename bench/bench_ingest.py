@@ -69,7 +69,11 @@ def run(srcs: list[Path], workers: int, pipeline: str = "default") -> dict:
         cpu = _cpu() - cpu0
     finally:
         shutil.rmtree(out, ignore_errors=True)
-    t = m["timings"]
+    timings = m["timings"]
+    t = dict(timings["cpu_s"])  # the steps' CPU seconds, then this process's
+    t["supervise"] = timings["driver_cpu_s"]["units"]
+    t["commit"] = t.get("commit", 0.0) + timings["driver_cpu_s"]["commit"]
+    t["wall_process"], t["wall_commit"] = timings["wall_s"]["units"], timings["wall_s"]["commit"]
     files = m["counts"]["discovered"]
     return {**t, "wall": wall, "cpu": cpu, "files": files, "kept": m["counts"]["kept"]}
 

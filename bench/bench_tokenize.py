@@ -166,12 +166,11 @@ def main():
         r1, out1 = results[("N", 1)]
         r2, _ = results[("2N", 1)]
         print(f"\npeak memory 2N / N (1 worker): {r2['self_mb'] / r1['self_mb']:.2f}")
-        t2 = r2["timings"]
+        t2 = r2["timings"]["cpu_s"]
         per = 1e3 / (2 * args.meshes)
         print(
-            f"ms per mesh (2N, 1 worker): read {t2['read_s'] * per:.1f}, encode + sample "
-            f"{t2['encode_sample_s'] * per:.1f}, build table + write shard + rest "
-            f"{(r2['seconds'] - t2['read_s'] - t2['encode_sample_s']) * per:.1f}"
+            f"CPU ms per mesh (2N, 1 worker): read {t2['read'] * per:.1f}, encode + sample "
+            f"{t2['encode_sample'] * per:.1f}, build table + write shard {t2['write'] * per:.1f}"
         )
         enc, smp = split_encode_sample(items[: args.meshes], args.points)
         print(f"  in-process, ms per mesh: encode {enc:.1f}, sample {args.points} points {smp:.1f}")

@@ -200,7 +200,7 @@ def ingest(sources, out, pipeline, workers, engine, address):
     """Walk SOURCES and write a curated, de-duplicated meshes dataset to --out.
 
     \b
-    Every file ends up kept (a Parquet row) or rejected with a reason (rejects.parquet);
+    Every file ends up kept (a Parquet row) or rejected with a reason (rejects/);
     re-running the same command resumes. Prints a summary table of the outcomes.
     Example:
       bptdata ingest assets/ more-assets/ --out data/meshes --workers 4

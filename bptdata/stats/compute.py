@@ -76,7 +76,7 @@ def compute_stats(
     Parameters
     ----------
     dataset_dir : path-like
-        A finished dataset folder (``manifest.json``, shards, ``rejects.parquet``).
+        A finished dataset folder (``manifest.json``, shards, rejects table; bptdata 0.1's too).
     compare : bool
         Also run the comparison tokenizers (:data:`COMPARISON`) and AVD@t on every kept mesh
         (the slow part: AMT is a per-face Python loop, AVD@t is 64 distances per vertex).

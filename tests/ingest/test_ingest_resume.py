@@ -253,8 +253,8 @@ def test_the_commit_finds_copies_whatever_order_the_units_ran_in(tmp_path, monke
     rewrites, real_job = [], I._rewrite_job
 
     def rewrite(job, *args):  # in this process; the rewrite itself runs in a sandbox child
-        ((_, dup_rows, _),) = job.items
-        rewrites.append((job.index, [j for j, _ in dup_rows]))
+        (one,) = job.items  # a RewriteJob
+        rewrites.append((job.index, [j for j, _ in one.dup_rows]))
         return real_job(job, *args)
 
     monkeypatch.setattr(I, "_rewrite_job", rewrite)
