@@ -1,7 +1,7 @@
 /* Fast path of bptdata.codec: BPT patch aggregation and token emission in C.
  *
  * Same algorithm and output as the pure-Python reference (codec.patches / codec.encode,
- * DESIGN.md section 3), in amortized O(F log d) for F faces of degree up to d:
+ * docs/codec.md, "The token stream"), in amortized O(F log d) for F faces of degree up to d:
  *
  * - vertex -> faces lists in CSR form, in face order;
  * - the first time a vertex becomes a patch centre, its unvisited faces become sorted

@@ -1,6 +1,6 @@
 """BPT encode and decode: blocked, patchified tokens for quantized triangle meshes.
 
-The stream is exactly the one of the authors' released serializer (DESIGN.md section 3).
+The stream is exactly the one of the authors' released serializer (docs/codec.md, "The token stream").
 ``encode`` takes the output of :func:`bptdata.quantize.preprocess`; ``decode`` returns
 triangles of quantized points. A malformed stream raises :class:`MalformedTokens` (what and
 where), or, with :func:`decode_lenient`, gives back what it could decode and a count of what it

@@ -1,7 +1,7 @@
 """Normalize, quantize and order a triangle mesh exactly as the BPT reference does.
 
 ``preprocess`` is a pure function over arrays: it reproduces, step for step, the released
-``load_process_mesh`` (DESIGN.md section 2) so that its output tokenizes to the very stream the
+``load_process_mesh`` (docs/codec.md, "Reference preprocessing") so that its output tokenizes to the very stream the
 released checkpoint was trained on.
 """
 
@@ -93,7 +93,7 @@ def preprocess(
     drop_duplicate_faces: bool = False,
     impl: str = "auto",
 ) -> Quantized:
-    """The reference preprocessing of DESIGN.md section 2, as a pure function.
+    """The reference preprocessing (docs/codec.md, "Reference preprocessing"), as a pure function.
 
     Parameters
     ----------

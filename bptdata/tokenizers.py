@@ -224,7 +224,7 @@ def bpt_points(
     """Quantized coordinates of the vertices a BPT stream emits, in stream order (vectorized).
 
     Each offset token is one vertex in the block of the last block or patch-start token before
-    it (DESIGN.md section 3).
+    it (docs/codec.md, "The token stream").
 
     Parameters
     ----------
