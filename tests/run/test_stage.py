@@ -58,3 +58,24 @@ def test_every_stage_writes_the_same_manifest_keys(tmp_path):
         "bptdata_version", "columns", "config", "counts", "format", "inputs", "kind",
         "licences", "rejects", "shards", "stage",
     ]  # fmt: skip
+
+
+def licence_unit(unit: Unit, out: str):
+    """Keeps nothing; rejects each item as a file that is not a mesh."""
+    rejects = [Reject(s, "discover", "unsupported_format", "not a mesh") for s in unit.items]
+    return write_unit(out, unit.index, UnitResult(None, rejects, discovered=len(unit.items)))
+
+
+class Files(Squares):
+    unit_fn = staticmethod(licence_unit)
+
+    def units(self):
+        return [Unit(0, ["kit/LICENSE.txt", "kit/notes.txt", "COPYING"])]
+
+
+def test_the_card_names_the_licence_files_among_the_inputs(tmp_path):
+    m = run_stage(Files(3), tmp_path / "f")
+    assert m["licences"] == ["COPYING", "kit/LICENSE.txt"]
+    card = (tmp_path / "f" / "README.md").read_text()
+    assert "\nlicense: other\n" in card and "- `kit/LICENSE.txt`" in card
+    assert "notes.txt" not in card
