@@ -21,7 +21,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .. import tokenizers as tk
-from ..dataset import REJECTS, load_manifest, shard_paths, verify_shard
+from ..dataset import load_manifest, rejects_path, shard_paths, verify_shard
 from .shard import (
     AVD_TOKENIZERS,
     COMPARISON,
@@ -54,8 +54,8 @@ def _verify(root: Path, manifest: dict, limit: int | None) -> None:
             verify_shard(root / s["path"], s["sha256"], manifest)
         left = None if left is None else left - int(s.get("rows") or 0)
     rej = manifest.get("rejects")
-    if isinstance(rej, dict) and rej.get("sha256") and (root / REJECTS).exists():
-        verify_shard(root / REJECTS, rej["sha256"], manifest)
+    if isinstance(rej, dict) and rej.get("sha256") and rejects_path(root, manifest).exists():
+        verify_shard(rejects_path(root, manifest), rej["sha256"], manifest)
 
 
 def compute_stats(
@@ -77,7 +77,7 @@ def compute_stats(
     Parameters
     ----------
     dataset_dir : path-like
-        A finished dataset folder (``manifest.json``, shards, ``rejects.parquet``).
+        A finished dataset folder (``manifest.json``, shards, rejects table; bptdata 0.1's too).
     compare : bool
         Also run the comparison tokenizers (:data:`COMPARISON`) and AVD@t on every kept mesh
         (the slow part: AMT is a per-face Python loop, AVD@t is 64 distances per vertex).
@@ -126,7 +126,7 @@ def compute_stats(
     st = ShardState(max_t, reservoir, samples)
     for part in shard_states(_jobs(shards, manifest, kind, kw, limit), workers):
         st.merge(part)
-    rej = _read_rejects(root / REJECTS, seed, reject_samples)
+    rej = _read_rejects(rejects_path(root, manifest), seed, reject_samples)
     rows, mc = st.totals["rows"], manifest.get("counts", {})
     warnings = [*st.warnings, *_warnings(st, rej, mc, limit, rows)]
     distributions, pm, pm_ratio = _distributions(st)
@@ -252,7 +252,7 @@ def _warnings(st: ShardState, rej: RejectCounts, mc: dict, limit, rows: int) -> 
     if limit is None and "kept" in mc and mc["kept"] != rows:
         out.append(f"manifest says {mc['kept']} kept rows, the shards hold {rows}")
     if rej.present and "rejected" in mc and mc["rejected"] != rej.rows:
-        out.append(f"manifest says {mc['rejected']} rejected, {REJECTS} holds {rej.rows}")
+        out.append(f"manifest says {mc['rejected']} rejected, {rej.path.name} holds {rej.rows}")
     return out
 
 
