@@ -95,3 +95,11 @@ def test_training_counts_a_v01_dataset(folders):
 
     new, old = folders["train"]
     assert count_rows(old, 200, 0.2) == count_rows(new, 200, 0.2)
+
+
+def test_a_shard_is_found_by_its_name_in_either_layout(folders):
+    from bptdata.dataset import shard_file
+
+    new, old = folders["meshes"]
+    assert shard_file(new, "shard-00000.parquet") == new / "data" / "shard-00000.parquet"
+    assert shard_file(old, "shard-00000.parquet") == old / "shard-00000.parquet"

@@ -18,6 +18,7 @@ from .layout import (
     manifest_sha256,
     rejects_path,
     sha256_file,
+    shard_file,
     shard_paths,
 )
 from .read import (
@@ -57,6 +58,7 @@ __all__ = [
     "rejects_path",
     "rows_of",
     "sha256_file",
+    "shard_file",
     "shard_paths",
     "verify_dataset",
     "verify_shard",

@@ -128,6 +128,12 @@ def shard_paths(path: str | os.PathLike, manifest: dict | None = None) -> list[P
     return [Path(path) / s["path"] for s in m["shards"]]
 
 
+def shard_file(path: str | os.PathLike, name: str) -> Path:
+    """A shard of a dataset folder by its file name (``shard-00000.parquet``), either format."""
+    new = Path(path) / DATA_DIR / name
+    return new if new.exists() or not (Path(path) / name).exists() else Path(path) / name
+
+
 def rejects_path(path: str | os.PathLike, manifest: dict | None = None) -> Path:
     """The rejects table of a finished dataset (``rejects/rejects.parquet``; 0.1: at the top)."""
     if manifest is None and (Path(path) / MANIFEST).exists():

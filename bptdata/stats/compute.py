@@ -133,7 +133,7 @@ def compute_stats(
     )
     jobs = []
     left = limit
-    rows_of = {s["path"]: s.get("rows") for s in manifest.get("shards", [])}
+    rows_of = {Path(s["path"]).name: s.get("rows") for s in manifest.get("shards", [])}
     for shard in shards:
         if left is not None and left <= 0:
             break

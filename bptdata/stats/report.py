@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..dataset import shard_file
 from ..errors import named
 from .lookup import find_reject_geometry, read_row
 from .render import save_thumbnail
@@ -235,7 +236,7 @@ def _write(stats: dict, out: Path, thumb_size: int, max_reject_thumbs: int) -> P
     for k, s in enumerate(kept):
         cap = f"{esc(where(s))}<br>{s['num_faces']:,} faces, {s['num_tokens']:,} tokens"
         try:
-            row = read_row(dataset / s["shard"], s["row"], ["vertices", "faces"])
+            row = read_row(shard_file(dataset, s["shard"]), s["row"], ["vertices", "faces"])
             name = f"kept-{k:03d}.png"
             save_thumbnail(row["vertices"], row["faces"], img / name, thumb_size)
             parts.append(
@@ -310,7 +311,7 @@ def _thumb(dataset: Path, s: dict, img: Path, name: str, cap: str, alt: str, siz
     """A kept row's thumbnail figure (or a note why there is none)."""
     esc = html.escape
     try:
-        row = read_row(dataset / s["shard"], s["row"], ["vertices", "faces"])
+        row = read_row(shard_file(dataset, s["shard"]), s["row"], ["vertices", "faces"])
         save_thumbnail(row["vertices"], row["faces"], img / name, size)
         return f"<figure><img src='{IMG}/{name}' alt='{esc(alt)}'><figcaption>{cap}</figcaption></figure>"
     except Exception as exc:  # noqa: BLE001 - one bad row must not sink the page
