@@ -194,7 +194,7 @@ def _jobs(shards: list[Path], manifest: dict, kind: str, kw: dict, limit: int | 
     """One ``(shard, kind, options)`` job per shard read; ``limit`` rows at most in all."""
     jobs = []
     left = limit
-    rows_of = {s["path"]: s.get("rows") for s in manifest.get("shards", [])}
+    rows_of = {Path(s["path"]).name: s.get("rows") for s in manifest.get("shards", [])}
     for shard in shards:
         if left is not None and left <= 0:
             break
