@@ -27,9 +27,10 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from bptdata.output import finalize
+from bptdata.dataset.folder import finalize
+from bptdata.dataset.units import UnitResult, write_unit
+from bptdata.record import Reject
 from bptdata.schema import MESHES_SCHEMA, METRIC_FIELDS, TRIPLE_I16, TRIPLE_I32, triples_column
-from bptdata.units import UnitResult, write_unit
 
 KEPT, REJECTED = 13, 3  # per unit of 16 files, as the default preset's files_per_unit
 TETRA = np.array([[0, 1, 2], [0, 3, 1], [1, 3, 2], [0, 2, 3]], np.int32)
@@ -39,7 +40,7 @@ MEASURE = textwrap.dedent(
     import http.client, json, sys, threading, time
     t0 = time.perf_counter()
     from bptdata.review import ReviewServer
-    from bptdata.units import arrow_without_pandas
+    from bptdata.dataset.write import arrow_without_pandas
     arrow_without_pandas()  # as the review command does
     t1 = time.perf_counter()
     s = ReviewServer(sys.argv[1], port=0)
@@ -117,8 +118,7 @@ def synthesize(out: Path, inputs: Path, rows: int, seed: int = 0) -> None:
             (inputs / rel).write_bytes(data)
             metrics = {"num_faces": 4, "num_vertices": 4, "quality": float(rng.random()),
                        "file_sha256": hashlib.sha256(data).hexdigest()}  # fmt: skip
-            rejects.append({"source": rel, "root": 0, "stage": "filter",
-                            "reason": "decimated_scan", "detail": "quality=0.3", "metrics": metrics})  # fmt: skip
+            rejects.append(Reject(rel, "filter", "decimated_scan", "quality=0.3", metrics))
         table = pa.table(cols, schema=MESHES_SCHEMA)
         write_unit(out, u, UnitResult(table, rejects, {}, discovered=n + REJECTED))
     config = {"filters": {"min_quality": 0.5}, "load": {}, "quantize": {"bits": 7}}

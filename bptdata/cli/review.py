@@ -24,8 +24,8 @@ def review(dataset, port, host):
       bptdata ingest assets/ --out data/meshes-reviewed --overrides data/meshes/review.jsonl
     """
     from ..dataset import DatasetError
+    from ..dataset.write import arrow_without_pandas
     from ..review import DecisionsError, ReviewServer
-    from ..units import arrow_without_pandas
 
     arrow_without_pandas()  # this process is the command's: no pandas needed
 

@@ -7,7 +7,7 @@ unknown key is an error naming the file and the key.
 
 Example
 -------
->>> from bptdata.pipeline import load_pipeline
+>>> from bptdata.ingest.config import load_pipeline
 >>> cfg = load_pipeline("reference")
 >>> cfg.quantize.drop_duplicate_faces, cfg.dedup.enabled, cfg.filters.rules
 (False, False, ())
@@ -217,6 +217,27 @@ def _check_range(path: Path, section: str, key: str, value) -> None:
 _FILLED = {("review", "decisions"), ("filters", "quality_model_sha256")}
 
 
+def with_overrides(
+    cfg: Pipeline, path: str | os.PathLike, where: str | os.PathLike | None = None
+) -> Pipeline:
+    """``cfg`` with the decisions of the file ``path`` (``where``: the TOML that named it).
+
+    Raises
+    ------
+    PipelineError
+        When the file is missing or a line of it is not a decision (naming file and line).
+    """
+    from ..review.decisions import DecisionsError, read_decisions  # late: only where named
+
+    try:
+        got = read_decisions(path)
+    except (FileNotFoundError, DecisionsError) as exc:
+        prefix = f"{where}: [review] overrides: " if where else ""
+        raise PipelineError(prefix + str(exc)) from None
+    decisions = tuple(sorted((sha, d, note) for sha, (d, note) in got.items()))
+    return dataclasses.replace(cfg, review=ReviewConfig(os.fspath(path), decisions))
+
+
 def with_quality_model(
     cfg: Pipeline, path: str | os.PathLike, where: str | os.PathLike | None = None
 ) -> Pipeline:
@@ -300,10 +321,8 @@ def load_pipeline(name_or_path: str | os.PathLike = "default") -> Pipeline:
     if cfg.filters.quality_model:  # a TOML's relative path is relative to the TOML file
         cfg = with_quality_model(cfg, path.parent / cfg.filters.quality_model, where=path)
     if cfg.review.overrides:  # read now: the run applies what the file holds when it starts
-        from .overrides import with_overrides
-
         cfg = with_overrides(cfg, path.parent / cfg.review.overrides, where=path)
-    from .filters import RULES  # late: filters imports nothing from here at module level
+    from .filters import RULES  # late: filters imports this module for its type hints only
 
     unknown = [r for r in cfg.filters.rules if r not in RULES]
     if unknown:

@@ -11,35 +11,16 @@ cannot be kept: decisions act on measured meshes only.
 
 from __future__ import annotations
 
-import dataclasses
-import os
 from collections.abc import Callable
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
-from .config import Pipeline, PipelineError, ReviewConfig
+from .config import with_overrides  # noqa: F401  (where a reader of this module looks for it)
+
+if TYPE_CHECKING:
+    from .config import ReviewConfig
 
 REVIEW_COLUMNS = ("review", "review_overrode")
-
-
-def with_overrides(
-    cfg: Pipeline, path: str | os.PathLike, where: str | os.PathLike | None = None
-) -> Pipeline:
-    """``cfg`` with the decisions of the file ``path`` (``where``: the TOML that named it).
-
-    Raises
-    ------
-    PipelineError
-        When the file is missing or a line of it is not a decision (naming file and line).
-    """
-    from ..review.decisions import DecisionsError, read_decisions
-
-    try:
-        got = read_decisions(path)
-    except (FileNotFoundError, DecisionsError) as exc:
-        prefix = f"{where}: [review] overrides: " if where else ""
-        raise PipelineError(prefix + str(exc)) from None
-    decisions = tuple(sorted((sha, d, note) for sha, (d, note) in got.items()))
-    return dataclasses.replace(cfg, review=ReviewConfig(os.fspath(path), decisions))
 
 
 @lru_cache(maxsize=4)

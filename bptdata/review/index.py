@@ -21,7 +21,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from ..dataset import REJECTS, DatasetError, load_manifest, remake_hint
+from ..dataset import DatasetError, load_manifest, rejects_path
+from ..dataset.layout import remake_hint
 
 #: the reject stage whose rows still have a mesh to look at (its file loaded and measured)
 REVIEWED_STAGES = ("filter", "review")
@@ -208,7 +209,7 @@ class ReviewIndex:
         return [by_uid.get(u, "") for u in uids]
 
     def _rejects(self) -> dict:
-        p = self.meshes_path / REJECTS
+        p = rejects_path(self.meshes_path, self.meshes_manifest)
         try:  # ParquetFile, not read_rejects' read_table: that imports pyarrow.dataset (slow)
             t = pq.ParquetFile(p).read()
         except FileNotFoundError:
