@@ -1,0 +1,295 @@
+"""Near-duplicate signatures of quantized meshes and the exact check between two of them.
+
+Collections hold one asset many ways: turned by 90 degrees, mirrored, re-triangulated, jittered
+by a re-export, decimated to a lighter LOD, with a part added or removed, or merged into a kit
+scene. A :class:`Signature` is made to survive these:
+
+- *voxels*: the cells of a ``VOXELS``-cube (over the normalized bounding box, as the quantized
+  mesh is) that area-stratified surface samples fall in, so the triangulation does not matter;
+  :func:`similarity` compares two parts' cells under each of the 48 signed axis permutations
+  with a one-cell tolerance (the exact check);
+- *sketches*: MinHash sketches of the cells coarsened to a ``COARSE``-cube and grown by a cell,
+  one per canonical frame (axes by decreasing spread, each turned so its skew is positive;
+  where two spreads or a skew are too close to call, every frame it could be), so a turned or
+  mirrored copy shares a sketch with its original: :mod:`bptdata.neargroups` hashes their
+  bands to find candidates;
+- *parts*: a mesh whose occupied cells fall into several separate clusters (a kit scene) also
+  gets one part per large cluster, normalized alone, so the scene is found from any asset in it.
+
+Everything is deterministic (samples from a fixed low-discrepancy sequence, hashes from a fixed
+seed), so the same mesh gives the same signature in any worker.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+#: cells per axis of the grid the exact check compares (1/32 of the longest extent)
+VOXELS = 32
+#: surface samples per part (about 0.7 per surface cell of a cube; the check's one-cell
+#: tolerance covers the gaps)
+SAMPLES = 4096
+#: a kit-scene cluster gets its own part when it holds at least this share of the samples
+MIN_PART_SHARE = 0.05
+#: at most this many cluster parts per mesh (the largest), besides the whole mesh
+MAX_PARTS = 8
+#: two meshes are near-duplicates when :func:`similarity` reaches this (the voxel F-score)
+MATCH = 0.90
+#: cells per axis of the grid the sketches are made on, and hashes per sketch
+COARSE, HASHES = 16, 100
+#: two spreads (or a skew and 0) closer than this leave the frame ambiguous
+AMBIGUOUS = 0.15
+_SEED = 25
+
+#: the 48 signed permutations: (axis order, flipped axes), identity first
+PERMS = [
+    (p, s)
+    for p in itertools.permutations(range(3))
+    for s in itertools.product((False, True), repeat=3)
+]
+_ORDERS = np.array([p for p, _ in PERMS])  # (48, 3)
+_FLIPS = np.array([s for _, s in PERMS])  # (48, 3)
+
+
+def _coarse_maps() -> np.ndarray:
+    """(48, COARSE**3) int64: where each signed permutation sends each coarse cell."""
+    c = np.arange(COARSE**3)
+    xyz = np.stack([c // (COARSE * COARSE), (c // COARSE) % COARSE, c % COARSE], axis=1)
+    t = xyz[:, _ORDERS]  # (cells, 48, 3)
+    t = np.where(_FLIPS[None], COARSE - 1 - t, t)
+    return ((t[..., 0] * COARSE + t[..., 1]) * COARSE + t[..., 2]).T
+
+
+_MAPS = _coarse_maps()
+_CELL_HASH = np.random.default_rng(_SEED).integers(0, 2**32, size=COARSE**3, dtype=np.uint64)
+
+
+@dataclass(slots=True)
+class Signature:
+    """What near-duplicate search keeps of one mesh, per part (part 0: the whole mesh).
+
+    Attributes
+    ----------
+    voxels : list of P (K,) uint16 arrays
+        Each part's occupied cells, ``x * VOXELS**2 + y * VOXELS + z``, sorted.
+    sketches : list of P (S, HASHES) uint32 arrays
+        Each part's MinHash sketches, one per distinct canonical frame.
+    """
+
+    voxels: list[np.ndarray]
+    sketches: list[np.ndarray]
+
+    @property
+    def parts(self) -> int:
+        return len(self.voxels)
+
+
+def _r2(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The first ``n`` points of the R2 low-discrepancy sequence in the unit square."""
+    g = 1.32471795724474602596  # the plastic number
+    i = np.arange(1, n + 1, dtype=np.float64)
+    return (0.5 + i / g) % 1.0, (0.5 + i / (g * g)) % 1.0
+
+
+def surface_samples(corners: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` area-stratified points on triangles, with their faces' unit normals.
+
+    Point ``i`` lies on the face whose cumulative area holds ``(i + 0.5) / count`` of the
+    total, at barycentric coordinates from the R2 sequence: no random draw.
+
+    Parameters
+    ----------
+    corners : (F, 3, 3) float
+        Triangle corners.
+    count : int
+
+    Returns
+    -------
+    points : (count, 3) float64
+    normals : (count, 3) float64 (zero rows where every face is degenerate)
+    """
+    c = np.asarray(corners, dtype=np.float64)
+    cross = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
+    area = np.linalg.norm(cross, axis=1)
+    cum = np.cumsum(area)
+    if len(cum) == 0 or cum[-1] <= 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    at = (np.arange(count) + 0.5) / count * cum[-1]
+    face = np.minimum(np.searchsorted(cum, at, side="right"), len(cum) - 1)
+    u, w = _r2(count)
+    fold = u + w > 1.0
+    u[fold], w[fold] = 1.0 - u[fold], 1.0 - w[fold]
+    o = c[face, 0]
+    pts = o + u[:, None] * (c[face, 1] - o) + w[:, None] * (c[face, 2] - o)
+    nrm = cross[face] / np.maximum(area[face], 1e-30)[:, None]
+    return pts, nrm
+
+
+def _cells(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The cell index of each point (N,) in the box ``lo..hi``, normalized as the mesh is
+    (the longest extent spans the grid, the others centred in it)."""
+    ext = float((hi - lo).max()) or 1.0
+    q = np.clip(((points - (lo + hi) / 2) / ext + 0.5) * VOXELS, 0, VOXELS - 1).astype(np.int64)
+    return (q[:, 0] * VOXELS + q[:, 1]) * VOXELS + q[:, 2]
+
+
+def _occupied(cells: np.ndarray) -> np.ndarray:
+    grid = np.zeros(VOXELS**3, dtype=bool)
+    grid[cells] = True
+    return grid
+
+
+def _clusters(grid: np.ndarray) -> tuple[int, np.ndarray]:
+    """Spatially separate clusters of occupied cells (26-connected): their count and the
+    (VOXELS**3,) label of each cell (0: empty)."""
+    label, n = ndimage.label(grid.reshape((VOXELS,) * 3), structure=np.ones((3, 3, 3)))
+    return n, label.ravel()
+
+
+def coords(cells: np.ndarray) -> np.ndarray:
+    """Cell indices (K,) as (K, 3) int64 coordinates."""
+    c = cells.astype(np.int64)
+    return np.stack([c // (VOXELS * VOXELS), (c // VOXELS) % VOXELS, c % VOXELS], axis=1)
+
+
+def frames(xyz: np.ndarray) -> np.ndarray:
+    """Indices into :data:`PERMS` of the canonical frames of cells (K, 3)."""
+    d = xyz - (VOXELS - 1) / 2
+    var = (d * d).mean(axis=0) + 1e-9
+    skew = (d**3).mean(axis=0) / var**1.5
+    v, sk = var[_ORDERS], skew[_ORDERS]  # (48, 3) in each frame's axis order
+    ordered = (v[:, 1] <= v[:, 0] * (1 + AMBIGUOUS)) & (v[:, 2] <= v[:, 1] * (1 + AMBIGUOUS))
+    signs = np.where(_FLIPS, sk < AMBIGUOUS, sk > -AMBIGUOUS).all(axis=1)
+    return np.nonzero(ordered & signs)[0]
+
+
+def sketches(xyz: np.ndarray) -> np.ndarray:
+    """(S, HASHES) uint32 MinHash sketches of cells (K, 3), one per distinct canonical frame.
+
+    One hash per coarse cell, split into ``HASHES`` bins by its low digits; a bin's value is
+    its smallest hash (one-permutation hashing), ``2**32 - 1`` when empty.
+    """
+    r = VOXELS // COARSE
+    g = np.zeros((COARSE + 2,) * 3, dtype=bool)
+    q = xyz // r
+    for dx, dy, dz in itertools.product((0, 1, 2), repeat=3):  # grown by one coarse cell
+        g[q[:, 0] + dx, q[:, 1] + dy, q[:, 2] + dz] = True
+    x, y, z = np.nonzero(g[1:-1, 1:-1, 1:-1])
+    coarse = (x * COARSE + y) * COARSE + z
+    fr = frames(xyz)
+    h = _CELL_HASH[_MAPS[fr][:, coarse]]  # (S, K)
+    slot = (np.arange(len(fr))[:, None] * HASHES + (h % HASHES).astype(np.int64)).ravel()
+    out = np.full(len(fr) * HASHES, 2**32 - 1, dtype=np.uint64)
+    np.minimum.at(out, slot, (h // HASHES).ravel() & 0xFFFFFFFF)
+    return np.unique(out.reshape(len(fr), HASHES).astype(np.uint32), axis=0)
+
+
+def _part(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return cells.astype(np.uint16), sketches(coords(cells))
+
+
+def signature(vertices: np.ndarray, faces: np.ndarray) -> Signature | None:
+    """The near-duplicate signature of a quantized mesh (None: no face has area).
+
+    Parameters
+    ----------
+    vertices : (V, 3) int
+        Quantized coordinates (any bits: only their ratios matter).
+    faces : (F, 3) int
+    """
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(f) == 0:
+        return None
+    corners = v[f]
+    pts, _ = surface_samples(corners, SAMPLES)
+    if len(pts) == 0:
+        return None
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    grid = _occupied(_cells(pts, lo, hi))
+    parts = [_part(np.flatnonzero(grid))]
+    n, label = _clusters(grid)
+    if n > 1:  # a kit scene: each large cluster also alone, in its own frame
+        share = np.bincount(label[_cells(pts, lo, hi)], minlength=n + 1)[1:] / len(pts)
+        big = [
+            c for c in np.argsort(-share, kind="stable")[:MAX_PARTS] if share[c] >= MIN_PART_SHARE
+        ]
+        if len(big) > 1:
+            face_label = label[_cells(corners.mean(axis=1), lo, hi)]
+            for c in sorted(big):
+                part = corners[face_label == c + 1]
+                flat = part.reshape(-1, 3)
+                p, _ = surface_samples(part, SAMPLES)
+                parts.append(
+                    _part(np.flatnonzero(_occupied(_cells(p, flat.min(axis=0), flat.max(axis=0)))))
+                )
+    return Signature([p[0] for p in parts], [p[1] for p in parts])
+
+
+# --- the exact check -------------------------------------------------------------------------
+
+
+def _grid(xyz: np.ndarray) -> np.ndarray:
+    g = np.zeros((VOXELS,) * 3, dtype=bool)
+    g[xyz[:, 0], xyz[:, 1], xyz[:, 2]] = True
+    return g
+
+
+def _dilate(g: np.ndarray) -> np.ndarray:
+    """The cells within one step (26-neighbourhood) of an occupied cell."""
+    out = g.copy()
+    for axis in range(3):
+        grown = out.copy()
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[axis], hi[axis] = slice(1, None), slice(None, -1)
+        grown[tuple(lo)] |= out[tuple(hi)]
+        grown[tuple(hi)] |= out[tuple(lo)]
+        out = grown
+    return out
+
+
+def _apply(xyz: np.ndarray, k: int) -> np.ndarray:
+    """Cells (K, 3) under signed permutation ``k``: new axis j is old axis ``order[j]``."""
+    out = xyz[:, _ORDERS[k]]
+    return np.where(_FLIPS[k], VOXELS - 1 - out, out)
+
+
+def _apply_grid(grid: np.ndarray, k: int) -> np.ndarray:
+    """A (VOXELS,) * 3 grid under the same signed permutation as :func:`_apply` (a view)."""
+    g = grid.transpose(_ORDERS[k])
+    return g[tuple(slice(None, None, -1) if f else slice(None) for f in _FLIPS[k])]
+
+
+def similarity(a: np.ndarray, b: np.ndarray, shortlist: int = 4) -> float:
+    """How well two parts' cells agree under the best signed axis permutation: 0..1.
+
+    The F-score of the cells found within one cell of the other part's cells. The 48
+    permutations are ranked first by how well the parts' slice counts along each axis agree
+    (cheap), and only the best ``shortlist`` are scored. Symmetric.
+
+    Parameters
+    ----------
+    a, b : (K,) uint16
+        :attr:`Signature.voxels` entries.
+    """
+    if len(a) == 0 or len(b) == 0:
+        return 0.0
+    axyz, bxyz = coords(a), coords(b)
+    am = np.stack([np.bincount(axyz[:, k], minlength=VOXELS) for k in range(3)]) / len(a)
+    bm = np.stack([np.bincount(bxyz[:, k], minlength=VOXELS) for k in range(3)]) / len(b)
+    pm = np.where(_FLIPS[..., None], bm[:, ::-1][_ORDERS], bm[_ORDERS])  # (48, 3, VOXELS)
+    cost = np.abs(pm - am).sum(axis=(1, 2))
+    a_dil, b_dil = _dilate(_grid(axyz)), _dilate(_grid(bxyz))
+    best = 0.0
+    for k in np.argsort(cost, kind="stable")[:shortlist]:
+        g = _apply(bxyz, k)
+        precision = a_dil[g[:, 0], g[:, 1], g[:, 2]].mean()
+        recall = _apply_grid(b_dil, k)[axyz[:, 0], axyz[:, 1], axyz[:, 2]].mean()
+        if precision + recall > 0:
+            best = max(best, float(2 * precision * recall / (precision + recall)))
+    return best

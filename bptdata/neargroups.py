@@ -1,0 +1,193 @@
+"""Near-duplicate groups: candidates by locality-sensitive hashing, an exact check, union-find.
+
+:func:`find_groups` takes one :class:`~bptdata.neardup.Signature` per mesh and a sort key per
+mesh (its source label: the order the representative is chosen in) and returns the groups.
+Nothing compares all pairs:
+
+1. Each part's MinHash sketches are cut into ``BANDS`` bands of ``ROWS`` hashes; two parts
+   sharing a band's bucket are candidates. A bucket larger than ``WINDOW`` is walked as a
+   window over its entries in order, never as all its pairs.
+2. A candidate whose sketches agree in fewer than ``MIN_AGREEMENT`` of their hashes is dropped;
+   the others get :func:`~bptdata.neardup.similarity`, and those reaching ``match`` are edges
+   (a cluster part only ever matches another mesh's whole part: two scenes that share a prop
+   are not copies of each other).
+3. Union-find over the edges; each group's representative is its member with the smallest key.
+   In ``reject`` mode a member is dropped when an edge joins it to a member kept before it in
+   key order (so the assets of a kit scene stay, and the scene goes).
+
+The result depends on the signatures and keys alone, never on their order, a worker count or
+an engine: every tie is broken by key.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .neardup import HASHES, MATCH, Signature, similarity
+
+#: LSH layout: bands of rows hashes each (BANDS * ROWS == HASHES)
+BANDS, ROWS = 20, 5
+#: candidates whose sketches agree in fewer than this share of their hashes (an estimate of
+#: the Jaccard index of their coarse cells) skip the exact check
+MIN_AGREEMENT = 0.6
+#: buckets larger than this are walked as a window of this many neighbours in key order
+WINDOW = 32
+_MIX = np.random.default_rng(26).integers(1, 2**63, size=ROWS + 1, dtype=np.uint64) | np.uint64(1)
+assert BANDS * ROWS == HASHES
+
+
+def band_keys(sk: np.ndarray) -> np.ndarray:
+    """(S, BANDS) uint64 bucket keys of sketches (S, BANDS * ROWS), each band's index mixed in."""
+    rows = sk.reshape(len(sk), BANDS, ROWS).astype(np.uint64)
+    band = np.arange(BANDS, dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        return (rows * _MIX[:ROWS]).sum(axis=2, dtype=np.uint64) + band * _MIX[ROWS]
+
+
+def candidate_pairs(keys: np.ndarray, ids: np.ndarray, window: int = WINDOW) -> np.ndarray:
+    """(M, 2) int64 unique pairs ``i < j`` of ids that share a bucket key.
+
+    ``keys`` (E,) uint64 and ``ids`` (E,) int64: one entry per (part, key); ties are broken by
+    id, so the pairs depend on the entries alone.
+    """
+    order = np.lexsort((ids, keys))
+    k, who = keys[order], ids[order]
+    n = int(ids.max()) + 1 if len(ids) else 0
+    found = []
+    for d in range(1, min(window, len(k))):
+        same = np.nonzero(k[d:] == k[:-d])[0]
+        if len(same) == 0:
+            break  # no bucket holds d + 1 entries
+        i, j = who[same], who[same + d]
+        found.append(np.minimum(i, j) * n + np.maximum(i, j))
+    if not found:
+        return np.zeros((0, 2), dtype=np.int64)
+    code = np.unique(np.concatenate(found))
+    code = code[code // n != code % n]
+    return np.stack([code // n, code % n], axis=1)
+
+
+@dataclass(slots=True)
+class Groups:
+    """Near-duplicate groups over ``n`` meshes (indices into the input lists).
+
+    Attributes
+    ----------
+    group : (n,) int64
+        The representative (smallest key) of each mesh's group; itself when alone.
+    match : (n,) int64
+        In reject mode, the kept mesh a dropped mesh duplicates; -1 for kept meshes.
+    score : (n,) float32
+        The similarity of that match (NaN for kept meshes).
+    edges : list of (i, j, similarity)
+        Every verified pair, ``i < j`` in key order.
+    candidates : int
+        Pairs of meshes that reached the exact check.
+    """
+
+    group: np.ndarray
+    match: np.ndarray
+    score: np.ndarray
+    edges: list
+    candidates: int
+
+
+class _UnionFind:
+    def __init__(self, n: int):
+        self.parent = np.arange(n)
+
+    def find(self, i: int) -> int:
+        p = self.parent
+        root = i
+        while p[root] != root:
+            root = p[root]
+        while p[i] != root:
+            p[i], i = root, p[i]
+        return root
+
+    def union(self, i: int, j: int) -> None:
+        a, b = self.find(i), self.find(j)
+        if a != b:  # the smaller index (the smaller key) stays the root
+            self.parent[max(a, b)] = min(a, b)
+
+
+def find_groups(
+    signatures: list[Signature | None],
+    keys: list,
+    *,
+    reject: bool = True,
+    match: float = MATCH,
+) -> Groups:
+    """Group near-duplicate meshes.
+
+    Parameters
+    ----------
+    signatures : list of N Signature or None
+        One per mesh (None: never grouped, e.g. no surface).
+    keys : list of N sortable
+        The order representatives are chosen in (``(root, source)``: discovery order).
+    reject : bool
+        Also decide which members to drop (see the module docstring).
+    match : float
+        The similarity that makes two meshes near-duplicates.
+    """
+    n = len(signatures)
+    rank = sorted(range(n), key=lambda i: keys[i])  # position -> mesh; everything below in ranks
+    owner, part, sks = [], [], []  # per part
+    for pos, i in enumerate(rank):
+        sig = signatures[i]
+        if sig is None:
+            continue
+        for p, sketch in enumerate(sig.sketches):
+            sks.append(sketch)
+            owner.append(pos)
+            part.append(p)
+    group = np.arange(n)
+    matched = np.full(n, -1, dtype=np.int64)
+    score = np.full(n, np.nan, dtype=np.float32)
+    if not owner:
+        return Groups(group, matched, score, [], 0)
+    owner, part = np.array(owner), np.array(part)
+    sk = np.concatenate(sks)  # (E, BANDS * ROWS): one entry per (part, frame)
+    of = np.repeat(np.arange(len(sks)), [len(x) for x in sks])  # entry -> part
+    keys = band_keys(sk)
+    pairs = candidate_pairs(keys.ravel(), np.repeat(np.arange(len(sk)), BANDS))
+    a, b = of[pairs[:, 0]], of[pairs[:, 1]]
+    ok = (owner[a] != owner[b]) & ((part[a] == 0) | (part[b] == 0))
+    pairs, a, b = pairs[ok], a[ok], b[ok]
+    agree = np.concatenate(
+        [(sk[pairs[k : k + 65536, 0]] == sk[pairs[k : k + 65536, 1]]).mean(axis=1)
+         for k in range(0, len(pairs), 65536)] or [np.zeros(0)]
+    )  # fmt: skip
+    code = np.unique(
+        np.minimum(a, b)[agree >= MIN_AGREEMENT] * len(sks)
+        + np.maximum(a, b)[agree >= MIN_AGREEMENT]
+    )
+    part_pairs = np.stack([code // len(sks), code % len(sks)], axis=1)
+    best: dict[tuple[int, int], float] = {}
+    for x, y in part_pairs:
+        ox, oy = int(owner[x]), int(owner[y])
+        s = similarity(signatures[rank[ox]].voxels[part[x]], signatures[rank[oy]].voxels[part[y]])
+        k = (min(ox, oy), max(ox, oy))
+        best[k] = max(best.get(k, 0.0), s)
+    edges = sorted((x, y, s) for (x, y), s in best.items() if s >= match)
+    uf = _UnionFind(n)
+    for x, y, _ in edges:
+        uf.union(x, y)
+    for pos in range(n):
+        group[rank[pos]] = rank[uf.find(pos)]
+    if reject:
+        kept = np.ones(n, dtype=bool)
+        links: dict[int, list] = {}
+        for x, y, s in edges:
+            links.setdefault(y, []).append((x, s))
+        for pos in range(n):  # in key order: every earlier member is decided
+            for x, s in sorted(links.get(pos, []), key=lambda e: (-e[1], e[0])):
+                if kept[x]:
+                    kept[pos] = False
+                    matched[rank[pos]], score[rank[pos]] = rank[x], s
+                    break
+    out = [(rank[x], rank[y], s) for x, y, s in edges]
+    return Groups(group, matched, score, out, len(best))

@@ -1,0 +1,178 @@
+"""Near-duplicate signatures, the exact check and the groups, on meshes built here."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bptdata.neardup import PERMS, coords, frames, signature, similarity
+from bptdata.neargroups import band_keys, candidate_pairs, find_groups
+from bptdata.quantize import preprocess
+
+_BOX_F = np.array(
+    [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+     [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]
+)  # fmt: skip
+
+
+def boxes(spec) -> tuple[np.ndarray, np.ndarray]:
+    """A mesh of axis-aligned boxes, each ``(lo, hi)``: (V, 3) float, (F, 3) int."""
+    vs, fs = [], []
+    for lo, hi in spec:
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
+        vs.append(lo + corners * (hi - lo))
+        fs.append(_BOX_F + 8 * len(fs))
+    return np.concatenate(vs), np.concatenate(fs)
+
+
+def chair():
+    legs = [((x, 0, z), (x + 0.1, 0.5, z + 0.1)) for x in (0, 0.5) for z in (0, 0.5)]
+    return boxes(legs + [((0, 0.5, 0), (0.6, 0.6, 0.6)), ((0, 0.6, 0), (0.6, 1.3, 0.08))])
+
+
+def table():
+    legs = [((x, 0, z), (x + 0.08, 0.7, z + 0.08)) for x in (0, 1.5) for z in (0, 0.8)]
+    return boxes(legs + [((0, 0.7, 0), (1.58, 0.78, 0.88))])
+
+
+def lamp():
+    return boxes([((0.3, 0, 0.3), (0.7, 0.05, 0.7)), ((0.47, 0, 0.47), (0.53, 1.6, 0.53)),
+                  ((0.2, 1.3, 0.2), (0.8, 1.7, 0.8))])  # fmt: skip
+
+
+def stairs():
+    return boxes([((0, 0, i * 0.3), (1.0, 0.3 * (i + 1), 0.3 * (i + 1))) for i in range(5)])
+
+
+def quantized(v, f):
+    q = preprocess(v, f, 7, True)
+    return q.vertices, q.faces
+
+
+def turned(v, k):
+    order, flips = PERMS[k]
+    out = v[:, list(order)].copy()
+    out[:, np.array(flips)] *= -1
+    return out
+
+
+def subdivided(v, f):
+    """Each triangle split into three at its centroid: another triangulation, same surface."""
+    c = v[f].mean(axis=1)
+    idx = np.arange(len(f)) + len(v)
+    a, b, d = f[:, 0], f[:, 1], f[:, 2]
+    nf = np.concatenate(
+        [np.stack([a, b, idx], 1), np.stack([b, d, idx], 1), np.stack([d, a, idx], 1)]
+    )
+    return np.concatenate([v, c]), nf
+
+
+def test_every_signed_permutation_is_the_same_mesh():
+    v, f = chair()
+    base = signature(*quantized(v, f))
+    for k in range(len(PERMS)):
+        other = signature(*quantized(turned(v, k), f))
+        assert similarity(base.voxels[0], other.voxels[0]) >= 0.98, PERMS[k]
+
+
+def test_distinct_shapes_are_not_similar():
+    sigs = [signature(*quantized(*m())) for m in (chair, table, lamp, stairs)]
+    for i in range(len(sigs)):
+        for j in range(i + 1, len(sigs)):
+            assert similarity(sigs[i].voxels[0], sigs[j].voxels[0]) < 0.8, (i, j)
+
+
+def test_retriangulated_and_jittered_copies_match():
+    v, f = chair()
+    base = signature(*quantized(v, f))
+    sv, sf = subdivided(v, f)
+    jit = sv + np.random.default_rng(0).normal(0, 0.002, sv.shape)
+    for copy in (signature(*quantized(sv, sf)), signature(*quantized(jit, sf))):
+        assert similarity(base.voxels[0], copy.voxels[0]) >= 0.95
+
+
+def test_kit_scene_gets_a_part_per_asset_and_is_found_from_each():
+    (cv, cf), (tv, tf), (lv, lf) = chair(), table(), lamp()
+    scene_v = np.concatenate([cv, tv + [2.5, 0, 0], lv + [5.0, 0, 0]])
+    scene_f = np.concatenate([cf, tf + len(cv), lf + len(cv) + len(tv)])
+    scene = signature(*quantized(scene_v, scene_f))
+    assert scene.parts == 4  # the whole scene and its three assets
+    meshes = [quantized(*m()) for m in (chair, table, lamp)] + [quantized(scene_v, scene_f)]
+    names = ["a/chair", "b/table", "c/lamp", "d/scene"]
+    g = find_groups([signature(*m) for m in meshes], names)
+    assert len(set(g.group.tolist())) == 1 and g.group[0] == 0
+    # the assets are kept (none is a copy of another); the scene goes, as a copy of one of them
+    assert g.match[:3].tolist() == [-1, -1, -1]
+    assert g.match[3] in (0, 1, 2) and g.score[3] >= 0.9
+
+
+def test_groups_and_representatives_do_not_depend_on_the_input_order():
+    v, f = chair()
+    meshes = [
+        quantized(v, f),
+        quantized(turned(v, 13), f),
+        quantized(*subdivided(turned(v, 40), f)),
+        quantized(*table()),
+        quantized(turned(table()[0], 5), table()[1]),
+        quantized(*lamp()),
+    ]
+    names = ["x/chair", "a/chair-turned", "m/chair-sub", "t/table", "b/table-turned", "l/lamp"]
+    sigs = [signature(*m) for m in meshes]
+    g = find_groups(sigs, names)
+    by_name = {names[i]: names[g.group[i]] for i in range(len(names))}
+    assert by_name == {
+        "x/chair": "a/chair-turned",
+        "a/chair-turned": "a/chair-turned",
+        "m/chair-sub": "a/chair-turned",
+        "t/table": "b/table-turned",
+        "b/table-turned": "b/table-turned",
+        "l/lamp": "l/lamp",
+    }
+    kept = {names[i] for i in range(len(names)) if g.match[i] < 0}
+    assert kept == {"a/chair-turned", "b/table-turned", "l/lamp"}
+    perm = [4, 2, 0, 5, 1, 3]
+    h = find_groups([sigs[i] for i in perm], [names[i] for i in perm])
+    again = {names[perm[i]]: names[perm[h.group[i]]] for i in range(len(perm))}
+    assert again == by_name
+    assert [names[perm[i]] for i in range(len(perm)) if h.match[i] < 0] == sorted(
+        kept, key=[names[i] for i in perm].index
+    )
+
+
+def test_keep_mode_groups_without_dropping():
+    v, f = chair()
+    sigs = [signature(*quantized(v, f)), signature(*quantized(turned(v, 7), f))]
+    g = find_groups(sigs, ["b", "a"], reject=False)
+    assert g.group.tolist() == [1, 1] and g.match.tolist() == [-1, -1]
+
+
+def test_a_turned_copy_shares_most_buckets_with_its_original():
+    v, f = stairs()
+    a = signature(*quantized(v, f))
+    b = signature(*quantized(turned(v, 29), f))
+    assert len(np.intersect1d(band_keys(a.sketches[0]), band_keys(b.sketches[0]))) >= 10
+    assert 1 <= len(frames(coords(a.voxels[0]))) <= 48
+
+
+def test_candidate_pairs_only_within_buckets():
+    keys = np.array([5, 9, 5, 7, 9, 5], dtype=np.uint64)
+    ids = np.arange(6)
+    pairs = candidate_pairs(keys, ids).tolist()
+    assert pairs == [[0, 2], [0, 5], [1, 4], [2, 5]]
+    # a bucket larger than the window is walked as a window, never all its pairs
+    big = candidate_pairs(np.zeros(100, dtype=np.uint64), np.arange(100), window=4)
+    assert len(big) == 97 + 98 + 99
+
+
+def test_no_surface_gives_no_signature():
+    assert signature(np.zeros((3, 3), int), np.array([[0, 1, 2]])) is None
+    g = find_groups([None, None], ["a", "b"])
+    assert g.group.tolist() == [0, 1]
+
+
+@pytest.mark.parametrize("k", [1, 17, 47])
+def test_mirrored_copy_is_grouped(k):
+    v, f = lamp()
+    sigs = [signature(*quantized(v, f)), signature(*quantized(turned(v, k), f[:, ::-1]))]
+    assert find_groups(sigs, ["a", "b"]).group.tolist() == [0, 0]
