@@ -176,3 +176,14 @@ def test_mirrored_copy_is_grouped(k):
     v, f = lamp()
     sigs = [signature(*quantized(v, f)), signature(*quantized(turned(v, k), f[:, ::-1]))]
     assert find_groups(sigs, ["a", "b"]).group.tolist() == [0, 0]
+
+
+def test_split_key_follows_the_group():
+    from bptdata.train.data import is_val, split_key
+
+    assert split_key({"uid": "u1"}) == "u1"
+    assert split_key({"uid": "u1", "group": None}) == "u1"
+    rows = [{"uid": f"u{i}", "group": "g7"} for i in range(50)]
+    # every member of a group lands in the same split, whatever its uid
+    assert len({is_val(split_key(r), 0.5) for r in rows}) == 1
+    assert len({is_val(r["uid"], 0.5) for r in rows}) == 2

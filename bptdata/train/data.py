@@ -7,7 +7,8 @@ two readers see the same row. It shuffles units per epoch and rows through a buf
 ``num_points`` of the stored points per sample, optionally augments (per-axis scale,
 re-quantize, re-tokenize) and batches by a token budget. Every random choice about a sample is
 seeded by (seed, epoch, uid), so a resumed run sees the same batches as an uninterrupted one.
-Validation rows are held out by a hash of the uid (:func:`is_val`).
+Validation rows are held out by a hash of their :func:`split_key` (:func:`is_val`): the
+near-duplicate group where the dataset has one, so no validation mesh has a copy in training.
 """
 
 from __future__ import annotations
@@ -31,6 +32,16 @@ from .model import BOS, EOS, IGNORE, PAD
 def is_val(uid: str, fraction: float) -> bool:
     """Whether ``uid`` is in the validation split (a stable hash of the uid below ``fraction``)."""
     return fraction > 0 and uid_seed(uid, salt=0x7A1) / 2.0**64 < fraction
+
+
+#: the columns count_rows reads (``group`` only where the shards have it)
+SPLIT_COLUMNS = ["uid", "num_tokens", "group"]
+
+
+def split_key(row: dict) -> str:
+    """What a row's split is drawn from: its near-duplicate ``group`` where the dataset has
+    that column, else its uid (a group's members all land in the same split)."""
+    return row.get("group") or row["uid"]
 
 
 def augment_scale(
@@ -72,7 +83,7 @@ def augment_scale(
 def count_rows(data_dir, max_len: int, val_fraction: float) -> dict:
     """What a run on ``data_dir`` uses: per split, rows used and skipped as too long.
 
-    Reads only the ``uid`` and ``num_tokens`` columns. ``max_len`` is the model's context
+    Reads only the ``uid``, ``num_tokens`` and (where present) ``group`` columns. ``max_len`` is the model's context
     (block_size, BOS and EOS included).
 
     Returns
@@ -86,11 +97,13 @@ def count_rows(data_dir, max_len: int, val_fraction: float) -> dict:
     for s in manifest["shards"]:
         shard = Path(data_dir) / s["path"]
         try:
-            t = pq.read_table(shard, columns=["uid", "num_tokens"])
+            names = pq.ParquetFile(shard).schema_arrow.names
+            t = pq.read_table(shard, columns=[c for c in SPLIT_COLUMNS if c in names])
         except pa.ArrowException as exc:
             raise damaged(shard, exc, manifest) from None
-        for uid, n in zip(t.column("uid").to_pylist(), t.column("num_tokens").to_pylist()):
-            c = counts["val" if is_val(uid, val_fraction) else "train"]
+        for row in t.to_pylist():
+            n = row["num_tokens"]
+            c = counts["val" if is_val(split_key(row), val_fraction) else "train"]
             c["rows"] += 1
             c["longest"] = max(c["longest"], n)
             if n + 2 > max_len:
@@ -141,7 +154,7 @@ class TokenStream(IterableDataset):
     data_dir : path
         A finished training dataset (``bptdata tokenize``).
     split : {"train", "val"}
-        Rows whose uid hashes below ``val_fraction`` are "val", the rest "train".
+        Rows whose split_key (group, else uid) hashes below ``val_fraction`` are "val", the rest "train".
     max_len : int
         Longest sequence incl. BOS and EOS (the model's block_size); longer rows are skipped.
     num_points : int
@@ -208,6 +221,8 @@ class TokenStream(IterableDataset):
         self.columns = ["uid", "tokens", "points", "normals"]
         if augment:
             self.columns += ["vertices", "faces"]
+        if self.shards and "group" in pq.ParquetFile(self.shards[0]).schema_arrow.names:
+            self.columns.append("group")  # the split follows near-duplicate groups
 
     def units(self, readers: int) -> list[tuple[int, int, int, int]]:
         """Work units (shard, row group, start, stop): row groups, or rows if too few groups."""
@@ -227,7 +242,7 @@ class TokenStream(IterableDataset):
             for k in order[reader::readers]:
                 si, g, start, stop = units[k]
                 for row in _read_rows(self.shards[si], g, start, stop, self.columns):
-                    if is_val(row["uid"], self.val_fraction) != (self.split == "val"):
+                    if is_val(split_key(row), self.val_fraction) != (self.split == "val"):
                         continue
                     if len(row["tokens"]) + 2 > self.max_len:
                         continue  # does not fit the context (with BOS and EOS)
