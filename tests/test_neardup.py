@@ -187,3 +187,20 @@ def test_split_key_follows_the_group():
     # every member of a group lands in the same split, whatever its uid
     assert len({is_val(split_key(r), 0.5) for r in rows}) == 1
     assert len({is_val(r["uid"], 0.5) for r in rows}) == 2
+
+
+def test_group_summary_and_sheet(tmp_path):
+    from PIL import Image
+
+    from bptdata.stats.groups import describe_groups, group_sheet, group_summary
+
+    s = group_summary(["a", "a", "b", None, "c", "c", "c"])
+    assert s == {"rows": 7, "groups": 4, "grouped_rows": 5, "largest": [("c", 3), ("a", 2)]}
+    assert "4 for 7 rows" in describe_groups(s)
+    v, f = chair()
+    path = group_sheet({"c": [quantized(v, f)] * 3, "a": [quantized(*lamp())]}, tmp_path / "g.png")
+    img = Image.open(path)
+    assert img.size == (3 * 128, 2 * 128)
+    # the second row holds one thumbnail: the rest of it stays background
+    px = np.asarray(img)
+    assert (px[128:, 128:] == 255).all() and (px[128:, :128] != 255).any()
