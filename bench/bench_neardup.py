@@ -40,13 +40,13 @@ def synthetic(n: int, planted: float, noise: float, seed: int = 0):
             cells[moved] = np.clip(
                 cells[moved] + rng.choice([-1, 1], moved.sum()), 0, VOXELS**3 - 1
             )
-            sigs.append(Signature([np.unique(cells).astype(np.uint16)], [sk]))
+            sigs.append(Signature([np.unique(cells).astype(np.uint16)], [sk], sigs[j].aspect))
             base[i] = j
         else:
             k = int(rng.integers(200, 1200))
             cells = np.unique(rng.integers(0, VOXELS**3, k)).astype(np.uint16)
             sk = rng.integers(0, 2**32, (1, HASHES), dtype=np.uint32)
-            sigs.append(Signature([cells], [sk]))
+            sigs.append(Signature([cells], [sk], rng.uniform(0.2, 1, (1, 3)).astype(np.float32)))
     return sigs, base
 
 

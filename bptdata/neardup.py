@@ -39,6 +39,9 @@ MIN_PART_SHARE = 0.05
 MAX_PARTS = 8
 #: two meshes are near-duplicates when :func:`similarity` reaches this (the voxel F-score)
 MATCH = 0.90
+#: the most an axis may be longer or shorter, relative to its part's largest, than the axis it
+#: is compared with (a part added or removed changes the proportions a little)
+MAX_STRETCH = 1.35
 #: cells per axis of the grid the sketches are made on, and hashes per sketch
 COARSE, HASHES = 16, 100
 #: two spreads (or a skew and 0) closer than this leave the frame ambiguous
@@ -75,13 +78,17 @@ class Signature:
     Attributes
     ----------
     voxels : list of P (K,) uint16 arrays
-        Each part's occupied cells, ``x * VOXELS**2 + y * VOXELS + z``, sorted.
+        Each part's occupied cells, ``x * VOXELS**2 + y * VOXELS + z``, sorted, each axis of
+        its bounding box stretched over the grid.
     sketches : list of P (S, HASHES) uint32 arrays
         Each part's MinHash sketches, one per distinct canonical frame.
+    aspect : (P, 3) float32
+        Each part's bounding-box extents over its largest.
     """
 
     voxels: list[np.ndarray]
     sketches: list[np.ndarray]
+    aspect: np.ndarray
 
     @property
     def parts(self) -> int:
@@ -130,11 +137,18 @@ def surface_samples(corners: np.ndarray, count: int) -> tuple[np.ndarray, np.nda
 
 
 def _cells(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """The cell index of each point (N,) in the box ``lo..hi``, normalized as the mesh is
-    (the longest extent spans the grid, the others centred in it)."""
-    ext = float((hi - lo).max()) or 1.0
-    q = np.clip(((points - (lo + hi) / 2) / ext + 0.5) * VOXELS, 0, VOXELS - 1).astype(np.int64)
+    """The cell index of each point (N,) in the box ``lo..hi``, each axis stretched over the
+    grid (a thin part keeps detail across its thickness; :attr:`Signature.aspect` keeps the
+    proportions)."""
+    ext = np.maximum(hi - lo, 1e-3 * max(float((hi - lo).max()), 1e-12))
+    q = np.clip((points - lo) / ext * VOXELS, 0, VOXELS - 1).astype(np.int64)
     return (q[:, 0] * VOXELS + q[:, 1]) * VOXELS + q[:, 2]
+
+
+def _aspect(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(3,) float32 extents over the largest extent."""
+    ext = hi - lo
+    return (ext / max(float(ext.max()), 1e-12)).astype(np.float32)
 
 
 def _occupied(cells: np.ndarray) -> np.ndarray:
@@ -156,19 +170,21 @@ def coords(cells: np.ndarray) -> np.ndarray:
     return np.stack([c // (VOXELS * VOXELS), (c // VOXELS) % VOXELS, c % VOXELS], axis=1)
 
 
-def frames(xyz: np.ndarray) -> np.ndarray:
-    """Indices into :data:`PERMS` of the canonical frames of cells (K, 3)."""
+def frames(xyz: np.ndarray, aspect: np.ndarray) -> np.ndarray:
+    """Indices into :data:`PERMS` of the canonical frames of cells (K, 3) of a part with
+    proportions ``aspect`` (3,): axes by decreasing extent, each turned so its skew is
+    positive; every frame where two extents or a skew are too close to call."""
     d = xyz - (VOXELS - 1) / 2
-    var = (d * d).mean(axis=0) + 1e-9
-    skew = (d**3).mean(axis=0) / var**1.5
-    v, sk = var[_ORDERS], skew[_ORDERS]  # (48, 3) in each frame's axis order
+    skew = (d**3).mean(axis=0) / ((d * d).mean(axis=0) + 1e-9) ** 1.5
+    v, sk = aspect[_ORDERS] + 1e-6, skew[_ORDERS]  # (48, 3) in each frame's axis order
     ordered = (v[:, 1] <= v[:, 0] * (1 + AMBIGUOUS)) & (v[:, 2] <= v[:, 1] * (1 + AMBIGUOUS))
     signs = np.where(_FLIPS, sk < AMBIGUOUS, sk > -AMBIGUOUS).all(axis=1)
     return np.nonzero(ordered & signs)[0]
 
 
-def sketches(xyz: np.ndarray) -> np.ndarray:
-    """(S, HASHES) uint32 MinHash sketches of cells (K, 3), one per distinct canonical frame.
+def sketches(xyz: np.ndarray, aspect: np.ndarray) -> np.ndarray:
+    """(S, HASHES) uint32 MinHash sketches of cells (K, 3), one per distinct canonical frame
+    (:func:`frames`).
 
     One hash per coarse cell, split into ``HASHES`` bins by its low digits; a bin's value is
     its smallest hash (one-permutation hashing), ``2**32 - 1`` when empty.
@@ -180,7 +196,7 @@ def sketches(xyz: np.ndarray) -> np.ndarray:
         g[q[:, 0] + dx, q[:, 1] + dy, q[:, 2] + dz] = True
     x, y, z = np.nonzero(g[1:-1, 1:-1, 1:-1])
     coarse = (x * COARSE + y) * COARSE + z
-    fr = frames(xyz)
+    fr = frames(xyz, aspect)
     h = _CELL_HASH[_MAPS[fr][:, coarse]]  # (S, K)
     slot = (np.arange(len(fr))[:, None] * HASHES + (h % HASHES).astype(np.int64)).ravel()
     out = np.full(len(fr) * HASHES, 2**32 - 1, dtype=np.uint64)
@@ -188,8 +204,8 @@ def sketches(xyz: np.ndarray) -> np.ndarray:
     return np.unique(out.reshape(len(fr), HASHES).astype(np.uint32), axis=0)
 
 
-def _part(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return cells.astype(np.uint16), sketches(coords(cells))
+def _part(cells: np.ndarray, aspect: np.ndarray) -> tuple:
+    return cells.astype(np.uint16), sketches(coords(cells), aspect), aspect
 
 
 def signature(vertices: np.ndarray, faces: np.ndarray) -> Signature | None:
@@ -211,7 +227,7 @@ def signature(vertices: np.ndarray, faces: np.ndarray) -> Signature | None:
         return None
     lo, hi = v.min(axis=0), v.max(axis=0)
     grid = _occupied(_cells(pts, lo, hi))
-    parts = [_part(np.flatnonzero(grid))]
+    parts = [_part(np.flatnonzero(grid), _aspect(lo, hi))]
     n, label = _clusters(grid)
     if n > 1:  # a kit scene: each large cluster also alone, in its own frame
         share = np.bincount(label[_cells(pts, lo, hi)], minlength=n + 1)[1:] / len(pts)
@@ -222,12 +238,15 @@ def signature(vertices: np.ndarray, faces: np.ndarray) -> Signature | None:
             face_label = label[_cells(corners.mean(axis=1), lo, hi)]
             for c in sorted(big):
                 part = corners[face_label == c + 1]
+                if len(part) == 0:  # no face centre in the cluster's cells
+                    continue
                 flat = part.reshape(-1, 3)
                 p, _ = surface_samples(part, SAMPLES)
-                parts.append(
-                    _part(np.flatnonzero(_occupied(_cells(p, flat.min(axis=0), flat.max(axis=0)))))
-                )
-    return Signature([p[0] for p in parts], [p[1] for p in parts])
+                plo, phi = flat.min(axis=0), flat.max(axis=0)
+                cells = np.flatnonzero(_occupied(_cells(p, plo, phi)))
+                parts.append(_part(cells, _aspect(plo, phi)))
+    voxels, sk, aspect = zip(*parts)
+    return Signature(list(voxels), list(sk), np.stack(aspect))
 
 
 # --- the exact check -------------------------------------------------------------------------
@@ -265,17 +284,27 @@ def _apply_grid(grid: np.ndarray, k: int) -> np.ndarray:
     return g[tuple(slice(None, None, -1) if f else slice(None) for f in _FLIPS[k])]
 
 
-def similarity(a: np.ndarray, b: np.ndarray, shortlist: int = 4) -> float:
+def similarity(
+    a: np.ndarray,
+    b: np.ndarray,
+    aspect_a: np.ndarray | None = None,
+    aspect_b: np.ndarray | None = None,
+    shortlist: int = 4,
+) -> float:
     """How well two parts' cells agree under the best signed axis permutation: 0..1.
 
-    The F-score of the cells found within one cell of the other part's cells. The 48
-    permutations are ranked first by how well the parts' slice counts along each axis agree
-    (cheap), and only the best ``shortlist`` are scored. Symmetric.
+    The F-score of the cells found within one cell of the other part's cells. Permutations
+    that put an axis of one part against an axis of the other more than ``MAX_STRETCH``
+    times longer or shorter (relative to each part's largest) are ruled out; the others are
+    ranked by how well the parts' slice counts along each axis agree (cheap), and only the
+    best ``shortlist`` are scored. Symmetric.
 
     Parameters
     ----------
     a, b : (K,) uint16
         :attr:`Signature.voxels` entries.
+    aspect_a, aspect_b : (3,) float, optional
+        The parts' :attr:`Signature.aspect` rows (omitted: any proportions).
     """
     if len(a) == 0 or len(b) == 0:
         return 0.0
@@ -284,9 +313,14 @@ def similarity(a: np.ndarray, b: np.ndarray, shortlist: int = 4) -> float:
     bm = np.stack([np.bincount(bxyz[:, k], minlength=VOXELS) for k in range(3)]) / len(b)
     pm = np.where(_FLIPS[..., None], bm[:, ::-1][_ORDERS], bm[_ORDERS])  # (48, 3, VOXELS)
     cost = np.abs(pm - am).sum(axis=(1, 2))
+    if aspect_a is not None and aspect_b is not None:
+        ratio = np.log(np.maximum(aspect_b[_ORDERS], 1e-3) / np.maximum(aspect_a, 1e-3))
+        cost[np.abs(ratio).max(axis=1) > np.log(MAX_STRETCH)] = np.inf
     a_dil, b_dil = _dilate(_grid(axyz)), _dilate(_grid(bxyz))
     best = 0.0
     for k in np.argsort(cost, kind="stable")[:shortlist]:
+        if not np.isfinite(cost[k]):
+            break
         g = _apply(bxyz, k)
         precision = a_dil[g[:, 0], g[:, 1], g[:, 2]].mean()
         recall = _apply_grid(b_dil, k)[axyz[:, 0], axyz[:, 1], axyz[:, 2]].mean()

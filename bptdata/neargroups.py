@@ -169,7 +169,10 @@ def find_groups(
     best: dict[tuple[int, int], float] = {}
     for x, y in part_pairs:
         ox, oy = int(owner[x]), int(owner[y])
-        s = similarity(signatures[rank[ox]].voxels[part[x]], signatures[rank[oy]].voxels[part[y]])
+        sx, sy = signatures[rank[ox]], signatures[rank[oy]]
+        s = similarity(
+            sx.voxels[part[x]], sy.voxels[part[y]], sx.aspect[part[x]], sy.aspect[part[y]]
+        )
         k = (min(ox, oy), max(ox, oy))
         best[k] = max(best.get(k, 0.0), s)
     edges = sorted((x, y, s) for (x, y), s in best.items() if s >= match)

@@ -152,7 +152,7 @@ def test_a_turned_copy_shares_most_buckets_with_its_original():
     a = signature(*quantized(v, f))
     b = signature(*quantized(turned(v, 29), f))
     assert len(np.intersect1d(band_keys(a.sketches[0]), band_keys(b.sketches[0]))) >= 10
-    assert 1 <= len(frames(coords(a.voxels[0]))) <= 48
+    assert 1 <= len(frames(coords(a.voxels[0]), a.aspect[0])) <= 48
 
 
 def test_candidate_pairs_only_within_buckets():
