@@ -7,7 +7,12 @@ agree in 70-100% of their hashes) and its cells with a few moved by one step. Ra
 sketches of distinct meshes collide less than real ones do, so this times the search and the
 checks the planted pairs need; scripts/eval_neardup.py gives the candidate rate on real meshes.
 
+With ``--corpus DIR``: the CPU per file of today's ingest step (process_file: load, quantize,
+measure, filter) and of the near-duplicate signature on the same record, file after file in
+one run, and the search over the kept rows, per file.
+
 Use: python bench/bench_neardup.py --n 100000
+     python bench/bench_neardup.py --corpus ../shared/corpus
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -50,12 +56,47 @@ def synthetic(n: int, planted: float, noise: float, seed: int = 0):
     return sigs, base
 
 
+def corpus_overhead(root: Path) -> None:
+    """Print ingest's per-file CPU beside the near-duplicate step's, measured file by file."""
+    from bptdata.ingest.config import load_pipeline
+    from bptdata.ingest.neardup import near_duplicates, signature_rows
+    from bptdata.ingest.process import process_file
+    from bptdata.record import MeshRecord
+
+    cfg = load_pipeline("default")
+    files = sorted(
+        p for p in root.rglob("*") if p.suffix.lower() in (".glb", ".obj", ".ply", ".stl", ".off")
+    )
+    base = sig = 0.0
+    rows = []
+    for p in files:
+        t0 = time.process_time()
+        rec = process_file(str(p), cfg, str(root))
+        t1 = time.process_time()
+        if isinstance(rec, MeshRecord):
+            rec.source = str(p.relative_to(root))
+            rows += signature_rows([rec])
+        t2 = time.process_time()
+        base, sig = base + t1 - t0, sig + t2 - t1
+    t0 = time.process_time()
+    near_duplicates(rows)
+    search = time.process_time() - t0
+    n = len(files)
+    print(f"ingest CPU per file, {n} files of {root} ({len(rows)} kept), side by side:")
+    print(f"  process_file (load, quantize, measure, filter): {base / n * 1e3:.2f} ms")
+    print(f"  near-duplicate signature: {sig / n * 1e3:.2f} ms; search: {search / n * 1e3:.2f} ms")
+    print(f"  overhead: {(sig + search) / base:.1%} of process_file")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=100_000)
     ap.add_argument("--planted", type=float, default=0.1, help="share of copies")
     ap.add_argument("--noise", type=float, default=0.15, help="share of a copy's hashes redrawn")
+    ap.add_argument("--corpus", type=Path, default=None, help="measure ingest overhead instead")
     args = ap.parse_args()
+    if args.corpus:
+        return corpus_overhead(args.corpus)
     t0 = time.perf_counter()
     sigs, base = synthetic(args.n, args.planted, args.noise)
     made = time.perf_counter() - t0

@@ -204,3 +204,34 @@ def test_group_summary_and_sheet(tmp_path):
     # the second row holds one thumbnail: the rest of it stays background
     px = np.asarray(img)
     assert (px[128:, 128:] == 255).all() and (px[128:, :128] != 255).any()
+
+
+def _record(name, v, f, root=0):
+    from bptdata.record import MeshRecord
+    from bptdata.schema import mesh_uid
+
+    qv, qf = quantized(v, f)
+    return MeshRecord(mesh_uid(qv, qf), name, qv, qf, {}, root=root)
+
+
+def test_ingest_step_names_the_kept_source_and_does_not_depend_on_unit_order():
+    from bptdata.ingest.neardup import near_duplicates, signature_rows
+
+    v, f = chair()
+    recs = [
+        _record("b/chair-turned.obj", turned(v, 11), f),
+        _record("a/chair.obj", v, f),
+        _record("c/table.obj", *table()),
+        _record("a/chair.obj", turned(v, 30), f, root=1),
+    ]
+    rows = signature_rows(recs)
+    groups, drops = near_duplicates(rows, roots=2)
+    chair_uid = recs[1].uid
+    assert groups == {recs[0].uid: chair_uid, chair_uid: chair_uid,
+                      recs[2].uid: recs[2].uid, recs[3].uid: chair_uid}  # fmt: skip
+    assert set(drops) == {recs[0].uid, recs[3].uid}
+    assert drops[recs[0].uid].startswith("near-duplicate of a/chair.obj in input 0 (kept)")
+    # units in another order (another worker count): the same groups and details
+    assert near_duplicates(rows[::-1], roots=2) == (groups, drops)
+    keep_groups, keep_drops = near_duplicates(rows, roots=2, reject=False)
+    assert keep_groups == groups and keep_drops == {}
