@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .neardup import HASHES, MATCH, Signature, similarity
+from .neardup import HASHES, MATCH, MAX_STRETCH, Signature, similarity
 
 #: LSH layout: bands of rows hashes each (BANDS * ROWS == HASHES)
 BANDS, ROWS = 20, 5
@@ -157,6 +157,12 @@ def find_groups(
     a, b = of[pairs[:, 0]], of[pairs[:, 1]]
     ok = (owner[a] != owner[b]) & ((part[a] == 0) | (part[b] == 0))
     pairs, a, b = pairs[ok], a[ok], b[ok]
+    # the check rules out parts whose proportions differ by more than MAX_STRETCH under every
+    # permutation: the sorted extents tell without trying them
+    asp = np.concatenate([signatures[rank[o]].aspect[p : p + 1] for o, p in zip(owner, part)])
+    asp = np.log(np.maximum(np.sort(asp, axis=1), 1e-3))
+    fits = (np.abs(asp[a] - asp[b]) <= np.log(MAX_STRETCH)).all(axis=1)
+    pairs, a, b = pairs[fits], a[fits], b[fits]
     agree = np.concatenate(
         [(sk[pairs[k : k + 65536, 0]] == sk[pairs[k : k + 65536, 1]]).mean(axis=1)
          for k in range(0, len(pairs), 65536)] or [np.zeros(0)]

@@ -213,6 +213,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--limit", type=int, default=0, help="first N files only (0: all)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--every", type=int, default=1, help="copies of every k-th file only")
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     paths = sorted(args.corpus.rglob("*.glb"))
@@ -242,6 +243,8 @@ def main() -> None:
     rng_pool = [(v, f) for v, f in raws]
     copies, keys, owner, kinds = [], [], [], []
     for i, (v, f) in enumerate(raws):
+        if i % args.every:
+            continue
         for t, name in enumerate(SINGLE + COMBOS):
             rng = np.random.default_rng([args.seed, i, t])
             cv, cf = make_copy(name, v, f, rng, rng_pool)
