@@ -6,7 +6,8 @@ Nothing compares all pairs:
 
 1. Each part's MinHash sketches are cut into ``BANDS`` bands of ``ROWS`` hashes; two parts
    sharing a band's bucket are candidates. A bucket larger than ``WINDOW`` is walked as a
-   window over its entries in order, never as all its pairs.
+   window over its entries ordered by their next band's key (so copies sit side by side),
+   never as all its pairs.
 2. A candidate whose sketches agree in fewer than ``MIN_AGREEMENT`` of their hashes is dropped;
    the others get :func:`~bptdata.neardup.similarity`, and those reaching ``match`` are edges
    (a cluster part only ever matches another mesh's whole part: two scenes that share a prop
@@ -46,13 +47,17 @@ def band_keys(sk: np.ndarray) -> np.ndarray:
         return (rows * _MIX[:ROWS]).sum(axis=2, dtype=np.uint64) + band * _MIX[ROWS]
 
 
-def candidate_pairs(keys: np.ndarray, ids: np.ndarray, window: int = WINDOW) -> np.ndarray:
+def candidate_pairs(
+    keys: np.ndarray, ids: np.ndarray, window: int = WINDOW, near: np.ndarray | None = None
+) -> np.ndarray:
     """(M, 2) int64 unique pairs ``i < j`` of ids that share a bucket key.
 
-    ``keys`` (E,) uint64 and ``ids`` (E,) int64: one entry per (part, key); ties are broken by
-    id, so the pairs depend on the entries alone.
+    ``keys`` (E,) uint64 and ``ids`` (E,) int64: one entry per (part, key). ``near`` (E,),
+    optional: the order inside a bucket (an entry's key in another band, so that a large
+    bucket's window pairs entries that agree beyond this band); then ids break ties, so the
+    pairs depend on the entries alone.
     """
-    order = np.lexsort((ids, keys))
+    order = np.lexsort((ids, keys) if near is None else (ids, near, keys))
     k, who = keys[order], ids[order]
     n = int(ids.max()) + 1 if len(ids) else 0
     found = []
@@ -153,7 +158,8 @@ def find_groups(
     sk = np.concatenate(sks)  # (E, BANDS * ROWS): one entry per (part, frame)
     of = np.repeat(np.arange(len(sks)), [len(x) for x in sks])  # entry -> part
     keys = band_keys(sk)
-    pairs = candidate_pairs(keys.ravel(), np.repeat(np.arange(len(sk)), BANDS))
+    near = np.roll(keys, -1, axis=1)  # inside a band's bucket: by the next band's key
+    pairs = candidate_pairs(keys.ravel(), np.repeat(np.arange(len(sk)), BANDS), near=near.ravel())
     a, b = of[pairs[:, 0]], of[pairs[:, 1]]
     ok = (owner[a] != owner[b]) & ((part[a] == 0) | (part[b] == 0))
     pairs, a, b = pairs[ok], a[ok], b[ok]
