@@ -200,18 +200,18 @@ def ingest(sources, out, pipeline, workers, engine, address):
     """Walk SOURCES and write a curated, de-duplicated meshes dataset to --out.
 
     \b
-    Every file ends up kept (a Parquet row) or rejected with a reason (rejects.parquet);
+    Every file ends up kept (a Parquet row) or rejected with a reason (rejects/);
     re-running the same command resumes. Prints a summary table of the outcomes.
     Example:
       bptdata ingest assets/ more-assets/ --out data/meshes --workers 4
       bptdata ingest assets/ --out data/meshes-ref --pipeline reference
     """
     from ..dataset import DatasetError
+    from ..dataset.write import arrow_without_pandas
     from ..ingest.config import PipelineError
     from ..ingest.stage import ingest as run_ingest
     from ..ingest.stage import summary_table
     from ..run.engine import EngineError
-    from ..units import arrow_without_pandas
 
     arrow_without_pandas()  # this process is the command's: no pandas needed
     with resumable("ingest"):
