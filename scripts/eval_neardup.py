@@ -26,7 +26,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from bptdata.io.load import load_mesh
-from bptdata.neardup import PERMS, signature
+from bptdata.neardup import MATCH, PERMS, signature
 from bptdata.neargroups import find_groups
 from bptdata.quantize import preprocess
 
@@ -214,6 +214,7 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=0, help="first N files only (0: all)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--every", type=int, default=1, help="copies of every k-th file only")
+    ap.add_argument("--match", type=float, default=MATCH, help="similarity of an edge")
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     paths = sorted(args.corpus.rglob("*.glb"))
@@ -225,7 +226,7 @@ def main() -> None:
     sigs = [signature(*q) for q in originals]
     sig_s = time.process_time() - t0
     t0 = time.process_time()
-    alone = find_groups(sigs, names)
+    alone = find_groups(sigs, names, match=args.match)
     find_s = time.process_time() - t0
     multi, wrong = _false_groups(alone, names)
     total = len(names) * (len(names) - 1) // 2
@@ -258,7 +259,7 @@ def main() -> None:
     t0 = time.process_time()
     csigs = [signature(*q) for q in copies]
     t1 = time.process_time()
-    both = find_groups(sigs + csigs, names + keys)
+    both = find_groups(sigs + csigs, names + keys, match=args.match)
     t2 = time.process_time()
     n = len(names)
     found: dict[str, list[int]] = {}
