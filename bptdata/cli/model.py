@@ -137,7 +137,7 @@ def export(run, fmt, out, step, bf16):
     """
     import torch
 
-    from ..train.release_io import export_release
+    from ..train.export import export_release
 
     try:
         path = export_release(run, out, step, torch.bfloat16 if bf16 else None)

@@ -16,12 +16,13 @@ Example
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+
+from ..config_table import ConfigError, bounded, choice, from_table
 
 
 def preset_dir() -> Path:
@@ -54,34 +55,35 @@ MESH_EXTENSIONS = (
 )
 
 
-class PipelineError(ValueError):
+class PipelineError(ConfigError):
     """A preset that cannot be found or read; the message names the file and the key."""
 
 
 @dataclass(frozen=True)
 class DiscoverConfig:
     extensions: tuple[str, ...] = MESH_EXTENSIONS
-    files_per_unit: int = 16
+    files_per_unit: int = bounded(16, low=1)
 
 
 @dataclass(frozen=True)
 class LoadConfig:
-    max_file_bytes: int = 256 * 1024 * 1024
-    max_faces: int = 500_000
-    timeout_s: float = 60.0
-    max_memory_mb: int = 8192
-    unsafe_reference: str = "reject"  # or "drop": load the geometry without the reference
+    max_file_bytes: int = bounded(256 * 1024 * 1024, low=1)
+    max_faces: int = bounded(500_000, low=1)
+    timeout_s: float = bounded(60.0, low=0, above=True)
+    max_memory_mb: int = bounded(8192, low=0)  # 0: no limit
+    # "drop": load the geometry without the reference
+    unsafe_reference: str = choice("reject", ("reject", "drop"))
 
 
 @dataclass(frozen=True)
 class QuantizeConfig:
-    bits: int = 7
+    bits: int = bounded(7, low=1, high=15)  # vertices are stored as int16
     drop_duplicate_faces: bool = True
 
 
 @dataclass(frozen=True)
 class MetricsConfig:
-    decimate_fraction: float = 0.1
+    decimate_fraction: float = bounded(0.1, low=0, high=1, above=True)
     decimate_min_faces: int = 2000
     decimate_max_edge_cv: float = 0.65
     topology: bool = False
@@ -100,14 +102,14 @@ class FilterConfig:
         "decimated_scan",
     )
     min_faces: int = 4
-    max_collapsed_share: float = 0.6
-    max_nonmanifold_edge_share: float = 0.5
-    max_components: int = 2000
+    max_collapsed_share: float = bounded(0.6, high=1)
+    max_nonmanifold_edge_share: float = bounded(0.5, high=1)
+    max_components: int = bounded(2000, low=1)
     dense_min_faces: int = 1000
     dense_max_edge_cv: float = 0.40
     dense_max_valence_std: float = 1.5
     lattice_min_faces: int = 1000
-    max_lattice_share: float = 0.5
+    max_lattice_share: float = bounded(0.5, high=1)
     overtessellated_min_faces: int = 2000
     min_decimation_residual: float = 0.0045
     overtessellated_max_edge_cv: float = 0.65
@@ -168,63 +170,6 @@ def find_pipeline(name_or_path: str | os.PathLike) -> Path:
     )
 
 
-#: the values a number may take, by section and key: (low, high, whether low itself is in)
-_RANGES = {
-    ("discover", "files_per_unit"): (1, None, True),
-    ("load", "max_file_bytes"): (1, None, True),
-    ("load", "max_faces"): (1, None, True),
-    ("load", "timeout_s"): (0, None, False),
-    ("load", "max_memory_mb"): (0, None, True),  # 0: no limit
-    ("quantize", "bits"): (1, 15, True),  # vertices are stored as int16
-    ("metrics", "decimate_fraction"): (0, 1, False),
-    ("filters", "max_collapsed_share"): (0, 1, True),
-    ("filters", "max_nonmanifold_edge_share"): (0, 1, True),
-    ("filters", "max_lattice_share"): (0, 1, True),
-    ("filters", "max_components"): (1, None, True),
-}
-
-
-def _check_range(path: Path, section: str, key: str, value) -> None:
-    """A number is finite, whole where the key is, and in the key's range (else >= 0)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        raise PipelineError(f"{path}: [{section}] {key} must be a finite number, not {value}")
-    low, high, low_in = _RANGES.get((section, key), (0, None, True))
-    ok = (value >= low if low_in else value > low) and (high is None or value <= high)
-    if not ok:
-        want = f"{'>=' if low_in else '>'} {low}" + (f" and <= {high}" if high is not None else "")
-        raise PipelineError(f"{path}: [{section}] {key} must be {want}, not {value}")
-
-
-def _coerce(path: Path, section: str, cls, values: dict):
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    out = {}
-    for key, value in values.items():
-        if key not in fields:
-            raise PipelineError(
-                f"{path}: unknown key [{section}] {key}; known: {', '.join(fields)}"
-            )
-        default = getattr(cls(), key)
-        if isinstance(default, tuple):
-            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-                raise PipelineError(f"{path}: [{section}] {key} must be a list of strings")
-            value = tuple(value)
-        elif isinstance(default, bool):
-            if not isinstance(value, bool):
-                raise PipelineError(f"{path}: [{section}] {key} must be true or false")
-        elif isinstance(default, (int, float)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise PipelineError(f"{path}: [{section}] {key} must be a number")
-            whole = isinstance(value, int) or (math.isfinite(value) and value == int(value))
-            if isinstance(default, int) and not whole:
-                raise PipelineError(f"{path}: [{section}] {key} must be a whole number")
-            _check_range(path, section, key, value)
-            value = type(default)(value)
-        elif isinstance(default, str) and not isinstance(value, str):
-            raise PipelineError(f"{path}: [{section}] {key} must be a string")
-        out[key] = value
-    return cls(**out)
-
-
 def load_pipeline(name_or_path: str | os.PathLike = "default") -> Pipeline:
     """Read a preset by name or a TOML file by path into a frozen :class:`Pipeline`.
 
@@ -245,17 +190,13 @@ def load_pipeline(name_or_path: str | os.PathLike = "default") -> Pipeline:
             raise PipelineError(
                 f"{path}: unknown section [{section}]; known: {', '.join(_SECTIONS)}"
             )
-        if not isinstance(values, dict):
-            raise PipelineError(f"{path}: [{section}] must be a table")
-        parts[section] = _coerce(path, section, _SECTIONS[section], values)
+        parts[section] = from_table(_SECTIONS[section], values, str(path), section, PipelineError)
     cfg = Pipeline(name=str(name), **parts)
     from .filters import RULES  # late: filters imports nothing from here at module level
 
     unknown = [r for r in cfg.filters.rules if r not in RULES]
     if unknown:
         raise PipelineError(f"{path}: unknown filter rule(s) {unknown}; known: {', '.join(RULES)}")
-    if cfg.load.unsafe_reference not in ("reject", "drop"):
-        raise PipelineError(f'{path}: [load] unsafe_reference must be "reject" or "drop"')
     dotted = [e for e in cfg.discover.extensions if e.startswith(".") or e != e.lower()]
     if dotted:
         raise PipelineError(

@@ -24,7 +24,7 @@ _EXPORTS = {
     "ReleaseModel": "release",
     "ReleaseConfig": "release",
     "load_release": "release_io",
-    "export_release": "release_io",
+    "export_release": "export",
 }
 
 __all__ = sorted(_EXPORTS)

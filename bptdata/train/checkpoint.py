@@ -21,7 +21,10 @@ import torch.distributed as dist
 from ..constants import BLOCK_SIZE, OFFSET_SIZE, VOCAB_SIZE
 from ..errors import named
 from ..units import write_bytes_atomic
-from .model import BOS, EOS, NUM_IDS, PAD, MeshTransformer, ModelConfig
+from .config import model_config
+from .model import BOS, EOS, NUM_IDS, PAD, MeshTransformer
+from .release import ReleaseConfig, ReleaseModel
+from .release_io import check_state_dict, load_release, read_release, release_config
 
 
 def vocab_meta() -> dict:
@@ -66,7 +69,10 @@ class _Sink:
         self.fh.flush()
 
 
-def _save(obj, path: Path) -> None:
+def save_atomic(obj, path: Path) -> None:
+    """``torch.save`` of ``obj`` to ``path`` through a temporary name and a rename; a failed
+    write (a full or read-only disk) removes the temporary file and raises an OSError naming
+    ``path``."""
     tmp = path.with_name(path.name + ".tmp")
     sink = None
     try:
@@ -132,14 +138,14 @@ def save_checkpoint(
     """
     out = Path(run_dir)
     if rank == 0:
-        _save(model.state_dict(), out / f"model_{step:06d}.pt")
-        _save(
+        save_atomic(model.state_dict(), out / f"model_{step:06d}.pt")
+        save_atomic(
             {**state, "optimizer": optimizer.state_dict(), "step": step},
             out / f"state_{step:06d}.pt",
         )
     if world > 1:
         dist.barrier()  # the folder exists before other ranks write
-    _save(_rng_state(), out / f"rng_{step:06d}_{rank}.pt")
+    save_atomic(_rng_state(), out / f"rng_{step:06d}_{rank}.pt")
     if world > 1:
         dist.barrier()
     if rank == 0:
@@ -201,11 +207,8 @@ def read_checkpoint(run_dir, step: int | None = None, device="cpu", rank: int | 
 
 def build_model(cfg) -> torch.nn.Module:
     """An untrained model of a config (or its dict): bptdata's, or the release architecture."""
-    from .release import ReleaseConfig, ReleaseModel
-
     if isinstance(cfg, dict):
-        kind = ReleaseConfig if cfg.get("kind") == "release" else ModelConfig
-        cfg = kind.from_dict(cfg)
+        cfg = model_config(cfg, "checkpoint")
     return ReleaseModel(cfg) if isinstance(cfg, ReleaseConfig) else MeshTransformer(cfg)
 
 
@@ -214,8 +217,6 @@ def load_checkpoint(run_dir, step: int | None = None, device="cpu") -> tuple[tor
     or evaluation; a release file (``bpt-8-16-500m.pt``, or an export) loads through
     :func:`~bptdata.train.release_io.load_release`. Raises as :func:`read_checkpoint`."""
     if Path(run_dir).is_file():
-        from .release_io import load_release
-
         model = load_release(run_dir, device)
         return model, {"step": None, "model": model.config.to_dict(), "file": str(run_dir)}
     ck = read_checkpoint(run_dir, step, device)
@@ -228,12 +229,8 @@ def read_init(path, mcfg):
     """The config and weights a run starts from with ``--init``: a bptdata run's latest
     checkpoint (its model config), or a release file (the sizes off its tensors, the rest of
     ``mcfg``, which must be of the release kind). Returns ``(config, state_dict)``."""
-    from .release import ReleaseConfig
-
     want = "release" if isinstance(mcfg, ReleaseConfig) else "bptdata"
     if Path(path).is_file():
-        from .release_io import check_state_dict, read_release, release_config
-
         if want != "release":
             raise ValueError(f"--init {path}: a release file; fine-tune it with --config release")
         sd, file_cfg = read_release(path)
@@ -246,4 +243,4 @@ def read_init(path, mcfg):
     have = ck.meta["model"].get("kind", "bptdata")
     if have != want:
         raise ValueError(f"--init {path}: a {have}-architecture run, the config is {want}")
-    return type(mcfg).from_dict(ck.meta["model"]), ck.weights
+    return model_config(ck.meta["model"], str(path)), ck.weights

@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import os
 import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+from ..config_table import ConfigError, bounded, choice, from_table
 from .model import ModelConfig
 from .release import ReleaseConfig
 
@@ -20,38 +21,32 @@ CONFIG_DIR = Path(str(resources.files("bptdata.train") / "configs"))
 class TrainConfig:
     """Optimization and data settings; the TOML configs' ``[train]`` table sets these fields."""
 
-    max_steps: int = 2000  # optimizer steps; the cosine schedule ends here
-    batch_tokens: int = 4096  # token budget per rank and step (padded positions counted)
-    max_batch: int = 32  # at most this many sequences per rank and step
-    lr: float = 1e-4  # paper, section 5
-    beta1: float = 0.9
-    beta2: float = 0.99
+    max_steps: int = bounded(2000, low=1)  # optimizer steps; the cosine schedule ends here
+    # token budget per rank and step (padded positions counted)
+    batch_tokens: int = bounded(4096, low=1)
+    max_batch: int = bounded(32, low=1)  # at most this many sequences per rank and step
+    lr: float = bounded(1e-4, low=0, above=True)  # paper, section 5
+    beta1: float = bounded(0.9, high=1, below=True)
+    beta2: float = bounded(0.99, high=1, below=True)
     weight_decay: float = 0.1  # on matrices and embeddings only
-    min_lr_ratio: float = 0.1  # the cosine decays to lr * this
+    min_lr_ratio: float = bounded(0.1, high=1)  # the cosine decays to lr * this
     warmup_steps: int = 100
-    grad_clip: float = 1.0
+    grad_clip: float = bounded(1.0, low=0, above=True)
     augment: bool = False  # per-axis scale, re-quantize, re-tokenize
-    scale_low: float = 0.95  # the release's augmentation range
-    scale_high: float = 1.05
+    scale_low: float = bounded(0.95, low=0, above=True)  # the release's augmentation range
+    scale_high: float = bounded(1.05, low=0, above=True)
     shuffle: bool = True  # units per epoch and rows through a buffer
     shuffle_buffer: int = 256
     num_workers: int = 2  # data loader workers per rank
-    val_fraction: float = 0.01  # share of uids held out (by hash)
-    val_every: int = 500
+    val_fraction: float = bounded(0.01, high=1, below=True)  # share of uids held out (by hash)
+    val_every: int = bounded(500, low=1)
     val_batches: int = 20  # per rank
-    ckpt_every: int = 1000
-    log_every: int = 10
+    ckpt_every: int = bounded(1000, low=1)
+    log_every: int = bounded(10, low=1)
     seed: int = 0
     compile: bool = False  # torch.compile the model (GPU)
-    precision: str = "auto"  # auto (bf16 on GPU, fp32 on CPU), bf16 or fp32
-
-    @classmethod
-    def from_dict(cls, d: dict) -> TrainConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown train config keys: {sorted(unknown)}")
-        return cls(**d)
+    # auto: bf16 on GPU, fp32 on CPU
+    precision: str = choice("auto", ("auto", "bf16", "fp32"))
 
 
 def bundled_names() -> list[str]:
@@ -116,11 +111,9 @@ def resolve_config(config: str | os.PathLike | dict | None = None) -> dict:
     known = isinstance(base, str) and base in bundled_names()
     under = _bundled(base) if known else {}
     kind = d.get("model", {}).get("kind", under.get("model", {}).get("kind"))
-    for table in ("model", "train"):
+    for table in ("model", "train"):  # the file's own values typed and range-checked first
         cls = _model_class({"kind": kind}) if table == "model" else TrainConfig
-        unknown = set(d.get(table, {})) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown {table} config keys: {sorted(unknown)}")
+        from_table(cls, d.get(table, {}), where, table)
     if not isinstance(base, str):
         raise ValueError(
             f'{where}: names no base; start it with base = "tiny" (or one of '
@@ -136,6 +129,11 @@ def _model_class(model: dict) -> type:
     return ReleaseConfig if model.get("kind") == "release" else ModelConfig
 
 
+def model_config(d: dict, where: str = "config") -> ModelConfig | ReleaseConfig:
+    """The model config of a ``[model]`` table or a checkpoint's ``model`` entry, checked."""
+    return from_table(_model_class(d), d, where, "model")
+
+
 def load_config(config: str | os.PathLike | dict | None = None) -> tuple[ModelConfig, TrainConfig]:
     """Model and train configs from a bundled name (``tiny``, ``paper``, ``release``), a TOML
     file or a dict.
@@ -146,4 +144,10 @@ def load_config(config: str | os.PathLike | dict | None = None) -> tuple[ModelCo
     tables.
     """
     d = resolve_config(config)
-    return _model_class(d["model"]).from_dict(d["model"]), TrainConfig.from_dict(d["train"])
+    where = "config" if isinstance(config, dict) or config is None else str(config)
+    tcfg = from_table(TrainConfig, d["train"], where, "train")
+    if tcfg.scale_low > tcfg.scale_high:
+        raise ConfigError(
+            f"{where}: [train] scale_low ({tcfg.scale_low}) is above scale_high ({tcfg.scale_high})"
+        )
+    return model_config(d["model"], where), tcfg

@@ -16,6 +16,7 @@ import torch
 import torch.distributed as dist
 
 from ..units import write_bytes_atomic
+from .checkpoint import build_model
 from .config import TrainConfig
 from .model import NUM_IDS, ModelConfig
 
@@ -94,8 +95,6 @@ def estimate_memory(mcfg: ModelConfig, tcfg: TrainConfig, bf16: bool) -> tuple[i
     token and layer (Korthikanti et al. 2022), in 2 bytes under bf16 else 4, one layer's worth
     when gradient checkpointing; and the logits with their gradient, in fp32.
     """
-    from .checkpoint import build_model
-
     with torch.device("meta"):  # shapes only: no memory
         params = build_model(mcfg).num_params()
     width = 2 if bf16 else 4

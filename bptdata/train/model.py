@@ -14,16 +14,17 @@ Sequences are ``[BOS, t_1, ..., t_n, EOS]`` with BPT ids ``t_i < 5120``, ``EOS =
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import torch.utils.checkpoint
 
+from ..config_table import bounded
 from ..constants import VOCAB_SIZE
 
-EOS = VOCAB_SIZE  # 5120, as in DESIGN.md section 3
+EOS = VOCAB_SIZE  # 5120: the first id past the BPT vocabulary
 BOS = VOCAB_SIZE + 1
 PAD = VOCAB_SIZE + 2
 #: ids the model embeds: the BPT vocabulary, EOS, BOS, PAD
@@ -36,33 +37,26 @@ IGNORE = -100
 class ModelConfig:
     """Sizes of the model; the TOML configs' ``[model]`` table sets these fields."""
 
-    n_layer: int = 2  # decoder blocks
-    n_head: int = 4
-    n_embd: int = 64
-    block_size: int = 512  # longest sequence incl. BOS and EOS (the paper's config: 10000)
-    dropout: float = 0.0
+    n_layer: int = bounded(2, low=1)  # decoder blocks
+    n_head: int = bounded(4, low=1)
+    n_embd: int = bounded(64, low=1)
+    # longest sequence incl. BOS and EOS (the paper's config: 10000)
+    block_size: int = bounded(512, low=7)
+    dropout: float = bounded(0.0, high=1, below=True)
     bias: bool = False
     # point encoder (perceiver)
-    num_points: int = 4096  # points per sample fed to the encoder (paper: 4096 of 50k)
-    num_latents: int = 64
-    enc_dim: int = 64
-    enc_heads: int = 4
+    num_points: int = bounded(4096, low=1)  # points per sample fed to the encoder (paper: 4096)
+    num_latents: int = bounded(64, low=1)
+    enc_dim: int = bounded(64, low=1)
+    enc_heads: int = bounded(4, low=1)
     enc_layers: int = 1  # self-attention layers over the latents
-    fourier_freqs: int = 8  # sin/cos frequencies per coordinate
+    fourier_freqs: int = bounded(8, low=1)  # sin/cos frequencies per coordinate
     grad_checkpoint: bool = False  # recompute each block's activations in backward (memory)
 
     @property
     def vocab_out(self) -> int:
         """Rows of the output head: NUM_IDS rounded up to a multiple of 64 (fast matmuls)."""
         return (NUM_IDS + 63) // 64 * 64
-
-    @classmethod
-    def from_dict(cls, d: dict) -> ModelConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown model config keys: {sorted(unknown)}")
-        return cls(**d)
 
     def to_dict(self) -> dict:
         return asdict(self)

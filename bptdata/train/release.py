@@ -1,6 +1,6 @@
 """The architecture of the authors' released BPT model (``bpt-8-16-500m.pt``), in bptdata's code.
 
-Written from the description in ``shared/release/README.md`` (x-transformers 1.26.6 semantics),
+Written from the authors' description of the release (x-transformers 1.26.6 semantics),
 not from the authors' code. Module names follow the release's state_dict keys, so a state_dict
 loads strictly and exports as it is. The decoder: codes get a token, an absolute position and a
 type embedding (block, offset, patch-start block), a learned start vector without position goes
@@ -18,16 +18,17 @@ kept in the cache.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import torch.utils.checkpoint
 
+from ..config_table import bounded, choice
 from ..constants import DEFAULT_VOCAB
 from .model import EOS, IGNORE, KVCache, token_loss
-from .release_encoder import _box, _perceiver, release_fourier
+from .release_encoder import box, perceiver, release_fourier
 
 #: outputs of the release head: the 5120 BPT ids and EOS
 NUM_LOGITS = DEFAULT_VOCAB.size + 1
@@ -45,38 +46,30 @@ _PS = DEFAULT_VOCAB.patch_start  # 4608: ids from here to EOS are patch-start bl
 class ReleaseConfig:
     """Sizes of the release architecture; the defaults are the released 500M model's."""
 
-    kind: str = "release"
-    dim: int = 1024  # decoder width
-    depth: int = 24  # decoder blocks (three layer entries each)
-    heads: int = 16
-    dim_head: int = 64  # x-transformers' default; the authors' attn_dim_head never reaches it
-    max_seq_len: int = 10000  # rows of the position embedding: the longest code stream
+    kind: str = choice("release", ("release",))
+    dim: int = bounded(1024, low=1)  # decoder width
+    depth: int = bounded(24, low=1)  # decoder blocks (three layer entries each)
+    heads: int = bounded(16, low=1)
+    # x-transformers' default; the authors' attn_dim_head never reaches it
+    dim_head: int = bounded(64, low=1)
+    # rows of the position embedding: the longest code stream
+    max_seq_len: int = bounded(10000, low=6)
     mem_kv: int = 4  # learned memory slots of each cross-attention
-    enc_width: int = 768
-    enc_heads: int = 12
-    enc_latents: int = 256  # learned queries besides the head query
+    enc_width: int = bounded(768, low=1)
+    enc_heads: int = bounded(12, low=1)
+    enc_latents: int = bounded(256, low=1)  # learned queries besides the head query
     enc_layers: int = 8  # self-attention blocks BPT runs
     enc_decoder_layers: int = 16  # shape-model blocks present in the file but unused
-    enc_embed_dim: int = 64  # the shape model's KL width (unused)
-    cond_dim: int = 1024  # width of the context the decoder cross-attends to
-    num_freqs: int = 8
-    num_points: int = 4096  # points per sample fed to the encoder (of the stored 50k)
+    enc_embed_dim: int = bounded(64, low=1)  # the shape model's KL width (unused)
+    cond_dim: int = bounded(1024, low=1)  # width of the context the decoder cross-attends to
+    num_freqs: int = bounded(8, low=1)
+    num_points: int = bounded(4096, low=1)  # points per sample fed to the encoder (of 50k)
     grad_checkpoint: bool = False  # recompute each block in backward, on GPU (memory)
 
     @property
     def block_size(self) -> int:
         """Longest sequence counted as bptdata's streams are: start, codes and EOS."""
         return self.max_seq_len + 1
-
-    @classmethod
-    def from_dict(cls, d: dict) -> ReleaseConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown release model config keys: {sorted(unknown)}")
-        if d.get("kind", "release") != "release":
-            raise ValueError(f"a release model config has kind 'release', not {d['kind']!r}")
-        return cls(**d)
 
     @classmethod
     def from_state_dict(cls, sd: dict, enc_heads: int | None = None, **extra) -> ReleaseConfig:
@@ -217,8 +210,8 @@ class ReleaseModel(nn.Module):
         self.offset_embed = nn.Parameter(torch.randn(1, d) * 0.02)
         self.token_embed = nn.Embedding(NUM_LOGITS, d)
         self.abs_pos_emb = nn.Embedding(cfg.max_seq_len, d)
-        self.conditioner = _box(
-            point_encoder=_box(model=_perceiver(cfg)),
+        self.conditioner = box(
+            point_encoder=box(model=perceiver(cfg)),
             cond_head_proj=nn.Linear(cfg.enc_width, cfg.cond_dim),
             cond_proj=nn.Linear(cfg.enc_width, cfg.cond_dim),
         )
@@ -228,7 +221,7 @@ class ReleaseModel(nn.Module):
             cross = QKNormAttention(d, cfg.heads, cfg.dim_head, cfg.cond_dim, cfg.mem_kv)
             layers.append(_entry(d, cross))
             layers.append(_entry(d, FeedForward(d)))
-        self.decoder = _box(layers=nn.ModuleList(layers), final_norm=nn.LayerNorm(d))
+        self.decoder = box(layers=nn.ModuleList(layers), final_norm=nn.LayerNorm(d))
         self.to_logits = nn.Linear(d, NUM_LOGITS)
         for m in self.modules():
             if isinstance(m, (nn.Linear, nn.Embedding)):

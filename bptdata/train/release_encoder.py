@@ -1,6 +1,6 @@
 """The point encoder of the released BPT model: a Michelangelo-style perceiver.
 
-Written from ``shared/release/README.md``. Fourier features of xyz (frequencies 2^0..2^7, no pi)
+Written from the authors' description of the release. Fourier features of xyz (frequencies 2^0..2^7, no pi)
 with the normals go through ``input_proj``; 257 learned queries cross-attend once to them, then
 self-attention blocks run over the queries and ``ln_post``. Heads are interleaved (keys, values
 and queries split per head, not per projection). The shape model's other parts (KL projections,
@@ -10,17 +10,12 @@ are built (a strict load needs them) and frozen.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-if TYPE_CHECKING:
-    from .release import ReleaseConfig
 
-
-def _box(**children: nn.Module) -> nn.Module:
+def box(**children: nn.Module) -> nn.Module:
     """A plain module holding ``children``: the release's key paths without a class per level."""
     m = nn.Module()
     for name, child in children.items():
@@ -49,7 +44,7 @@ class PerceiverCross(nn.Module):
     def __init__(self, w: int, heads: int):
         super().__init__()
         self.heads = heads
-        self.attn = _box(
+        self.attn = box(
             c_q=nn.Linear(w, w, bias=False),
             c_kv=nn.Linear(w, 2 * w, bias=False),
             c_proj=nn.Linear(w, w),
@@ -74,7 +69,7 @@ class PerceiverBlock(nn.Module):
     def __init__(self, w: int, heads: int):
         super().__init__()
         self.heads = heads
-        self.attn = _box(c_qkv=nn.Linear(w, 3 * w, bias=False), c_proj=nn.Linear(w, w))
+        self.attn = box(c_qkv=nn.Linear(w, 3 * w, bias=False), c_proj=nn.Linear(w, w))
         self.ln_1, self.ln_2 = nn.LayerNorm(w), nn.LayerNorm(w)
         self.mlp = PerceiverMLP(w)
 
@@ -94,32 +89,31 @@ def release_fourier(xyz: torch.Tensor, num_freqs: int) -> torch.Tensor:
     return torch.cat([xyz, e.sin(), e.cos()], dim=-1)
 
 
-def _perceiver(cfg: ReleaseConfig) -> nn.Module:
-    """``conditioner.point_encoder.model``, unused parts included (a strict load needs them)."""
+def perceiver(cfg) -> nn.Module:
+    """``conditioner.point_encoder.model``, unused parts included (a strict load needs them);
+    ``cfg`` a :class:`~bptdata.train.release.ReleaseConfig` (its ``enc_*`` and ``num_freqs``)."""
     w, h = cfg.enc_width, cfg.enc_heads
-    encoder = _box(
+    encoder = box(
         input_proj=nn.Linear(6 + 6 * cfg.num_freqs, w),
         cross_attn=PerceiverCross(w, h),
-        self_attn=_box(
-            resblocks=nn.ModuleList(PerceiverBlock(w, h) for _ in range(cfg.enc_layers))
-        ),
+        self_attn=box(resblocks=nn.ModuleList(PerceiverBlock(w, h) for _ in range(cfg.enc_layers))),
         ln_post=nn.LayerNorm(w),
     )
     encoder.query = nn.Parameter(torch.randn(cfg.enc_latents + 1, w) * 0.02)
     blocks = nn.ModuleList(PerceiverBlock(w, h) for _ in range(cfg.enc_decoder_layers))
-    shape_model = _box(
+    shape_model = box(
         encoder=encoder,
         pre_kl=nn.Linear(w, 2 * cfg.enc_embed_dim),
         post_kl=nn.Linear(cfg.enc_embed_dim, w),
-        transformer=_box(resblocks=blocks),
-        geo_decoder=_box(
+        transformer=box(resblocks=blocks),
+        geo_decoder=box(
             query_proj=nn.Linear(3 + 6 * cfg.num_freqs, w),
             cross_attn_decoder=PerceiverCross(w, h),
             ln_post=nn.LayerNorm(w),
             output_proj=nn.Linear(w, 1),
         ),
     )
-    model = _box(shape_model=shape_model)
+    model = box(shape_model=shape_model)
     model.shape_projection = nn.Parameter(torch.randn(w, w) * 0.02)
     for name, p in model.named_parameters():  # never in BPT's forward: frozen (and DDP-safe)
         if not name.startswith("shape_model.encoder."):

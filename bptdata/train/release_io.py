@@ -1,4 +1,4 @@
-"""Read the authors' released checkpoint safely, and write a bptdata run back in their format.
+"""Read the authors' released checkpoint safely (writing one back: :mod:`bptdata.train.export`).
 
 The real ``bpt-8-16-500m.pt`` pickles DeepSpeed training state beside the weights, so
 ``torch.load(weights_only=True)`` refuses it and ``weights_only=False`` would run whatever a
@@ -9,7 +9,6 @@ class is refused with its name. Only the tensors are kept.
 
 from __future__ import annotations
 
-import os
 import pickle
 import re
 import sys
@@ -18,8 +17,7 @@ from pathlib import Path
 
 import torch
 
-from .model import EOS
-from .release import ENC_QUERY, NUM_LOGITS, PAD_CODE, ReleaseConfig, ReleaseModel
+from .release import ENC_QUERY, ReleaseConfig, ReleaseModel
 
 #: the classes the authors' file pickles beside the weights (DeepSpeed's training state)
 DEEPSPEED_GLOBALS = (
@@ -59,7 +57,7 @@ def read_release(path, device="cpu") -> tuple[dict[str, torch.Tensor], dict | No
     Parameters
     ----------
     path : path-like
-        A file with a ``model`` key (the authors' layout, or :func:`export_release`'s) or a
+        A file with a ``model`` key (the authors' layout, or :func:`~bptdata.train.export.export_release`'s) or a
         bare state_dict.
     device : str
         Where the tensors are mapped.
@@ -140,7 +138,7 @@ def load_release(
     Parameters
     ----------
     path : path-like
-        ``bpt-8-16-500m.pt`` (Hugging Face ``whaohan/bpt``), or a file :func:`export_release`
+        ``bpt-8-16-500m.pt`` (Hugging Face ``whaohan/bpt``), or a file :func:`~bptdata.train.export.export_release`
         wrote; never unpickled beyond tensors (see :func:`read_release`).
     device : str or torch.device
     dtype : torch.dtype, optional
@@ -170,68 +168,3 @@ def load_release(
         f"({cfg.depth} x {cfg.dim} decoder, {cfg.enc_layers} x {cfg.enc_width} encoder), {dt}"
     )
     return model
-
-
-def authors_config(cfg: ReleaseConfig) -> dict:
-    """``config`` of an exported file, with the authors' names (as in ``small.pt``)."""
-    return {
-        "dim": cfg.dim,
-        "attn_depth": cfg.depth,
-        "attn_heads": cfg.heads,
-        "attn_dim_head": cfg.dim_head,
-        "max_seq_len": cfg.max_seq_len,
-        "enc_width": cfg.enc_width,
-        "enc_heads": cfg.enc_heads,
-        "enc_latents": cfg.enc_latents,
-        "enc_layers": cfg.enc_layers,
-        "enc_decoder_layers": cfg.enc_decoder_layers,
-        "enc_embed_dim": cfg.enc_embed_dim,
-        "cond_dim_out": cfg.cond_dim,
-        "num_freqs": cfg.num_freqs,
-        "vocab": NUM_LOGITS - 1,
-        "eos": EOS,
-        "pad": PAD_CODE,
-        "logits": NUM_LOGITS,
-        "qk_norm_scale": 10.0,
-        "cross_mem_kv": cfg.mem_kv,
-    }
-
-
-def export_release(run_dir, out, step: int | None = None, dtype: torch.dtype | None = None) -> Path:
-    """Write a release-architecture run's checkpoint as the authors' file: ``{'model':
-    state_dict, 'config': sizes}``, every key at full size (the unused encoder parts too),
-    nothing pickled but tensors and plain containers.
-
-    Parameters
-    ----------
-    run_dir : path
-        A bptdata run trained with ``--config release`` (its latest checkpoint unless ``step``).
-    out : path
-        The file to write (replaced atomically).
-    dtype : torch.dtype, optional
-        Cast the weights (e.g. ``torch.bfloat16`` as the release ships); None keeps fp32.
-
-    Raises
-    ------
-    ValueError
-        When the run is not of the release architecture.
-    """
-    from .checkpoint import read_checkpoint
-
-    ck = read_checkpoint(run_dir, step)
-    if ck.meta["model"].get("kind") != "release":
-        raise ValueError(
-            f"{run_dir}: a bptdata-architecture run; only runs trained with --config release "
-            "(or --init of a release file) export to the release format"
-        )
-    cfg = ReleaseConfig.from_dict(ck.meta["model"])
-    with torch.device("meta"):
-        ref = ReleaseModel(cfg)
-    check_state_dict(ref, ck.weights, str(run_dir))
-    sd = {k: v.detach().to(dtype or v.dtype).contiguous().cpu() for k, v in ck.weights.items()}
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    torch.save({"model": sd, "config": authors_config(cfg)}, tmp)
-    os.replace(tmp, out)
-    return out

@@ -101,7 +101,7 @@ def test_bundled_configs():
     assert paper_train.augment and (paper_train.scale_low, paper_train.scale_high) == (0.95, 1.05)
     assert tiny.n_layer <= 4 and tiny.block_size >= 512
     assert MeshTransformer(tiny).num_params() < 5_000_000
-    with pytest.raises(ValueError, match="unknown model config keys"):
+    with pytest.raises(ValueError, match="unknown key \\[model\\] n_layers"):
         load_config({"model": {"n_layers": 3}})
     with pytest.raises(FileNotFoundError, match="no such config"):
         load_config("no-such-config")

@@ -16,8 +16,9 @@ from click.testing import CliRunner  # noqa: E402
 from bptdata.cli import main  # noqa: E402
 from bptdata.codec import MalformedTokens, decode  # noqa: E402
 from bptdata.train.checkpoint import load_checkpoint  # noqa: E402
+from bptdata.train.export import export_release  # noqa: E402
 from bptdata.train.loop import train  # noqa: E402
-from bptdata.train.release_io import export_release, load_release  # noqa: E402
+from bptdata.train.release_io import load_release  # noqa: E402
 from bptdata.train.sampler import generate, sample  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # train_helpers

@@ -18,6 +18,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from bptdata.config_table import ConfigError  # noqa: E402
 from bptdata.dataset import DatasetError, iter_records  # noqa: E402
 from bptdata.train.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
 from bptdata.train.config import CONFIG_DIR, TrainConfig, load_config  # noqa: E402
@@ -207,3 +208,23 @@ def test_a_truncated_checkpoint_is_named(data, tmp_path):
     weights.write_bytes(weights.read_bytes()[:1000])
     with pytest.raises(CheckpointError, match=r"model_000001\.pt: truncated or damaged"):
         load_checkpoint(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "table, match",
+    [
+        ('[train]\nlr = "x"\n', r"\[train\] lr must be a number"),
+        ("[train]\nlr = 0\n", r"\[train\] lr must be > 0"),
+        ("[train]\nwarmup_steps = 1.5\n", r"warmup_steps must be a whole number"),
+        ('[train]\nprecision = "fp16"\n', r'precision must be "auto" or "bf16" or "fp32"'),
+        ("[train]\nscale_low = 1.2\nscale_high = 1.1\n", "scale_low .* is above scale_high"),
+        ("[model]\nn_layer = 0\n", r"\[model\] n_layer must be >= 1"),
+        ("[model]\ndropout = 1.0\n", r"\[model\] dropout must be >= 0 and < 1"),
+    ],
+)
+def test_a_training_config_is_typed_and_range_checked(tmp_path, table, match):
+    path = tmp_path / "bad.toml"
+    path.write_text('base = "tiny"\n' + table)
+    with pytest.raises(ConfigError, match=match) as exc:
+        load_config(path)
+    assert str(path) in str(exc.value)
