@@ -3,7 +3,7 @@
 Each size runs in a fresh process so its peak resident memory is its own. A training step is
 bptdata's (the trainer's batch call, AdamW, clipping) on one synthetic sequence; sampling is
 the model's cached steps alone (the point encoder's time apart), then
-:func:`bptdata.train.sampler.generate` end to end, grammar mask on and off (unconstrained
+:func:`bptdata.train.decoding.generate` end to end, grammar mask on and off (unconstrained
 streams of random weights end early, at a random EOS). The sizes:
 ``small`` is ``shared/release/small.pt``'s; ``mid`` a 4-block, 256-wide decoder; the real model
 is too slow for two CPU cores, so its GPU memory is estimated (``--estimate``): weights,
@@ -28,9 +28,9 @@ import time
 import torch
 from gpu_train import peak_tflops  # bench/ is the script's folder: on sys.path
 
+from bptdata.train.decoding import generate
 from bptdata.train.model import BOS, EOS
 from bptdata.train.release import ReleaseConfig, ReleaseModel
-from bptdata.train.sampler import generate
 
 SIZES = {
     "small": dict(dim=64, depth=2, heads=4, max_seq_len=160, enc_width=48, enc_heads=4,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 
 import click
@@ -20,7 +21,9 @@ from .runner import resumable
     help="A bundled config (tiny, paper, release) or a TOML file that names one as its base "
     '(base = "tiny") and overrides some fields.',
 )
-@click.option("--max-steps", type=int, help="Optimizer steps (overrides the config).")
+@click.option(
+    "--max-steps", type=click.IntRange(min=1), help="Optimizer steps (overrides the config)."
+)
 @click.option("--resume", is_flag=True, help="Continue from the run folder's latest checkpoint.")
 @click.option("--device", help="Torch device (default: the local GPU, else cpu).")
 @click.option(
@@ -28,7 +31,16 @@ from .runner import resumable
     type=click.Path(exists=True),
     help="Start from these weights: a run folder, or a release file (with --config release).",
 )
-def train(data, out, config, max_steps, resume, device, init):
+@click.option(
+    "--workers",
+    type=click.IntRange(min=0),
+    help="Data loader workers per process (overrides [train] num_workers; fewer start when the "
+    "data has too few rows).",
+)
+@click.option(
+    "--force", is_flag=True, help="Start even when the memory estimate exceeds the machine's."
+)
+def train(data, out, config, max_steps, resume, device, init, workers, force):
     """Train the point-cloud-conditioned BPT model on a training dataset DATA.
 
     \b
@@ -45,19 +57,42 @@ def train(data, out, config, max_steps, resume, device, init):
     from ..train.loop import train as run_train
 
     hint = "run the same command with --resume to continue from the checkpoint"
-    with resumable("train", hint):
-        try:
-            r = run_train(
-                data, out, config=config, max_steps=max_steps, resume=resume, device=device,
-                init=init,
-            )  # fmt: skip
-        except (FileNotFoundError, ValueError, DatasetError) as exc:
-            raise click.ClickException(str(exc)) from exc
+    try:
+        with resumable("train", hint):
+            try:
+                r = run_train(
+                    data,
+                    out,
+                    config=config,
+                    max_steps=max_steps,
+                    resume=resume,
+                    device=device,
+                    init=init,
+                    workers=workers,
+                    force=force,
+                )
+            except (FileNotFoundError, ValueError, DatasetError) as exc:
+                raise click.ClickException(str(exc)) from exc
+    except SystemExit as exc:
+        if exc.code in (130, 143):
+            # stopped by a signal with its checkpoint saved and files closed: exit now, not
+            # after the seconds torch's teardown takes (a Ctrl-C means stop)
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(exc.code)
+        raise
     if os.environ.get("RANK", "0") != "0":
         return  # under torchrun, rank 0 reports
     val = f", val loss {r['val_loss']:.4f}" if r["val_loss"] is not None else ""
     last = f", loss {r['losses'][-1]:.4f}" if r["losses"] else ""
     click.echo(f"step {r['step']}{last}{val}; checkpoint {r['checkpoint']}")
+
+
+def _finite(ctx, param, value):
+    """Refuse nan and inf (click's FloatRange lets nan through: it compares false)."""
+    if value is not None and not math.isfinite(value):
+        raise click.BadParameter(f"{value} is not a finite number")
+    return value
 
 
 @click.command()
@@ -68,29 +103,76 @@ def train(data, out, config, max_steps, resume, device, init):
     multiple=True,
     required=True,
     type=click.Path(exists=True, dir_okay=False),
-    help="Mesh file or .npy point cloud ((N, 3) or (N, 6)); repeat for several.",
+    help="A mesh file, or a point cloud: .ply (vertices only), .xyz/.pts, .npy/.npz ((N, 3) or "
+    "(N, 6) with normals), .pcd; normals are estimated where a cloud has none. Repeat for several.",
 )
-@click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @click.option(
-    "--temperature", type=float, help="0 decodes greedily [default: 0.7; 0.5 for a release file]."
+    "--out",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="Output folder: new, empty, or one an earlier sample wrote.",
 )
-@click.option("--top-k", default=50, show_default=True, help="0 turns it off.")
-@click.option("--top-p", default=0.95, show_default=True, help="1 turns it off.")
-@click.option("--max-tokens", type=int, help="Longest stream (default: the model's context).")
-@click.option("--seed", default=0, show_default=True, help="Seed of the point draw and decoding.")
-@click.option("--step", type=int, help="Checkpoint step (default: the latest).")
+@click.option(
+    "--temperature",
+    type=click.FloatRange(min=0),
+    callback=_finite,
+    help="0 decodes greedily [default: 0.7; 0.5 for a release file].",
+)
+@click.option("--top-k", default=50, show_default=True, type=click.IntRange(min=0), help="0: off.")
+@click.option(
+    "--top-p",
+    default=0.95,
+    show_default=True,
+    type=click.FloatRange(min=0, max=1, min_open=True),
+    callback=_finite,
+    help="1: off.",
+)
+@click.option(
+    "--max-tokens",
+    type=click.IntRange(min=5),
+    help="Longest stream, EOS included (default: the model's context).",
+)
+@click.option(
+    "--seed",
+    default=0,
+    show_default=True,
+    type=click.IntRange(min=0, max=2**63 - 1),
+    help="Seed of the point draw and decoding; with each input's content it seeds that "
+    "input's own generator (the same sample whatever else the command samples).",
+)
+@click.option(
+    "--batch-size",
+    default=8,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="Inputs decoded together.",
+)
+@click.option("--step", type=click.IntRange(min=0), help="Checkpoint step (default: the latest).")
 @click.option("--device", help="Torch device (default: cuda if present, else cpu).")
 @click.option("--no-grammar", is_flag=True, help="Draw as the authors do: no grammar mask.")
-def sample(run, inputs, out, temperature, top_k, top_p, max_tokens, seed, step, device,
-           no_grammar):  # fmt: skip
+def sample(
+    run,
+    inputs,
+    out,
+    temperature,
+    top_k,
+    top_p,
+    max_tokens,
+    seed,
+    batch_size,
+    step,
+    device,
+    no_grammar,
+):
     """Generate a mesh per --input with the model of RUN; write OUT/<input name>.obj.
 
     \b
     RUN is a run folder or the authors' released file (bpt-8-16-500m.pt).
     Every sample decodes: the sampler masks tokens that would break the stream
     (--no-grammar turns it off and counts the samples that do not decode).
+    OUT/samples.json records each sample's stop reason (eos, max_tokens, context).
     Examples:
-      bptdata sample runs/tiny --input chair.glb --input scan.npy --out samples/
+      bptdata sample runs/tiny --input chair.glb --input scan.ply --out samples/
       bptdata sample bpt-8-16-500m.pt --input chair.glb --out samples/ --seed 1
     """
     from ..train.sampler import sample as run_sample
@@ -101,10 +183,11 @@ def sample(run, inputs, out, temperature, top_k, top_p, max_tokens, seed, step, 
             list(inputs),
             out,
             temperature=temperature,
-            top_k=top_k or None,
-            top_p=top_p if 0 < top_p < 1 else None,
+            top_k=top_k,
+            top_p=top_p,
             max_tokens=max_tokens,
             seed=seed,
+            batch_size=batch_size,
             step=step,
             device=device,
             grammar=not no_grammar,
@@ -120,7 +203,7 @@ def sample(run, inputs, out, temperature, top_k, top_p, max_tokens, seed, step, 
 
 
 @click.command()
-@click.argument("run", type=click.Path(exists=True, file_okay=False))
+@click.argument("run", type=click.Path(exists=True))
 @click.option(
     "--format", "fmt", type=click.Choice(["release"]), required=True, help="Target layout."
 )

@@ -19,7 +19,7 @@ _EXPORTS = {
     "MeshTransformer": "model",
     "ModelConfig": "model",
     "sample": "sampler",
-    "generate": "sampler",
+    "generate": "decoding",
     "evaluate": "eval",
     "ReleaseModel": "release",
     "ReleaseConfig": "release",

@@ -9,6 +9,7 @@ and loading for sampling go through :func:`save_checkpoint` and :func:`read_chec
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pickle
@@ -22,6 +23,7 @@ from ..constants import BLOCK_SIZE, OFFSET_SIZE, VOCAB_SIZE
 from ..errors import named
 from ..units import write_bytes_atomic
 from .config import model_config
+from .kinds import expect_model
 from .model import BOS, EOS, NUM_IDS, PAD, MeshTransformer
 from .release import ReleaseConfig, ReleaseModel
 from .release_io import check_state_dict, load_release, read_release, release_config
@@ -81,12 +83,15 @@ def save_atomic(obj, path: Path) -> None:
             torch.save(obj, sink)
         os.replace(tmp, path)
     except BaseException as exc:
-        tmp.unlink(missing_ok=True)  # a full disk leaves no half checkpoint behind
-        if isinstance(exc, OSError):
-            raise named(exc, path) from exc
-        if sink is not None and sink.error is not None:
-            raise named(sink.error, path) from exc
-        raise
+        with contextlib.suppress(OSError):  # a read-only disk: there is no tmp to remove
+            tmp.unlink(missing_ok=True)  # a full disk leaves no half checkpoint behind
+        cause = exc if isinstance(exc, OSError) else getattr(sink, "error", None)
+        if cause is None:
+            raise
+        if cause.errno is None:
+            raise named(cause, path) from exc
+        # the file asked for, not its temporary name
+        raise OSError(cause.errno, cause.strerror or str(cause), str(path)) from exc
 
 
 class CheckpointError(ValueError):
@@ -113,7 +118,8 @@ def _load(path: Path, device="cpu"):
         ) from None
 
 
-def _rng_state() -> dict:
+def rng_state() -> dict:
+    """The torch RNG state (CPU, and CUDA where present), as a checkpoint stores it."""
     state = {"torch": torch.get_rng_state()}
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state()
@@ -129,11 +135,12 @@ def save_checkpoint(
     meta: dict,
     rank: int = 0,
     world: int = 1,
+    rng: dict | None = None,
 ) -> Path:
     """Write ``step``'s checkpoint; call it on every rank.
 
     Rank 0 writes the weights, ``state`` with the optimizer's state added, then ``meta`` (with
-    ``step`` and the vocabulary added) last; every rank writes its RNG state. Returns the
+    ``step`` and the vocabulary added) last; every rank writes its RNG state (``rng``, else the current one). Returns the
     weights' path.
     """
     out = Path(run_dir)
@@ -145,7 +152,7 @@ def save_checkpoint(
         )
     if world > 1:
         dist.barrier()  # the folder exists before other ranks write
-    save_atomic(_rng_state(), out / f"rng_{step:06d}_{rank}.pt")
+    save_atomic(rng or rng_state(), out / f"rng_{step:06d}_{rank}.pt")
     if world > 1:
         dist.barrier()
     if rank == 0:
@@ -216,6 +223,7 @@ def load_checkpoint(run_dir, step: int | None = None, device="cpu") -> tuple[tor
     """The model and meta of a run's checkpoint (the latest when ``step`` is None), for sampling
     or evaluation; a release file (``bpt-8-16-500m.pt``, or an export) loads through
     :func:`~bptdata.train.release_io.load_release`. Raises as :func:`read_checkpoint`."""
+    expect_model(run_dir, "loading a model")
     if Path(run_dir).is_file():
         model = load_release(run_dir, device)
         return model, {"step": None, "model": model.config.to_dict(), "file": str(run_dir)}
@@ -229,6 +237,7 @@ def read_init(path, mcfg):
     """The config and weights a run starts from with ``--init``: a bptdata run's latest
     checkpoint (its model config), or a release file (the sizes off its tensors, the rest of
     ``mcfg``, which must be of the release kind). Returns ``(config, state_dict)``."""
+    expect_model(path, "--init")
     want = "release" if isinstance(mcfg, ReleaseConfig) else "bptdata"
     if Path(path).is_file():
         if want != "release":

@@ -1,9 +1,10 @@
 """The training data stream: batches of (start + tokens, tokens + EOS, points) from a training
 dataset's shards.
 
-:class:`TokenStream` is an ``IterableDataset``. Work units (row groups, or single rows when
-there are fewer row groups than readers) go to DDP ranks and loader workers round-robin, so no
-two readers see the same row. It shuffles units per epoch and rows through a buffer, draws
+:class:`TokenStream` is an ``IterableDataset``. Work units (the rows of a row group that the split uses, or single
+rows when there are fewer such groups than readers) go to DDP ranks and loader workers
+round-robin, so no two readers see the same row and every reader has rows when there are as many
+rows as readers. It shuffles units per epoch and rows through a buffer, draws
 ``num_points`` of the stored points per sample, optionally augments (per-axis scale,
 re-quantize, re-tokenize) and batches by a token budget. Every random choice about a sample is
 seeded by (seed, epoch, uid), so a resumed run sees the same batches as an uninterrupted one.
@@ -124,13 +125,13 @@ def describe_counts(counts: dict) -> str:
     return "\n".join(lines)
 
 
-def _read_rows(shard: Path, group: int, start: int, stop: int, columns: list[str]) -> list[dict]:
-    """Rows ``[start, stop)`` of one row group as dicts of numpy arrays."""
+def _read_rows(shard: Path, group: int, rows: tuple[int, ...], columns: list[str]) -> list[dict]:
+    """Rows ``rows`` (indices within the group) of one row group as dicts of numpy arrays."""
     try:
         table = pq.ParquetFile(shard).read_row_group(group, columns=columns)
     except pa.ArrowException as exc:
         raise damaged(shard, exc) from None
-    return rows_of(table.slice(start, stop - start))
+    return rows_of(table.take(list(rows)))
 
 
 class TokenStream(IterableDataset):
@@ -140,21 +141,21 @@ class TokenStream(IterableDataset):
     ----------
     data_dir : path
         A finished training dataset (``bptdata tokenize``).
+    model : ModelConfig or ReleaseConfig
+        Its ``block_size`` (the longest sequence incl. BOS and EOS; longer rows are skipped) and
+        ``num_points`` (points drawn without replacement from each row's stored points).
+    train : TrainConfig
+        ``val_fraction`` (rows whose uid hashes below it are "val"), ``batch_tokens`` and
+        ``max_batch`` (a batch closes before its padded size, rows x longest, would pass
+        ``batch_tokens`` or its rows ``max_batch``), ``seed``; on the train split also
+        ``shuffle``, ``shuffle_buffer``, ``augment`` and ``scale_low``/``scale_high``.
     split : {"train", "val"}
-        Rows whose uid hashes below ``val_fraction`` are "val", the rest "train".
-    max_len : int
-        Longest sequence incl. BOS and EOS (the model's block_size); longer rows are skipped.
-    num_points : int
-        Points drawn (without replacement) from each row's stored points.
-    batch_tokens, max_batch : int
-        A batch closes before its padded size (rows x longest) would pass ``batch_tokens`` or
-        its rows ``max_batch``.
     rank, world : int
         This DDP rank and the number of ranks.
     skip : int
         Batches of this rank's stream to skip (a resumed run skips those it trained on).
-    repeat : bool
-        Loop over epochs forever (training) or stop after one pass (validation).
+    repeat : bool, optional
+        Loop over epochs forever, or stop after one pass; by default the train split repeats.
     verify : bool
         Check every shard against the manifest's sha256 first (once per file and process).
 
@@ -168,21 +169,13 @@ class TokenStream(IterableDataset):
     def __init__(
         self,
         data_dir,
+        model,
+        train,
         split: str = "train",
-        val_fraction: float = 0.0,
-        max_len: int = 10000,
-        num_points: int = 4096,
-        batch_tokens: int = 4096,
-        max_batch: int = 32,
-        shuffle: bool = True,
-        shuffle_buffer: int = 256,
-        augment: bool = False,
-        scale_range: tuple[float, float] = (0.95, 1.05),
-        seed: int = 0,
         rank: int = 0,
         world: int = 1,
         skip: int = 0,
-        repeat: bool = True,
+        repeat: bool | None = None,
         verify: bool = True,
     ):
         super().__init__()
@@ -191,64 +184,81 @@ class TokenStream(IterableDataset):
         self.data_dir = Path(data_dir)
         manifest = verify_dataset(data_dir) if verify else load_manifest(data_dir)
         self.shards = [self.data_dir / s["path"] for s in manifest["shards"]]
-        self.groups = []  # (shard index, row group, rows)
-        for si, shard in enumerate(self.shards):
-            try:
-                md = pq.ParquetFile(shard).metadata
-            except pa.ArrowException as exc:
-                raise damaged(shard, exc, manifest) from None
-            for g in range(md.num_row_groups):
-                self.groups.append((si, g, md.row_group(g).num_rows))
-        self.split, self.val_fraction = split, val_fraction
-        self.max_len, self.num_points = max_len, num_points
-        self.batch_tokens, self.max_batch = batch_tokens, max_batch
-        self.shuffle, self.shuffle_buffer = shuffle, shuffle_buffer
-        self.augment, self.scale_range = augment, scale_range
-        self.seed, self.rank, self.world, self.skip, self.repeat = seed, rank, world, skip, repeat
+        self.split, self.cfg = split, train
+        self.max_len, self.num_points = model.block_size, model.num_points
+        on_train = split == "train"
+        self.shuffle = train.shuffle and on_train
+        self.augment = train.augment and on_train
+        self.rank, self.world, self.skip = rank, world, skip
+        self.repeat = on_train if repeat is None else repeat
+        self.groups = self._usable_rows(manifest)
         self.columns = ["uid", "tokens", "points", "normals"]
-        if augment:
+        if self.augment:
             self.columns += ["vertices", "faces"]
 
-    def units(self, readers: int) -> list[tuple[int, int, int, int]]:
-        """Work units (shard, row group, start, stop): row groups, or rows if too few groups."""
+    def _usable_rows(self, manifest: dict) -> list[tuple[int, int, tuple[int, ...]]]:
+        """(shard, row group, indices of its rows of this split that fit the context), for
+        the groups that have any: read off the ``uid`` and ``num_tokens`` columns."""
+        out = []
+        for si, shard in enumerate(self.shards):
+            try:
+                pf = pq.ParquetFile(shard)
+                for g in range(pf.metadata.num_row_groups):
+                    t = pf.read_row_group(g, columns=["uid", "num_tokens"])
+                    uids, lens = t.column("uid").to_pylist(), t.column("num_tokens").to_pylist()
+                    rows = tuple(
+                        i
+                        for i, (uid, n) in enumerate(zip(uids, lens))
+                        if is_val(uid, self.cfg.val_fraction) == (self.split == "val")
+                        and n + 2 <= self.max_len
+                    )
+                    if rows:
+                        out.append((si, g, rows))
+            except pa.ArrowException as exc:
+                raise damaged(shard, exc, manifest) from None
+        return out
+
+    @property
+    def num_rows(self) -> int:
+        """Rows of the split that fit the context: at most this many readers get rows."""
+        return sum(len(rows) for _, _, rows in self.groups)
+
+    def units(self, readers: int) -> list[tuple[int, int, tuple[int, ...]]]:
+        """Work units (shard, row group, rows): row groups, or single rows if too few groups,
+        so that every reader gets rows whenever there are at least ``readers`` rows."""
         if len(self.groups) >= readers:
-            return [(si, g, 0, n) for si, g, n in self.groups]
-        return [(si, g, r, r + 1) for si, g, n in self.groups for r in range(n)]
+            return self.groups
+        return [(si, g, (r,)) for si, g, rows in self.groups for r in rows]
 
     def _samples(self, reader: int, readers: int) -> Iterator[tuple[int, dict]]:
         """(epoch, row) of this reader's rows of the split, forever (or one epoch)."""
         units = self.units(readers)
+        mine = len(units[reader::readers])
+        if self.repeat and not mine:
+            raise DatasetError(
+                f"{self.data_dir}: {self.num_rows} {self.split} rows that fit the context "
+                f"({self.max_len - 2} tokens) for {readers} readers; use fewer ranks or loader "
+                "workers (--workers), more data, or tokenize with a matching --max-len"
+            )
         epoch = 0
         while True:
             order = list(range(len(units)))
             if self.shuffle:
-                np.random.default_rng([self.seed, epoch, 0x5EED]).shuffle(order)
-            found = 0
+                np.random.default_rng([self.cfg.seed, epoch, 0x5EED]).shuffle(order)
             for k in order[reader::readers]:
-                si, g, start, stop = units[k]
-                for row in _read_rows(self.shards[si], g, start, stop, self.columns):
-                    if is_val(row["uid"], self.val_fraction) != (self.split == "val"):
-                        continue
-                    if len(row["tokens"]) + 2 > self.max_len:
-                        continue  # does not fit the context (with BOS and EOS)
-                    found += 1
+                si, g, rows = units[k]
+                for row in _read_rows(self.shards[si], g, rows, self.columns):
                     yield epoch, row
             if not self.repeat:
                 return
-            if not found:
-                raise DatasetError(
-                    f"{self.data_dir}: reader {reader} of {readers} got no {self.split} rows "
-                    f"that fit the context ({self.max_len - 2} tokens); use fewer ranks or "
-                    "loader workers, more data, or tokenize with a matching --max-len"
-                )
             epoch += 1
 
     def _prepare(self, epoch: int, row: dict) -> dict:
         """Sequence and points of one row, augmented when asked (seeded by seed, epoch, uid)."""
-        rng = np.random.default_rng([self.seed, epoch, uid_seed(row["uid"])])
+        rng = np.random.default_rng([self.cfg.seed, epoch, uid_seed(row["uid"])])
         tokens, points, normals = row["tokens"], row["points"], row["normals"]
         if self.augment:
-            scale = rng.uniform(self.scale_range[0], self.scale_range[1], size=3)
+            scale = rng.uniform(self.cfg.scale_low, self.cfg.scale_high, size=3)
             t, p, n = augment_scale(row["vertices"], row["faces"], points, normals, scale)
             if len(t) + 2 <= self.max_len:  # else keep the stored stream
                 tokens, points, normals = t, p, n
@@ -262,14 +272,15 @@ class TokenStream(IterableDataset):
         self, samples: Iterator[tuple[int, dict]], reader: int
     ) -> Iterator[tuple[int, dict]]:
         """(epoch, row) through a shuffle buffer."""
-        rng = np.random.default_rng([self.seed, reader, 0xB0F])
+        rng = np.random.default_rng([self.cfg.seed, reader, 0xB0F])
+        size = self.cfg.shuffle_buffer
         buf: list[tuple[int, dict]] = []
         for item in samples:
-            if not self.shuffle or self.shuffle_buffer <= 1:
+            if not self.shuffle or size <= 1:
                 yield item
                 continue
             buf.append(item)
-            if len(buf) >= self.shuffle_buffer:
+            if len(buf) >= size:
                 i = int(rng.integers(len(buf)))
                 buf[i], buf[-1] = buf[-1], buf[i]
                 yield buf.pop()
@@ -284,8 +295,8 @@ class TokenStream(IterableDataset):
         for item in samples:
             n = len(item[1]["tokens"]) + 1
             if batch and (
-                (len(batch) + 1) * max(longest, n) > self.batch_tokens
-                or len(batch) >= self.max_batch
+                (len(batch) + 1) * max(longest, n) > self.cfg.batch_tokens
+                or len(batch) >= self.cfg.max_batch
             ):
                 yield batch
                 batch, longest = [], 0

@@ -10,6 +10,7 @@ import torch
 from ..config_table import from_table
 from ..errors import named
 from .checkpoint import read_checkpoint, save_atomic
+from .kinds import expect_model
 from .model import EOS
 from .release import NUM_LOGITS, PAD_CODE, ReleaseConfig, ReleaseModel
 from .release_io import check_state_dict
@@ -61,6 +62,7 @@ def export_release(run_dir, out, step: int | None = None, dtype: torch.dtype | N
     OSError
         When the file cannot be written (named; no temporary file is left).
     """
+    expect_model(run_dir, "export")
     ck = read_checkpoint(run_dir, step)
     if ck.meta["model"].get("kind") != "release":
         raise ValueError(

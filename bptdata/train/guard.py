@@ -1,8 +1,8 @@
 """Checks a training run makes before it builds or writes anything, and its stop signals.
 
 The device asked for, the memory the model needs on it, the run folder (a fresh run never
-mixes into another's), the log a resume continues, and Ctrl-C / SIGTERM, which end a run at a
-step boundary with a checkpoint instead of losing the steps since the last one.
+mixes into another's), the log a resume continues, and Ctrl-C / SIGTERM, which end a run within
+the step they arrive in, with a checkpoint of the last complete step.
 """
 
 from __future__ import annotations
@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import signal
 import threading
+from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -18,7 +20,7 @@ import torch.distributed as dist
 from ..units import write_bytes_atomic
 from .checkpoint import build_model
 from .config import TrainConfig
-from .model import NUM_IDS, ModelConfig
+from .model import NUM_IDS
 
 
 class TrainInterrupted(KeyboardInterrupt):
@@ -86,7 +88,7 @@ def pick_device(device: str | None, local_rank: int = 0) -> torch.device:
     return dev
 
 
-def estimate_memory(mcfg: ModelConfig, tcfg: TrainConfig, bf16: bool) -> tuple[int, int]:
+def estimate_memory(mcfg, tcfg: TrainConfig, bf16: bool) -> tuple[int, int]:
     """(parameters, bytes a training step needs): a rough upper figure, to refuse a model that
     cannot fit before anything is allocated.
 
@@ -125,45 +127,88 @@ def _device_memory(dev: torch.device) -> int | None:
 CPU_PARAMS_WARN = 20_000_000
 
 
-def check_memory(mcfg: ModelConfig, tcfg: TrainConfig, dev: torch.device, bf16: bool, say,
-                 available: int | None = None) -> int:  # fmt: skip
-    """Refuse a run whose model cannot fit the GPU's memory, with the figure; on the CPU warn
-    (a big model there grows to tens of GB and takes minutes a step). Returns the estimate."""
+def fitting_settings(mcfg, tcfg: TrainConfig, bf16: bool, have: int) -> str:
+    """The settings under which the estimate of :func:`estimate_memory` fits ``have`` bytes:
+    a lower ``batch_tokens``, gradient checkpointing, else a smaller config."""
+    _, fixed = estimate_memory(mcfg, replace(tcfg, batch_tokens=0), bf16)
+    _, need = estimate_memory(mcfg, tcfg, bf16)
+    per_token = (need - fixed) / tcfg.batch_tokens
+    ways = []
+    fit = int((0.9 * have - fixed) / per_token) // 256 * 256
+    if fit >= 256:
+        ways.append(f"[train] batch_tokens = {fit} (a batch then holds rows up to that length)")
+    if not mcfg.grad_checkpoint:
+        _, ckpt = estimate_memory(replace(mcfg, grad_checkpoint=True), tcfg, bf16)
+        if ckpt < have:
+            ways.append(f"[model] grad_checkpoint = true (about {ckpt / 2**30:.1f} GiB)")
+    ways.append("a smaller config (--config tiny)" if not ways else "a smaller config")
+    return "; or ".join(ways)
+
+
+def check_memory(
+    mcfg,
+    tcfg: TrainConfig,
+    dev: torch.device,
+    bf16: bool,
+    say,
+    available: int | None = None,
+    force: bool = False,
+) -> int:
+    """Refuse a run whose estimate (:func:`estimate_memory`) exceeds the device's memory (the
+    GPU's, or the RAM available on the CPU) before anything is allocated, naming the figure and
+    the settings that would fit; with ``force`` only warn. Warn of a big model on the CPU
+    (minutes a step). Returns the estimate in bytes."""
     params, need = estimate_memory(mcfg, tcfg, bf16)
     have = _device_memory(dev) if available is None else available
     figure = f"{params / 1e6:.1f}M parameters, about {need / 2**30:.1f} GiB a step"
-    if dev.type == "cuda" and have is not None and need > have:
-        raise ValueError(
-            f"the model needs {figure}; {dev} has {have / 2**30:.1f} GiB: lower "
-            "[train] batch_tokens, set [model] grad_checkpoint = true, or pick a smaller config"
+    if have is not None and need > have:
+        what = f"the model needs {figure}; {dev} has {have / 2**30:.1f} GiB"
+        if not force:
+            fit = fitting_settings(mcfg, tcfg, bf16, have)
+            raise ValueError(f"{what}: set {fit}; or --force to try anyway")
+        say(f"WARNING: {what}; trying anyway (--force): the run may be killed")
+    elif dev.type == "cpu" and params > CPU_PARAMS_WARN:
+        say(
+            f"WARNING: {figure} on the CPU: steps take minutes; train on a GPU or use --config tiny"
         )
-    if dev.type == "cpu":
-        if have is not None and need > have:
-            say(
-                f"WARNING: the model needs {figure}, more than the {have / 2**30:.1f} GiB of "
-                "memory available: this run will likely be killed; train on a GPU or use "
-                "--config tiny"
-            )
-        elif params > CPU_PARAMS_WARN:
-            say(
-                f"WARNING: {figure} on the CPU: steps take minutes; train on a GPU or use "
-                "--config tiny"
-            )
     return need
 
 
-class StopSignals:
-    """Within the ``with`` block, SIGINT and SIGTERM ask the run to stop at the end of the
-    step (a second one stops it at once); ``agreed`` tells every rank together."""
+class StepAbandoned(Exception):
+    """The first Ctrl-C or SIGTERM arrived inside a step: the step's work is dropped."""
 
-    def __init__(self):
+
+class StopSignals:
+    """Within the ``with`` block, SIGINT and SIGTERM ask the run to stop: inside the part of a
+    step marked :meth:`abandonable` (fetch, forward, backward) at once, by raising
+    :class:`StepAbandoned`; elsewhere at the end of the step. A second signal raises
+    :class:`TrainInterrupted` at once. ``agreed`` tells every rank together.
+
+    Under DDP nothing is abandoned (a rank leaving a collective would hang the others).
+    """
+
+    def __init__(self, world: int = 1):
         self.signum: int | None = None
         self._previous: dict = {}
+        self._in_step = False
+        self._can_abandon = world == 1
 
     def _handle(self, signum, frame):
         if self.signum is not None:
-            raise TrainInterrupted(signum)  # a second Ctrl-C: no waiting for the step
+            raise TrainInterrupted(signum)  # a second Ctrl-C: no waiting for anything
         self.signum = signum
+        if self._in_step:
+            self._in_step = False
+            raise StepAbandoned(signum)
+
+    @contextmanager
+    def abandonable(self):
+        """A part of a step that a stop signal may cut short (no state changes in it)."""
+        self._in_step = self._can_abandon and self.signum is None
+        try:
+            yield
+        finally:
+            self._in_step = False
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():

@@ -5,7 +5,7 @@ Kept in one readable file in the manner of nanoGPT. The point encoder is a small
 self-attention layers over the latents); its output goes through a linear projection and a
 LayerNorm (paper, section 4) and every decoder block cross-attends to it. Attention is torch's
 ``scaled_dot_product_attention`` (flash attention on GPU). Generation uses a :class:`KVCache`;
-the sampling loop with its grammar mask lives in :mod:`bptdata.train.sampler`.
+the sampling loop with its grammar mask lives in :mod:`bptdata.train.decoding`.
 
 Sequences are ``[BOS, t_1, ..., t_n, EOS]`` with BPT ids ``t_i < 5120``, ``EOS = 5120``,
 ``BOS = 5121`` and ``PAD = 5122``; padding goes on the right, so no attention mask is needed.
@@ -360,7 +360,7 @@ class MeshTransformer(nn.Module):
 
     @property
     def max_codes(self) -> int:
-        """Longest stream :func:`~bptdata.train.sampler.generate` may produce, EOS included."""
+        """Longest stream :func:`~bptdata.train.decoding.generate` may produce, EOS included."""
         return self.config.block_size - 1
 
     @torch.no_grad()

@@ -11,7 +11,7 @@ queries cross-attend once, then self-attention blocks; latent 0 and latents 1.. 
 separately to the context width. Codes are padded with -1; EOS is 5120; there is no BOS.
 
 Generation shares :class:`~bptdata.train.model.KVCache` and the loop of
-:func:`bptdata.train.sampler.generate`: :meth:`ReleaseModel.encode_points` once, then
+:func:`bptdata.train.decoding.generate`: :meth:`ReleaseModel.encode_points` once, then
 :meth:`ReleaseModel.step`; the cross-attention keys and values are computed on the first step and
 kept in the cache.
 """
@@ -117,8 +117,9 @@ class QKNormAttention(nn.Module):
     context with ``mem`` learned key/value slots prepended.
     """
 
-    def __init__(self, dim: int, heads: int, dim_head: int, ctx_dim: int | None = None,
-                 mem: int = 0):  # fmt: skip
+    def __init__(
+        self, dim: int, heads: int, dim_head: int, ctx_dim: int | None = None, mem: int = 0
+    ):
         super().__init__()
         inner = heads * dim_head
         self.heads, self.cross = heads, ctx_dim is not None
@@ -229,7 +230,7 @@ class ReleaseModel(nn.Module):
 
     @property
     def max_codes(self) -> int:
-        """Longest stream :func:`~bptdata.train.sampler.generate` may produce, EOS included."""
+        """Longest stream :func:`~bptdata.train.decoding.generate` may produce, EOS included."""
         return self.config.max_seq_len
 
     def num_params(self) -> int:
@@ -281,8 +282,16 @@ class ReleaseModel(nn.Module):
             cache.pos += x.shape[1]
         return self.to_logits(self.decoder.final_norm(x))
 
-    def forward(self, points, codes=None, return_loss: bool = False, reduction: str = "mean",
-                authors_pad: bool = True, idx=None, targets=None):  # fmt: skip
+    def forward(
+        self,
+        points,
+        codes=None,
+        return_loss: bool = False,
+        reduction: str = "mean",
+        authors_pad: bool = True,
+        idx=None,
+        targets=None,
+    ):
         """Logits (B, n + 1, 5121) of codes (B, n) int64 padded with -1; or the training loss.
 
         bptdata's trainer calls it with its own batch instead (keywords ``idx``, ``points``,

@@ -99,8 +99,11 @@ def check_state_dict(model: torch.nn.Module, sd: dict, where: str) -> None:
     want = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     missing = sorted(set(want) - set(sd))
     extra = sorted(set(sd) - set(want))
-    shapes = [f"{k} {tuple(sd[k].shape)} != {want[k]}" for k in want if k in sd and
-              tuple(sd[k].shape) != want[k]]  # fmt: skip
+    shapes = [
+        f"{k} {tuple(sd[k].shape)} != {want[k]}"
+        for k in want
+        if k in sd and tuple(sd[k].shape) != want[k]
+    ]
     problems = []
     for label, items in (("missing", missing), ("unexpected", extra), ("wrong shape", shapes)):
         if items:

@@ -11,9 +11,9 @@ import pytest
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)  # CI's 2 shared cores: two torch threads contend
 
+from bptdata.train.decoding import generate  # noqa: E402
 from bptdata.train.release import ReleaseConfig, ReleaseModel  # noqa: E402
 from bptdata.train.release_io import ReleaseFileError, load_release, read_release  # noqa: E402
-from bptdata.train.sampler import generate  # noqa: E402
 
 from ..conftest import SHARED  # noqa: E402
 

@@ -16,15 +16,17 @@ from click.testing import CliRunner  # noqa: E402
 from bptdata.cli import main  # noqa: E402
 from bptdata.codec import MalformedTokens, decode  # noqa: E402
 from bptdata.train.checkpoint import load_checkpoint  # noqa: E402
+from bptdata.train.decoding import generate  # noqa: E402
 from bptdata.train.export import export_release  # noqa: E402
 from bptdata.train.loop import train  # noqa: E402
 from bptdata.train.release_io import load_release  # noqa: E402
-from bptdata.train.sampler import generate, sample  # noqa: E402
+from bptdata.train.sampler import sample  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # train_helpers
 import train_helpers as th  # noqa: E402
 
 from .test_release import RELEASE, need_release  # noqa: E402
+from .toy_release import toy_release_file  # noqa: E402
 
 th.one_torch_thread()
 small_meshes, tiny_config, write_meshes = th.small_meshes, th.tiny_config, th.write_meshes
@@ -136,8 +138,10 @@ def test_export_refuses_a_bptdata_run(data, tmp_path):
     train(data, tmp_path / "run", tiny_config(max_steps=1), log=lambda s: None)
     with pytest.raises(ValueError, match="bptdata-architecture run"):
         export_release(tmp_path / "run", tmp_path / "x.pt")
+    release_file = toy_release_file(tmp_path / "toy.pt")  # no ../shared needed
     with pytest.raises(ValueError, match="--config release"):
-        train(data, tmp_path / "r2", tiny_config(max_steps=1), init=RELEASE / "small.pt")
-    more = train(data, tmp_path / "r3", tiny_config(max_steps=1), init=tmp_path / "run",
-                 log=lambda s: None)  # fmt: skip
+        train(data, tmp_path / "r2", tiny_config(max_steps=1), init=release_file)
+    more = train(
+        data, tmp_path / "r3", tiny_config(max_steps=1), init=tmp_path / "run", log=lambda s: None
+    )
     assert more["step"] == 1

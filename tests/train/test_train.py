@@ -22,7 +22,7 @@ from bptdata.train.checkpoint import load_checkpoint  # noqa: E402
 from bptdata.train.config import TrainConfig  # noqa: E402
 from bptdata.train.data import TokenStream, augment_scale, is_val  # noqa: E402
 from bptdata.train.loop import lr_at, train  # noqa: E402
-from bptdata.train.model import BOS, EOS, IGNORE, PAD  # noqa: E402
+from bptdata.train.model import BOS, EOS, IGNORE, PAD, ModelConfig  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # train_helpers
 from train_helpers import (  # noqa: E402
@@ -42,12 +42,28 @@ def data(tmp_path_factory):
     return make_train_dataset(out, small_meshes(), num_points=300, shards=2, row_group_size=2)
 
 
+def stream(
+    data,
+    split="train",
+    block_size=10000,
+    num_points=16,
+    rank=0,
+    world=1,
+    skip=0,
+    repeat=None,
+    **train,
+):
+    """A TokenStream of the train settings ``train`` (TrainConfig's defaults else)."""
+    model = ModelConfig(block_size=block_size, num_points=num_points)
+    return TokenStream(data, model, TrainConfig(**train), split, rank, world, skip, repeat)
+
+
 def _uids(batches):
     return [u for b in batches for u in b["uids"]]
 
 
 def test_batches_layout(data):
-    ds = TokenStream(data, num_points=100, batch_tokens=200, shuffle=False, repeat=False)
+    ds = stream(data, num_points=100, batch_tokens=200, shuffle=False, repeat=False)
     rows = {r["uid"]: r for r in iter_records(data, columns=["uid", "tokens"])}
     n = 0
     for b in ds:
@@ -70,7 +86,7 @@ def test_batches_layout(data):
 def test_readers_split_without_overlap(data, world, workers):
     seen = []
     for rank in range(world):
-        ds = TokenStream(data, num_points=16, rank=rank, world=world, repeat=False)
+        ds = stream(data, rank=rank, world=world, repeat=False)
         loader = DataLoader(ds, batch_size=None, num_workers=workers)
         seen.append(_uids(loader))
     flat = [u for s in seen for u in s]
@@ -84,21 +100,19 @@ def test_val_split_by_uid(data):
     val = {u for u in uids if is_val(u, frac)}
     assert 0 < len(val) < len(uids)
     assert all(is_val(u, frac) for u in val)  # stable
-    tr = _uids(TokenStream(data, "train", frac, num_points=8, repeat=False))
-    va = _uids(TokenStream(data, "val", frac, num_points=8, repeat=False))
+    tr = _uids(stream(data, "train", val_fraction=frac, repeat=False))
+    va = _uids(stream(data, "val", val_fraction=frac))
     assert set(va) == val and set(tr) == set(uids) - val
     assert not is_val(uids[0], 0.0)
 
 
 def test_skip_resumes_the_same_stream(data):
-    def stream(skip):
-        ds = TokenStream(
-            data, num_points=16, batch_tokens=150, shuffle_buffer=4, augment=True, skip=skip, seed=3
-        )
+    def batches(skip):
+        ds = stream(data, batch_tokens=150, shuffle_buffer=4, augment=True, skip=skip, seed=3)
         it = iter(DataLoader(ds, batch_size=None, num_workers=2))
         return [next(it) for _ in range(9 - skip)]
 
-    full, tail = stream(0), stream(4)
+    full, tail = batches(0), batches(4)
     assert [b["uids"] for b in full[4:]] == [b["uids"] for b in tail]
     for a, b in zip(full[4:], tail):
         assert torch.equal(a["idx"], b["idx"]) and torch.equal(a["points"], b["points"])
@@ -197,8 +211,8 @@ def test_resume_refuses_other_train_settings(data, tmp_path):
 
 def test_rows_too_long_for_the_context_fail_instead_of_spinning(data):
     # every row is longer than 8 tokens: the reader must say so, not cycle epochs forever
-    ds = TokenStream(data, num_points=16, batch_tokens=150, max_len=8, shuffle=False)
-    with pytest.raises(Exception, match="no train rows that fit the context"):
+    ds = stream(data, batch_tokens=150, block_size=8, shuffle=False)
+    with pytest.raises(Exception, match="0 train rows that fit the context"):
         next(iter(ds))
 
 
