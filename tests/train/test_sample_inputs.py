@@ -300,3 +300,15 @@ def test_wrong_kinds_are_named(run, meshes, tmp_path):
 
         assert re.search(match.replace("(", r"\(").replace(")", r"\)"), r.output), r.output
         assert "Traceback" not in r.output and "pickle" not in r.output
+
+
+def test_what_a_path_is(run, meshes, tmp_path):
+    from bptdata.train.kinds import tokenize_input_error, what_is
+
+    data = run.parent / "data"
+    assert what_is(run) == "a run folder" and what_is(data) == "a training dataset"
+    assert what_is(next(data.rglob("*.parquet"))) == "a Parquet shard"
+    assert what_is(meshes[0]) == "a mesh file (.obj)" and what_is(tmp_path / "x") == "missing"
+    assert "a training dataset (tokenized already)" in tokenize_input_error(data)
+    assert f"bptdata train {data} --out RUN" in tokenize_input_error(data)
+    assert tokenize_input_error(tmp_path) is None
