@@ -17,7 +17,7 @@ from .release_io import check_state_dict
 
 
 def authors_config(cfg: ReleaseConfig) -> dict:
-    """``config`` of an exported file, with the authors' names (as in ``small.pt``)."""
+    """``config`` of an exported file, with the names the authors' files use."""
     return {
         "dim": cfg.dim,
         "attn_depth": cfg.depth,

@@ -13,6 +13,7 @@ import json
 import os
 from pathlib import Path
 
+from ..dataset import DatasetError, load_manifest
 from ..ingest.config import MESH_EXTENSIONS
 
 #: files that mark a folder as a training run (as guard.RUN_MARKERS)
@@ -23,8 +24,6 @@ _CHECKPOINTS = (".pt", ".pth", ".ckpt", ".bin")
 
 def _manifest_kind(folder: Path) -> str | None:
     """The ``kind`` of a dataset folder's manifest (``meshes``, ``train``), else None."""
-    from ..dataset import DatasetError, load_manifest
-
     try:
         return str(load_manifest(folder).get("kind", "unknown"))
     except (DatasetError, OSError, ValueError):
