@@ -73,7 +73,7 @@ def expect_model(path: str | os.PathLike, command: str) -> None:
         "a Parquet shard": f"it is part of the dataset {Path(path).parent}",
         "a folder of samples": f"evaluate it: bptdata eval {path}",
     }.get(kind)
-    if takes is None and kind.startswith(("a mesh", "a point cloud")):
+    if takes is None and kind.startswith(("a mesh file", "a point cloud")):
         takes = f"sample it: bptdata sample RUN --input {path} --out DIR"
     takes = takes or "give a run folder"
     raise ValueError(
@@ -90,7 +90,7 @@ def expect_training_data(path: str | os.PathLike) -> None:
             f"{path}: a run folder, not a training dataset; continue it with "
             f"bptdata train DATA --out {path} --resume"
         )
-    if kind in ("a Parquet shard",) or kind.startswith(("a mesh", "a point cloud")):
+    if kind == "a Parquet shard" or kind.startswith(("a mesh file", "a point cloud")):
         raise ValueError(f"{path}: {kind}, not a training dataset (bptdata tokenize writes one)")
 
 
