@@ -99,7 +99,6 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 #: release_encoder goes back only under TYPE_CHECKING, which is no import.)
 KNOWN_PENDING = [
     {"bptdata.metrics", "bptdata.quality", "bptdata.quality_model"},
-    {"bptdata.train.checkpoint", "bptdata.train.release_io"},
 ]
 
 

@@ -342,6 +342,12 @@ class TokenizeStage(Stage):
                 "folder (one inside the meshes dataset is fine)"
             )
         src = verify_dataset(meshes_dir)  # a damaged input named now, with "re-run ingest"
+        if src.get("kind") == "train":
+            raise TokenizeError(
+                f"{meshes_dir}: a training dataset (tokenized already), not a meshes dataset; "
+                "tokenize takes what bptdata ingest writes; train on this one: bptdata train "
+                f"{meshes_dir} --out RUN"
+            )
         self.sha = manifest_sha256(meshes_dir)
         self.shards = [
             InputShard(str(meshes_dir / s["path"]), int(s["rows"])) for s in src["shards"]

@@ -19,12 +19,12 @@ _EXPORTS = {
     "MeshTransformer": "model",
     "ModelConfig": "model",
     "sample": "sampler",
-    "generate": "sampler",
+    "generate": "decoding",
     "evaluate": "eval",
     "ReleaseModel": "release",
     "ReleaseConfig": "release",
     "load_release": "release_io",
-    "export_release": "release_io",
+    "export_release": "export",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -9,6 +9,7 @@ and loading for sampling go through :func:`save_checkpoint` and :func:`read_chec
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pickle
@@ -21,7 +22,11 @@ import torch.distributed as dist
 from ..constants import BLOCK_SIZE, OFFSET_SIZE, VOCAB_SIZE
 from ..dataset.write import write_bytes_atomic
 from ..errors import named
-from .model import BOS, EOS, NUM_IDS, PAD, MeshTransformer, ModelConfig
+from .config import model_config
+from .kinds import expect_model
+from .model import BOS, EOS, NUM_IDS, PAD, MeshTransformer
+from .release import ReleaseConfig, ReleaseModel
+from .release_io import check_state_dict, load_release, read_release, release_config
 
 
 def vocab_meta() -> dict:
@@ -66,7 +71,10 @@ class _Sink:
         self.fh.flush()
 
 
-def _save(obj, path: Path) -> None:
+def save_atomic(obj, path: Path) -> None:
+    """``torch.save`` of ``obj`` to ``path`` through a temporary name and a rename; a failed
+    write (a full or read-only disk) removes the temporary file and raises an OSError naming
+    ``path``."""
     tmp = path.with_name(path.name + ".tmp")
     sink = None
     try:
@@ -75,12 +83,15 @@ def _save(obj, path: Path) -> None:
             torch.save(obj, sink)
         os.replace(tmp, path)
     except BaseException as exc:
-        tmp.unlink(missing_ok=True)  # a full disk leaves no half checkpoint behind
-        if isinstance(exc, OSError):
-            raise named(exc, path) from exc
-        if sink is not None and sink.error is not None:
-            raise named(sink.error, path) from exc
-        raise
+        with contextlib.suppress(OSError):  # a read-only disk: there is no tmp to remove
+            tmp.unlink(missing_ok=True)  # a full disk leaves no half checkpoint behind
+        cause = exc if isinstance(exc, OSError) else getattr(sink, "error", None)
+        if cause is None:
+            raise
+        if cause.errno is None:
+            raise named(cause, path) from exc
+        # the file asked for, not its temporary name
+        raise OSError(cause.errno, cause.strerror or str(cause), str(path)) from exc
 
 
 class CheckpointError(ValueError):
@@ -107,7 +118,8 @@ def _load(path: Path, device="cpu"):
         ) from None
 
 
-def _rng_state() -> dict:
+def rng_state() -> dict:
+    """The torch RNG state (CPU, and CUDA where present), as a checkpoint stores it."""
     state = {"torch": torch.get_rng_state()}
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state()
@@ -123,23 +135,24 @@ def save_checkpoint(
     meta: dict,
     rank: int = 0,
     world: int = 1,
+    rng: dict | None = None,
 ) -> Path:
     """Write ``step``'s checkpoint; call it on every rank.
 
     Rank 0 writes the weights, ``state`` with the optimizer's state added, then ``meta`` (with
-    ``step`` and the vocabulary added) last; every rank writes its RNG state. Returns the
+    ``step`` and the vocabulary added) last; every rank writes its RNG state (``rng``, else the current one). Returns the
     weights' path.
     """
     out = Path(run_dir)
     if rank == 0:
-        _save(model.state_dict(), out / f"model_{step:06d}.pt")
-        _save(
+        save_atomic(model.state_dict(), out / f"model_{step:06d}.pt")
+        save_atomic(
             {**state, "optimizer": optimizer.state_dict(), "step": step},
             out / f"state_{step:06d}.pt",
         )
     if world > 1:
         dist.barrier()  # the folder exists before other ranks write
-    _save(_rng_state(), out / f"rng_{step:06d}_{rank}.pt")
+    save_atomic(rng or rng_state(), out / f"rng_{step:06d}_{rank}.pt")
     if world > 1:
         dist.barrier()
     if rank == 0:
@@ -201,11 +214,8 @@ def read_checkpoint(run_dir, step: int | None = None, device="cpu", rank: int | 
 
 def build_model(cfg) -> torch.nn.Module:
     """An untrained model of a config (or its dict): bptdata's, or the release architecture."""
-    from .release import ReleaseConfig, ReleaseModel
-
     if isinstance(cfg, dict):
-        kind = ReleaseConfig if cfg.get("kind") == "release" else ModelConfig
-        cfg = kind.from_dict(cfg)
+        cfg = model_config(cfg, "checkpoint")
     return ReleaseModel(cfg) if isinstance(cfg, ReleaseConfig) else MeshTransformer(cfg)
 
 
@@ -213,9 +223,8 @@ def load_checkpoint(run_dir, step: int | None = None, device="cpu") -> tuple[tor
     """The model and meta of a run's checkpoint (the latest when ``step`` is None), for sampling
     or evaluation; a release file (``bpt-8-16-500m.pt``, or an export) loads through
     :func:`~bptdata.train.release_io.load_release`. Raises as :func:`read_checkpoint`."""
+    expect_model(run_dir, "loading a model")
     if Path(run_dir).is_file():
-        from .release_io import load_release
-
         model = load_release(run_dir, device)
         return model, {"step": None, "model": model.config.to_dict(), "file": str(run_dir)}
     ck = read_checkpoint(run_dir, step, device)
@@ -228,12 +237,9 @@ def read_init(path, mcfg):
     """The config and weights a run starts from with ``--init``: a bptdata run's latest
     checkpoint (its model config), or a release file (the sizes off its tensors, the rest of
     ``mcfg``, which must be of the release kind). Returns ``(config, state_dict)``."""
-    from .release import ReleaseConfig
-
+    expect_model(path, "--init")
     want = "release" if isinstance(mcfg, ReleaseConfig) else "bptdata"
     if Path(path).is_file():
-        from .release_io import check_state_dict, read_release, release_config
-
         if want != "release":
             raise ValueError(f"--init {path}: a release file; fine-tune it with --config release")
         sd, file_cfg = read_release(path)
@@ -246,4 +252,4 @@ def read_init(path, mcfg):
     have = ck.meta["model"].get("kind", "bptdata")
     if have != want:
         raise ValueError(f"--init {path}: a {have}-architecture run, the config is {want}")
-    return type(mcfg).from_dict(ck.meta["model"]), ck.weights
+    return model_config(ck.meta["model"], str(path)), ck.weights
