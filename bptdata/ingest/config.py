@@ -33,18 +33,25 @@ def preset_dir() -> Path:
         return Path(__file__).resolve().parents[2] / "pipelines"
 
 
-#: file extensions handed to trimesh (lower case; compressed archives included)
+#: file extensions read (lower case; compressed archives included): trimesh's, and FBX, USD and
+#: Blender files through their own packages (bptdata.io.load.NATIVE)
 MESH_EXTENSIONS = (
     "3dxml",
     "3mf",
+    "blend",
     "ctm",
     "dae",
+    "fbx",
     "glb",
     "gltf",
     "obj",
     "off",
     "ply",
     "stl",
+    "usd",
+    "usda",
+    "usdc",
+    "usdz",
     "xaml",
     "zae",
     "zip",

@@ -17,6 +17,7 @@ import numpy as np
 import trimesh
 
 from .archives import load_archive
+from .ply import ply_extra_faces
 from .precheck import precheck
 from .resolvers import SafeResolver
 from .scene import (
@@ -28,6 +29,30 @@ from .scene import (
     missing_package,
     scene_to_arrays,
 )
+
+#: formats read by their own loaders (not trimesh), each returning a RawMesh
+NATIVE = frozenset({"fbx", "usd", "usda", "usdc", "usdz", "blend"})
+
+
+def _load_native(path: str, kind: str, data: bytes | None, resolver, max_faces) -> RawMesh:
+    """An FBX, USD or Blender file through its own package (imported here: an optional
+    extra; ImportError when it is not installed)."""
+    if data is None and kind != "usd":
+        with open(path, "rb") as fh:
+            data = fh.read()
+    if kind == "fbx":
+        from .fbx import load_fbx
+
+        return load_fbx(path, data, max_faces)
+    if kind == "blend":
+        from .blend import load_blend
+
+        return load_blend(path, data, max_faces)
+    from .usd import load_usd
+
+    root = getattr(resolver, "root", None) or os.path.dirname(os.path.realpath(path))
+    return load_usd(path, root, max_faces)
+
 
 __all__ = ["LoadError", "RawMesh", "load_mesh", "load_mesh_safe", "scene_to_arrays"]
 
@@ -72,6 +97,13 @@ def load_mesh(
     start = time.process_time()
     try:
         kind = file_type(path)
+        if kind in NATIVE:
+            raw = _load_native(
+                path, "usd" if kind.startswith("usd") else kind, data, resolver, max_faces
+            )
+            if len(raw.faces) == 0:
+                raise LoadError(path, "no_faces", "the file holds no triangle faces")
+            return raw
         with fresh_ids():
             if kind in ARCHIVES:  # members typed by their names, none dropped silently
                 refused = getattr(resolver, "refused", None)
@@ -81,8 +113,10 @@ def load_mesh(
             else:
                 source = io.BytesIO(data)
                 scene = trimesh.load_scene(source, file_type=kind, resolver=resolver, process=False)
-    except LoadError:
-        raise
+    except LoadError as exc:
+        if exc.path:
+            raise
+        raise LoadError(path, exc.reason, exc.detail, exc.member) from exc.__cause__
     except Exception as exc:  # trimesh raises many types on bad input
         raise LoadError(path, "load_error", f"{type(exc).__name__}: {exc}") from exc
     finally:
@@ -96,9 +130,29 @@ def load_mesh(
         raise
     except Exception as exc:  # trimesh's scene graph on a broken node tree (a cycle, ...)
         raise LoadError(path, "load_error", f"{type(exc).__name__}: {exc}") from exc
+    if len(raw.faces) == 0 and kind == "ply":  # triangle strips, which trimesh skips
+        raw = _ply_strips(path, data, max_faces) or raw
     if len(raw.faces) == 0:
         raise LoadError(path, "no_faces", "the file holds no triangle faces")
     return raw
+
+
+def _ply_strips(path: str, data: bytes | None, max_faces: int | None) -> RawMesh | None:
+    """The triangles of a PLY whose faces trimesh skipped (:func:`ply_extra_faces`), or None."""
+    try:
+        if data is None:
+            with open(path, "rb") as fh:
+                data = fh.read()
+        got = ply_extra_faces(data)
+    except MemoryError:
+        raise
+    except Exception as exc:  # the same parser trimesh ran: it read the file once already
+        raise LoadError(path, "load_error", f"{type(exc).__name__}: {exc}") from exc
+    if got is None:
+        return None
+    if max_faces is not None and len(got[1]) > max_faces:
+        raise LoadError(path, "too_many_faces", f"{len(got[1])} faces > {max_faces}")
+    return RawMesh(*got)
 
 
 def load_mesh_safe(

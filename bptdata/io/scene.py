@@ -77,7 +77,21 @@ class LoadError(Exception):
 
 
 #: the extra that installs what a format needs, by extension (trimesh names the package)
-EXTRAS = {"dae": "collada", "zae": "collada"}
+EXTRAS = {
+    "dae": "collada",
+    "zae": "collada",
+    "fbx": "fbx",
+    "usd": "usd",
+    "usda": "usd",
+    "usdc": "usd",
+    "usdz": "usd",
+    "blend": "blend",
+}
+
+#: install lines that are not a plain extra: bpy 5.0.1, the last release for Python 3.11,
+#: declares numpy<2 (bptdata is built on NumPy 2) and works with it through the buffer
+#: interface bptdata uses, so it goes in without its dependencies
+HINTS = {"blend": "pip install 'bptdata[blend]' && pip install --no-deps bpy==5.0.1"}
 
 
 def missing_package(path: str | os.PathLike, detail: str, member=None) -> LoadError:
@@ -85,7 +99,7 @@ def missing_package(path: str | os.PathLike, detail: str, member=None) -> LoadEr
     re-run retries such files, so the detail says to install it and run again."""
     ext = file_type(member or os.fspath(path))
     extra = EXTRAS.get(ext)
-    how = f"pip install 'bptdata[{extra}]'" if extra else "install it"
+    how = HINTS.get(extra) or (f"pip install 'bptdata[{extra}]'" if extra else "install it")
     detail = f"{detail} ({how}, then run the same command again: it retries these files)"
     return LoadError(path, "missing_package", detail, member)
 
@@ -112,16 +126,27 @@ def scene_to_arrays(scene: trimesh.Scene, max_faces: int | None = None) -> RawMe
         geom = scene.geometry.get(name)
         if isinstance(geom, trimesh.Trimesh):
             instances.append((transform, geom))
+    placed = [(np.asarray(t, dtype=np.float64), g.vertices, g.faces) for t, g in instances]
+    return join_instances(placed, max_faces)
+
+
+def join_instances(instances: list, max_faces: int | None = None) -> RawMesh:
+    """One mesh of ``(transform (4, 4), vertices (V, 3), faces (F, 3))`` instances, each placed
+    by its transform as trimesh places a scene's (a mirroring one reverses the winding).
+
+    The one way every loader (trimesh scenes, FBX, USD, Blender) joins what it read, so that
+    one asset read from any format gets the same arrays. ``max_faces``: counted before any
+    copy (``too_many_faces``, path empty).
+    """
     if max_faces is not None:
-        total = sum(len(geom.faces) for _, geom in instances)
+        total = sum(len(faces) for _, _, faces in instances)
         if total > max_faces:
             raise LoadError("", "too_many_faces", f"the scene places {total} faces > {max_faces}")
     verts, faces = [], []
     offset = 0
-    for transform, geom in instances:
-        v = np.asarray(geom.vertices, dtype=np.float64)
-        f = np.asarray(geom.faces, dtype=np.int64).reshape(-1, 3)
-        matrix = np.asarray(transform, dtype=np.float64)
+    for matrix, v, f in instances:
+        v = np.asarray(v, dtype=np.float64)
+        f = np.asarray(f, dtype=np.int64).reshape(-1, 3)
         if not trimesh.util.allclose(matrix, _IDENTITY4, 1e-8):
             v = transformations.transform_points(v, matrix=matrix)
             rotates = not trimesh.util.allclose(matrix[:3, :3], _IDENTITY3, atol=1e-6)
