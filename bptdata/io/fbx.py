@@ -16,8 +16,8 @@ import numpy as np
 from .polygons import fan_triangles
 from .scene import LoadError, RawMesh, join_instances
 
-#: ufbx errors that say the file is cut short
-_TRUNCATED = ("TruncatedFileError", "TruncatedVertexStreamError")
+#: ufbx errors that say the file is cut short ("empty": cut right after its header)
+_TRUNCATED = ("TruncatedFileError", "TruncatedVertexStreamError", "EmptyFileError")
 
 
 def _matrix(m) -> np.ndarray:

@@ -118,6 +118,13 @@ def load_mesh(
             raise
         raise LoadError(path, exc.reason, exc.detail, exc.member) from exc.__cause__
     except Exception as exc:  # trimesh raises many types on bad input
+        # trimesh's PLY parser fails on list rows of several lengths outside ``face``
+        try:
+            strips = _ply_strips(path, data, max_faces) if kind == "ply" else None
+        except LoadError:  # not strips either: trimesh's error says what is wrong
+            strips = None
+        if strips is not None and len(strips.faces):
+            return strips
         raise LoadError(path, "load_error", f"{type(exc).__name__}: {exc}") from exc
     finally:
         if times is not None:
@@ -146,8 +153,8 @@ def _ply_strips(path: str, data: bytes | None, max_faces: int | None) -> RawMesh
         got = ply_extra_faces(data)
     except MemoryError:
         raise
-    except Exception as exc:  # the same parser trimesh ran: it read the file once already
-        raise LoadError(path, "load_error", f"{type(exc).__name__}: {exc}") from exc
+    except (ValueError, KeyError, IndexError, UnicodeError) as exc:  # not a PLY it reads
+        raise LoadError(path, "load_error", f"PLY: {type(exc).__name__}: {exc}") from exc
     if got is None:
         return None
     if max_faces is not None and len(got[1]) > max_faces:

@@ -6,6 +6,7 @@ centimetres, shared meshes as instanceable references). Used by the round-trip t
 from __future__ import annotations
 
 import os
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -137,3 +138,66 @@ def _mesh(stage, path: str, geom, UsdGeom, Vt) -> None:
     mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(f), 3, dtype=np.int32)))
     mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(f.ravel()))
     mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+
+
+def binary_fbx(
+    vertices: np.ndarray, polygon_index: list[int], count: int | None = None, zlib: bool = False
+) -> bytes:
+    """A binary FBX 7.4 file: one mesh (``polygon_index`` as FBX writes it, the last index of
+    each polygon as ``-1 - i``) placed by one model. ``count``: the element count its
+    vertex array declares (a lie when given); ``zlib``: that array deflated."""
+    import zlib as zl
+
+    def prop(value) -> bytes:
+        if isinstance(value, str):
+            raw = value.encode()
+            return b"S" + struct.pack("<I", len(raw)) + raw
+        if isinstance(value, int):
+            return b"L" + struct.pack("<q", value)
+        code, arr = value  # an array: (code, numpy array)
+        data = arr.tobytes()
+        n = len(arr) if code != "d" or count is None else count
+        if zlib and code == "d":
+            data = zl.compress(data)
+            return code.encode() + struct.pack("<III", n, 1, len(data)) + data
+        return code.encode() + struct.pack("<III", n, 0, len(data)) + data
+
+    def node(name: str, props: list, children: list, at: int) -> bytes:
+        plist = b"".join(prop(p) for p in props)
+        head_len = 13 + len(name)
+        body, pos = b"", at + head_len + len(plist)
+        for child in children:
+            part = child(pos)
+            body += part
+            pos += len(part)
+        if children:
+            body += b"\0" * 13
+        end = at + head_len + len(plist) + len(body)
+        head = struct.pack("<IIIB", end, len(props), len(plist), len(name)) + name.encode()
+        return head + plist + body
+
+    def n(name, props, children=()):
+        return lambda at: node(name, props, list(children), at)
+
+    verts = np.asarray(vertices, dtype="<f8").ravel()
+    index = np.asarray(polygon_index, dtype="<i4")
+    top = [
+        n("FBXHeaderExtension", [], [n("FBXVersion", [7400])]),
+        n(
+            "Objects",
+            [],
+            [
+                n(
+                    "Geometry",
+                    [100, "quad\x00\x01Geometry", "Mesh"],
+                    [n("Vertices", [("d", verts)]), n("PolygonVertexIndex", [("i", index)])],
+                ),
+                n("Model", [200, "a\x00\x01Model", "Mesh"], [n("Version", [232])]),
+            ],
+        ),
+        n("Connections", [], [n("C", ["OO", 100, 200]), n("C", ["OO", 200, 0])]),
+    ]
+    out = b"Kaydara FBX Binary  \x00\x1a\x00" + struct.pack("<I", 7400)
+    for t in top:
+        out += t(len(out))
+    return out + b"\0" * 13 + b"\0" * 160
