@@ -20,6 +20,35 @@ from .scene import LoadError, RawMesh, join_instances
 _TRUNCATED = ("TruncatedFileError", "TruncatedVertexStreamError", "EmptyFileError")
 
 
+#: a rotation entry this close to 0 or to +-1 (relative to its column's scale) is that value
+ROTATION_SNAP = 1e-6
+
+
+def snap_rotation(matrix: np.ndarray) -> np.ndarray:
+    """``matrix`` (4, 4) with the entries of its rotation that lie within
+    :data:`ROTATION_SNAP` of 0 or +-1 (per column, scale divided out) set to them.
+
+    FBX stores node rotations as Euler angles in degrees, written from a float32 rotation, so
+    a writer's quarter turn (its axis conversion above all) reads back as -90.0000025 degrees,
+    a cosine of 4e-8 instead of 0. Far below the quantization step, that still moves vertices
+    that lie on a step's boundary (the centre plane of a symmetric model) to the other side,
+    and one asset saved as GLB and as FBX would tokenize differently. Only FBX is snapped:
+    glTF, USD and Blender store matrices or quaternions that read back as written (and the
+    reference outputs were made without it).
+    """
+    m = np.array(matrix, dtype=np.float64)
+    scale = np.linalg.norm(m[:3, :3], axis=0)
+    if not (scale > 0).all():
+        return m
+    r = m[:3, :3] / scale
+    r = np.where(np.abs(r) < ROTATION_SNAP, 0.0, r)
+    r = np.where(np.abs(np.abs(r) - 1.0) < ROTATION_SNAP, np.sign(r), r)
+    # the scale as written (1, 100), not the norm of a noisy column (0.9999999999999998)
+    scale = np.array([float(f"{x:.12g}") for x in scale])
+    m[:3, :3] = r * scale
+    return m
+
+
 def _matrix(m) -> np.ndarray:
     """A ufbx affine matrix (columns ``c0..c3``) as a (4, 4) array."""
     out = np.eye(4)
@@ -90,7 +119,7 @@ def load_fbx(path: str, data: bytes, max_faces: int | None = None) -> RawMesh:
             index = index[: counts.sum()]
         faces = fan_triangles(counts, index)
         for node in mesh.instances:
-            placed.append((_matrix(node.geometry_to_world), verts, faces))
+            placed.append((snap_rotation(_matrix(node.geometry_to_world)), verts, faces))
     try:
         return join_instances(placed)
     except LoadError as exc:

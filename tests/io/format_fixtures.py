@@ -75,6 +75,20 @@ def blender_export(glbs: list[str], out: str | os.PathLike, dup: bool = False) -
     return out
 
 
+def folder_tokens(folder: str | os.PathLike, out: str | os.PathLike) -> dict[str, list[int]]:
+    """Ingest ``folder`` into ``out/meshes``, tokenize it into ``out/train``: the tokens of
+    each kept row by its source's name without the extension."""
+    from bptdata.dataset import iter_records
+    from bptdata.ingest import ingest
+    from bptdata.tokenize import tokenize_dataset
+
+    out = Path(out)
+    ingest([str(folder)], out / "meshes")
+    tokenize_dataset(out / "meshes", out / "train", max_len=0, num_points=64)
+    rows = iter_records(out / "train")
+    return {os.path.splitext(r["source"])[0]: list(r["tokens"]) for r in rows}
+
+
 def write_usdz(glb: str | os.PathLike, out: str | os.PathLike) -> Path:
     """The scene of ``glb`` (read with trimesh) written as a USDZ with usd-core's writer.
 

@@ -16,7 +16,7 @@ from bptdata.io.polygons import fan_triangles, strip_triangles
 from bptdata.io.scene import missing_package
 
 from ..conftest import CORPUS, need_shared
-from .format_fixtures import binary_fbx, blender_export, have_bpy, write_usdz
+from .format_fixtures import binary_fbx, blender_export, folder_tokens, have_bpy, write_usdz
 
 ufbx = pytest.importorskip("ufbx")
 pxr = pytest.importorskip("pxr")
@@ -182,6 +182,20 @@ def test_fbx7_ascii_z_up_instances_geometric_transform(tmp_path):
     (tmp_path / "cm.fbx").write_text(FBX7 % {"unit": 1})  # centimetres
     v_cm, _ = _faces(tmp_path / "cm.fbx")
     np.testing.assert_allclose(v_cm, want / 100, atol=1e-9)
+
+
+def test_fbx_float32_quarter_turn_reads_as_exact(tmp_path):
+    # a writer's -90 degrees from a float32 rotation: cos = 4e-8, snapped to 0, so vertices on
+    # a quantization step's boundary stay where the GLB has them
+    turned = FBX7.replace(
+        '"A",5,0,0',
+        '"A",5,0,0\n            P: "Lcl Rotation", "Lcl Rotation", "", "A",-90.0000025,0,0',
+    )
+    (tmp_path / "t.fbx").write_text(turned % {"unit": 100})
+    v, _ = _faces(tmp_path / "t.fbx")
+    quad = np.array([[0, 0, 0], [1, 0, 0], [1, 2, 0], [0, 2, 3.0]])
+    a = quad[:, [0, 2, 1]] * [1, 1, -1] + [5, 0, 0]  # -90 about X: (x, y, z) -> (x, z, -y)
+    np.testing.assert_array_equal(v[:4], a[:, [0, 2, 1]] * [1, 1, -1])
 
 
 def test_fbx6_ascii_centimetres_by_default(tmp_path):
@@ -382,16 +396,11 @@ ROUND_TRIP = [
 
 
 def _tokens(folder: Path, out: Path) -> dict[str, list[int]]:
-    from bptdata.dataset import iter_records, read_rejects
-    from bptdata.ingest import ingest
-    from bptdata.tokenize import tokenize_dataset
+    from bptdata.dataset import read_rejects
 
-    ingest([str(folder)], out / "meshes")
+    got = folder_tokens(folder, out)
     assert read_rejects(out / "meshes").num_rows == 0
-    tokenize_dataset(out / "meshes", out / "train", max_len=0, num_points=64)
-    return {
-        os.path.splitext(r["source"])[0]: list(r["tokens"]) for r in iter_records(out / "train")
-    }
+    return got
 
 
 @needs_bpy
