@@ -169,12 +169,14 @@ def load_mesh_safe(
     times: dict | None = None,
     data: bytes | None = None,
     max_bytes: int | None = None,
+    resolver=None,
 ) -> tuple[RawMesh, list]:
     """:func:`load_mesh` with a :class:`SafeResolver`, header prechecks and array checks.
 
     Returns the mesh and the references the resolver refused (the caller decides whether that
     rejects the file). ``check_header=False`` skips :func:`precheck` (run it yourself first).
-    ``times``, ``data`` and ``max_bytes`` as in :func:`load_mesh`.
+    ``times``, ``data`` and ``max_bytes`` as in :func:`load_mesh`. ``resolver``: another
+    resolver with a ``refused`` list (an archive member's :class:`ArchiveResolver`).
 
     Raises
     ------
@@ -187,7 +189,7 @@ def load_mesh_safe(
     path = os.fspath(path)
     if check_header:
         precheck(path, max_faces, data)
-    resolver = SafeResolver(path)
+    resolver = SafeResolver(path) if resolver is None else resolver
     try:
         raw = load_mesh(path, resolver, times, data, max_faces, max_bytes)
     except LoadError as exc:
