@@ -9,7 +9,9 @@ import json
 import os
 import stat
 
+from ..io.members import is_archive, list_members
 from ..io.open import inside
+from ..io.scene import LoadError
 from .config import DiscoverConfig
 
 
@@ -26,7 +28,9 @@ def discover(
     An item is ``[root_index, relative_posix_path, reason, detail]``: ``reason`` is ``""`` for
     a file to load, else why it is rejected without being opened (``unsupported_format``,
     ``not_a_file``, ``symlink_loop``, ``broken_symlink``, ``unsafe_reference``, ``empty_file``,
-    ``too_large_file``, ``bad_filename``). Symlinked folders are not followed. Nothing under a
+    ``too_large_file``, ``bad_filename``; an archive that cannot be listed: ``split_archive``,
+    ``no_faces``, ``load_error``). An archive is a folder: one item per mesh member, its path
+    ``pack.zip/Chair.glb``. Symlinked folders are not followed. Nothing under a
     root is skipped except the folders in ``exclude`` (real paths: the output folder).
     """
     items: list = []
@@ -63,6 +67,14 @@ def discover(
             return add(ri, rel, "empty_file", "zero bytes", st)
         if st.st_size > max_file_bytes:
             return add(ri, rel, "too_large_file", f"{st.st_size} bytes > {max_file_bytes}", st)
+        if is_archive(rel):  # issue 23: an archive is a folder, one item per mesh member
+            try:
+                members = list_members(path, max_file_bytes)
+            except LoadError as exc:
+                return add(ri, rel, exc.reason, exc.detail, st)
+            for member in members:
+                add(ri, f"{rel}/{member}", "", "", st)
+            return None
         add(ri, rel, "", "", st)
 
     def walk(ri, root_real, folder, prefix):

@@ -17,6 +17,7 @@ from contextlib import contextmanager
 import pyarrow as pa
 
 from ..io.load import LoadError, load_mesh_safe, precheck
+from ..io.members import load_member, member_bytes, split_member
 from ..io.open import Refused, inside, read_inside
 from ..metrics import add_quality, measure
 from ..quantize import preprocess
@@ -101,17 +102,31 @@ def process_file(path: str, cfg: Pipeline, root: str | None = None, timer=None):
     ``path``; the caller sets it relative to its root.
     """
     step = timer or StepTimer()
+    inner = split_member(path)  # a mesh file inside an archive (discovery lists them)
     try:
-        with step("load"):
-            data = read_input(path, root, cfg.load.max_file_bytes)
-        with step("precheck"):
-            precheck(path, cfg.load.max_faces, data)
-        with step("hash"):
-            file_sha256 = hashlib.sha256(data).hexdigest()
-        with step("load"):
-            raw, refused = load_mesh_safe(
-                path, cfg.load.max_faces, False, step.t, data, cfg.load.max_file_bytes
-            )
+        if inner is not None:
+            archive, member = inner
+            if root is not None and not inside(os.path.realpath(archive), os.path.realpath(root)):
+                raise LoadError(path, "unsafe_reference", _SINCE["unsafe_reference"])
+            with step("load"):
+                data = member_bytes(archive, member, cfg.load.max_file_bytes)
+            with step("hash"):
+                file_sha256 = hashlib.sha256(data).hexdigest()
+            with step("load"):
+                raw, refused = load_member(
+                    archive, member, cfg.load.max_faces, step.t, data, cfg.load.max_file_bytes
+                )
+        else:
+            with step("load"):
+                data = read_input(path, root, cfg.load.max_file_bytes)
+            with step("precheck"):
+                precheck(path, cfg.load.max_faces, data)
+            with step("hash"):
+                file_sha256 = hashlib.sha256(data).hexdigest()
+            with step("load"):
+                raw, refused = load_mesh_safe(
+                    path, cfg.load.max_faces, False, step.t, data, cfg.load.max_file_bytes
+                )
     except LoadError as exc:
         return Reject(path, "load", exc.reason, exc.detail)
     except MemoryError:

@@ -198,7 +198,7 @@ def test_archive_bomb_refused_before_it_unpacks(tmp_path):
     assert m["counts"]["reasons"] == {"too_large_file": 1}
     (rej,) = read_rejects(tmp_path / "out").to_pylist()
     assert (rej["stage"], rej["detail"]) == (
-        "load",
+        "discover",  # an archive is listed as a folder when discovered (issue 23)
         f"the archive unpacks to at least {len(obj)} bytes > 100000",
     )
 
