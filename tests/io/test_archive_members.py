@@ -124,3 +124,25 @@ def test_split_zip_named_with_missing_part(tmp_path):
     rej = {r["source"]: r for r in read_rejects(tmp_path / "out").to_pylist()}
     assert rej["big.zip"]["reason"] == "split_archive"
     assert "big.z02" in rej["big.zip"]["detail"]
+
+
+def test_fbx_and_usd_members_load_from_the_archive(tmp_path):
+    pytest.importorskip("ufbx")
+    pytest.importorskip("pxr")
+    from .format_fixtures import binary_fbx
+
+    quad = [[0, 0, 0], [1, 0, 0], [1, 2, 0], [0, 2, 3]]
+    usda = (
+        '#usda 1.0\n(\n    metersPerUnit = 1\n)\ndef Mesh "m" {\n'
+        " point3f[] points = [(0,0,0), (1,0,0), (1,2,0), (0,2,3)]\n"
+        " int[] faceVertexCounts = [4]\n int[] faceVertexIndices = [0, 1, 2, 3]\n}\n"
+    )
+    archive = tmp_path / "kit.zip"
+    with zipfile.ZipFile(archive, "w") as z:
+        z.writestr("a/quad.fbx", binary_fbx(quad, [0, 1, 2, -4]))
+        z.writestr("b/quad.usda", usda)
+    assert list_members(archive) == ["a/quad.fbx", "b/quad.usda"]
+    fbx, _ = load_member(str(archive), "a/quad.fbx")
+    usd, _ = load_member(str(archive), "b/quad.usda")
+    assert fbx.faces.tolist() == usd.faces.tolist() == [[0, 1, 2], [0, 2, 3]]
+    assert abs(fbx.vertices * 100 - usd.vertices).max() < 1e-9  # FBX's default: centimetres
