@@ -2,8 +2,8 @@
 
 Corpus GLBs (../shared/corpus/artist) are written again by Blender (GLB, FBX Y-up metres, FBX
 Z-up centimetres, OBJ, .blend; some scenes with a moved and turned linked duplicate: an
-instance) and by usd-core (USDZ, Z up in centimetres, shared meshes as instanceable
-references). Each format's folder is ingested and tokenized; the tokens of every asset are
+instance), by usd-core (USDZ, Z up in centimetres, shared meshes as instanceable
+references) and by trimesh's OBJ exporter at 17 decimals (``obj17``). Each format's folder is ingested and tokenized; the tokens of every asset are
 compared with those of Blender's GLB. Then every file is loaded with
 :func:`bptdata.io.load.load_mesh_safe` (CPU seconds, best of ``--repeat``, formats interleaved
 per asset), and the FBX files also with assimp (``assimp_py``, when installed) to compare the
@@ -29,11 +29,16 @@ sys.path.insert(0, str(ROOT))
 
 from bptdata.io.load import load_mesh_safe  # noqa: E402
 from bptdata.quantize import preprocess  # noqa: E402
-from tests.io.format_fixtures import blender_export, folder_tokens, write_usdz  # noqa: E402
+from tests.io.format_fixtures import (  # noqa: E402
+    blender_export,
+    folder_tokens,
+    write_obj,
+    write_usdz,
+)
 
 CORPUS = ROOT.parent / "shared" / "corpus" / "artist"
 FORMATS = {"glb": "glb", "fbx": "fbx", "fbx_zcm": "fbx", "obj": "obj", "blend": "blend"}
-FORMATS["usdz"] = "usdz"
+FORMATS.update({"obj17": "obj", "usdz": "usdz"})
 
 
 def pick(n: int, max_faces: int) -> list[Path]:
@@ -100,8 +105,10 @@ def main() -> None:
         blender_export([str(p) for p in glbs[args.dup :]], out)
         blender_export([str(p) for p in glbs[: args.dup]], out, dup=True)
         (out / "usdz").mkdir()
+        (out / "obj17").mkdir()
         for g in sorted((out / "glb").glob("*.glb")):
             write_usdz(g, out / "usdz" / (g.stem + ".usdz"))
+            write_obj(g, out / "obj17" / (g.stem + ".obj"))
         print(f"{len(glbs)} assets written in {len(FORMATS)} formats in {time.time() - t0:.0f} s")
         want = folder_tokens(out / "glb", tmp / "ds-glb")
         print(f"glb: {len(want)} rows kept")

@@ -89,6 +89,22 @@ def folder_tokens(folder: str | os.PathLike, out: str | os.PathLike) -> dict[str
     return {os.path.splitext(r["source"])[0]: list(r["tokens"]) for r in rows}
 
 
+def write_obj(glb: str | os.PathLike, out: str | os.PathLike) -> Path:
+    """The scene of ``glb`` flattened and written as OBJ by trimesh's exporter with 17
+    decimals (Blender's OBJ has 6: its rounding alone moves vertices across a quantization
+    boundary)."""
+    import trimesh
+    from trimesh.exchange.obj import export_obj
+
+    from bptdata.io.load import load_mesh
+
+    raw = load_mesh(glb)
+    mesh = trimesh.Trimesh(raw.vertices, raw.faces, process=False)
+    out = Path(out)
+    out.write_text(export_obj(mesh, include_normals=False, include_texture=False, digits=17))
+    return out
+
+
 def write_usdz(glb: str | os.PathLike, out: str | os.PathLike) -> Path:
     """The scene of ``glb`` (read with trimesh) written as a USDZ with usd-core's writer.
 

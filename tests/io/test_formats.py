@@ -353,6 +353,26 @@ def test_fbx_truncated_huge_count_and_garbage(tmp_path):
     assert _reject(tmp_path / "garbage.fbx").reason in ("truncated_file", "load_error")
 
 
+def test_fbx_external_files_are_never_opened(tmp_path):
+    root = tmp_path / "in"
+    root.mkdir()
+    for name in ("tex.png", "cache.mc"):
+        os.mkfifo(tmp_path / name)  # opening one would block: the test would hang
+    texture = """    Texture: 300, "Texture::t", "" {
+        FileName: "%(out)s/tex.png"
+        RelativeFilename: "../tex.png"
+    }
+    Video: 301, "Video::t", "Clip" {
+        Filename: "%(out)s/tex.png"
+        RelativeFilename: "../tex.png"
+    }
+    Geometry: 100,"""
+    text = (FBX7 % {"unit": 100}).replace("    Geometry: 100,", texture % {"out": tmp_path}, 1)
+    (root / "tex.fbx").write_text(text)
+    v, f = _faces(root / "tex.fbx")
+    assert len(f) == 4
+
+
 def test_missing_package_hints():
     assert "bptdata[fbx]" in missing_package("a.fbx", "no ufbx").detail
     assert "bptdata[usd]" in missing_package("a.usdz", "no pxr").detail
