@@ -6,6 +6,7 @@ with the reference preset); the tests read those datasets back from disk.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections import Counter
@@ -17,6 +18,7 @@ import pytest
 from bptdata.dataset import iter_records, load_manifest, read_rejects, sha256_file
 from bptdata.ingest import ingest
 from bptdata.ingest.config import load_pipeline
+from bptdata.io.members import member_bytes, split_member
 from bptdata.schema import MESH_FIELDS, MESHES_SCHEMA
 
 from ..conftest import CORPUS, GOLDEN, corpus_labels, golden_paths, need_shared
@@ -43,6 +45,12 @@ def reference_run(tmp_path_factory):
     return out
 
 
+def _members(path: str, table: dict) -> list[str]:
+    """``path`` itself, or the rows of the members of the archive ``path`` (issue 23: an
+    archive is a folder, ``rock.obj.bz2/rock.obj``), that ``table`` holds."""
+    return [k for k in table if k == path or k.startswith(path + "/")]
+
+
 def _walk_entries(root) -> int:
     """Files, links and folders named like mesh files under ``root`` (what ingest must see)."""
     n = 0
@@ -61,7 +69,7 @@ def test_every_file_accounted_for(corpus_run):
     assert len(kept) == c["kept"] and len(rejects) == c["rejected"]
     assert set(kept).isdisjoint(rejects)
     for path in corpus_labels():
-        assert path in kept or path in rejects, path
+        assert _members(path, kept) or _members(path, rejects), path
     assert sum(Counter(r["reason"] for r in rejects.values()).values()) == c["rejected"]
     assert dict(Counter(r["reason"] for r in rejects.values())) == c["reasons"]
 
@@ -88,7 +96,8 @@ def test_edge_files_kept_or_specific(corpus_run):
     _, _, kept, rejects = corpus_run
     edge = [p for p, k in corpus_labels().items() if k == "edge"]
     for p in edge:
-        assert p in kept or rejects[p]["reason"] not in GENERIC, (p, rejects.get(p))
+        for m in _members(p, kept) or _members(p, rejects):
+            assert m in kept or rejects[m]["reason"] not in GENERIC, (m, rejects.get(m))
 
 
 def test_scan_and_dense_rejected_by_filters(corpus_run):
@@ -154,7 +163,11 @@ def test_rows_are_valid_quantized_meshes(corpus_run):
         assert r["num_vertices"] == len(v) and r["num_faces"] == len(f)
         assert "/" in r["source"] or "." in r["source"]
         assert "\\" not in r["source"] and not os.path.isabs(r["source"])
-        assert r["file_sha256"] == sha256_file(CORPUS / r["source"])
+        inner = split_member(str(CORPUS / r["source"]))  # a member of an archive
+        if inner:
+            assert r["file_sha256"] == hashlib.sha256(member_bytes(*inner)).hexdigest()
+        else:
+            assert r["file_sha256"] == sha256_file(CORPUS / r["source"])
 
 
 def test_reference_preset_equals_golden(reference_run):
