@@ -65,6 +65,14 @@ else
     skipped "Ingest" "the corpus ($CORPUS) is absent"
 fi
 
+if [ -d "$CORPUS/artist" ] && "$PYTHON" -c 'import bpy, ufbx, pxr' 2>/dev/null; then
+    section "Formats" \
+        "24 corpus assets written again as GLB, FBX (Y up in metres; Z up in centimetres), OBJ and .blend by Blender, USDZ (Z up, centimetres) by usd-core and OBJ by trimesh at 17 decimals: how many give the GLB's tokens after ingest and tokenize, and CPU milliseconds to load one file per format (ufbx and, for comparison, assimp for FBX)." \
+        bench/bench_formats.py --assets 24
+else
+    skipped "Formats" "needs the corpus and bpy, ufbx and usd-core (pip install '.[fbx,usd,blend]' and bpy)"
+fi
+
 section "Tokenize" \
     "Meshes/s with 50k points per mesh for N and 2N meshes (the artist corpus repeated, or generated meshes), peak memory of each run in a fresh process, where the time goes, and the error of the float16 point columns." \
     bench/bench_tokenize.py
