@@ -193,7 +193,7 @@ static int get_buf(PyObject *obj, Py_buffer *view, Py_ssize_t itemsize, char kin
 
 /* ---------------------------------------------------------------- preprocess */
 
-/* The reference preprocessing (bptdata.quantize.preprocess, DESIGN.md section 2):
+/* The reference preprocessing (bptdata.quantize.preprocess, the BPT authors' own):
  * normalize, quantize, merge and sort vertices by (block, c, b, a), drop degenerate faces,
  * rotate each face smallest index first, stable-sort faces, optionally drop repeats, drop
  * unreferenced vertices. Fills *out_v (int16, 3 per vertex) and *out_f (int32, 3 per face).

@@ -3,7 +3,8 @@
 Each function is pure and vectorized over a quantized mesh: ``vertices`` (V, 3) integers in
 ``[0, 2**bits)`` and ``faces`` (F, 3) indices, every vertex referenced (what
 :func:`bptdata.quantize.preprocess` returns). :func:`measure` gathers them into one flat dict whose
-keys are :data:`~bptdata.schema.METRIC_FIELDS`, the metric columns of a meshes dataset (DESIGN.md section 5).
+keys are :data:`~bptdata.schema.METRIC_FIELDS`, the metric columns of a meshes dataset
+(docs/dataset-format.md lists them).
 """
 
 from __future__ import annotations
@@ -11,10 +12,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .meshgraph import count_components, unique_edges
 from .quality import measure_quality
 from .quality_model import quality_score
 from .schema import METRIC_FIELDS, METRIC_NAMES  # noqa: F401  (the columns measure() fills)
@@ -29,58 +29,6 @@ except ImportError:  # pragma: no cover - built without a C compiler
 FLAT_TOL = 1e-9
 #: a raw coordinate within this fraction of the grid step of a grid plane is on the lattice
 LATTICE_TOL = 1e-3
-
-
-def unique_edges(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
-    """Undirected edges of ``faces`` and how many faces share each.
-
-    Parameters
-    ----------
-    faces : (F, 3) int
-    num_vertices : int
-
-    Returns
-    -------
-    edges : (E, 2) int64, ``edges[:, 0] < edges[:, 1]``
-    counts : (E,) int64
-    """
-    f = np.asarray(faces).reshape(-1, 3)
-    a = f.reshape(-1)  # corner j of each face and the next one: edges (0, 1), (1, 2), (2, 0)
-    b = f[:, [1, 2, 0]].reshape(-1)
-    key = np.minimum(a, b).astype(np.int64) * num_vertices + np.maximum(a, b)
-    key.sort()  # the unique keys and their run lengths, as np.unique finds them
-    starts = np.flatnonzero(np.concatenate(([True], key[1:] != key[:-1])))
-    ukey = key[starts]
-    counts = np.diff(np.append(starts, len(key)))
-    return np.stack([ukey // num_vertices, ukey % num_vertices], axis=1), counts
-
-
-def count_components(edges: np.ndarray, num_vertices: int) -> int:
-    """Connected parts of the vertex graph given by ``edges`` (E, 2).
-
-    Min-label hooking with pointer jumping, vectorized: each round every root joins the smallest
-    root it shares an edge with, so the number of roots at least halves per round; far cheaper
-    than building a sparse matrix for the small meshes that dominate asset sets.
-    """
-    if num_vertices == 0:
-        return 0
-    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
-    a, b = e[:, 0], e[:, 1]
-    p = np.arange(num_vertices)
-    for _ in range(128):
-        pa, pb = p[a], p[b]
-        diff = pa != pb
-        if not diff.any():
-            return int((p == np.arange(num_vertices)).sum())
-        pa, pb = pa[diff], pb[diff]
-        np.minimum.at(p, np.maximum(pa, pb), np.minimum(pa, pb))
-        while True:  # compress every path to its root
-            pp = p[p]
-            if (pp == p).all():
-                break
-            p = pp
-    graph = coo_matrix((np.ones(len(e), np.int8), (a, b)), shape=(num_vertices, num_vertices))
-    return int(connected_components(graph, directed=False)[0])  # not reached in practice
 
 
 def edge_length_cv(vertices: np.ndarray, edges: np.ndarray) -> float:
@@ -321,6 +269,7 @@ def measure(
     raw_vertices: np.ndarray,
     faces_raw: int,
     collapsed: int,
+    *,
     duplicate_faces: int = 0,
     decimate_fraction: float = 0.1,
     decimate_min_faces: int = 2000,
@@ -331,6 +280,9 @@ def measure(
     quality: bool = True,
 ) -> dict:
     """Every metric of :data:`METRIC_FIELDS` for one quantized mesh.
+
+    The arguments after ``collapsed`` are keyword-only (ingest passes its ``[metrics]``
+    section's values by name).
 
     Parameters
     ----------
@@ -419,5 +371,8 @@ def add_quality(
     """Add bptdata.quality's measures and the ``quality`` score to ``m`` (measure()'s dict)."""
     m.update(measure_quality(vertices, faces, impl))
     nf = len(faces)
-    m["quality"] = quality_score({**m, "num_faces": nf}) if score and nf else math.nan
+    nv = len(vertices)
+    m["quality"] = (
+        quality_score({**m, "num_faces": nf, "num_vertices": nv}) if score and nf else math.nan
+    )
     return m

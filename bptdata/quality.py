@@ -16,6 +16,8 @@ import math
 
 import numpy as np
 
+from .meshgraph import interior_pairs, unique_edges
+from .quality_topology import TOPOLOGY_NAMES, topology_measures
 from .schema import QUALITY_NAMES
 
 try:  # the C fast path (bptdata/_quality.c)
@@ -23,8 +25,10 @@ try:  # the C fast path (bptdata/_quality.c)
 except ImportError:  # pragma: no cover - built without a C compiler
     _quality = None
 
-#: the measures :func:`measure_quality` returns (everything but the score)
+#: the measures :func:`measure_quality` returns (everything but the score); the C fast path
+#: computes those before :data:`TOPOLOGY_NAMES`
 MEASURE_NAMES = QUALITY_NAMES[:-1]
+C_NAMES = [n for n in MEASURE_NAMES if n not in TOPOLOGY_NAMES]
 
 #: dihedral angles (whole degrees) bounding "smooth" bends; above the upper one is a crease
 SMOOTH_LO, CREASE = 2, 40
@@ -61,35 +65,6 @@ def mode_share(cos: np.ndarray) -> float:
 
 def _nan_measures() -> dict:
     return dict.fromkeys(MEASURE_NAMES, math.nan)
-
-
-def interior_pairs(faces: np.ndarray, num_vertices: int):
-    """Face pairs across each edge shared by exactly two faces.
-
-    Returns
-    -------
-    f1, f2 : (P,) int64
-        The two faces of each such edge (f1 holds the smaller half-edge index).
-    j1, j2 : (P,) int64
-        The corner of f1 / f2 where the shared edge starts (edge ``j -> j + 1``).
-    """
-    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    a = f.reshape(-1)
-    b = f[:, [1, 2, 0]].reshape(-1)
-    key = np.minimum(a, b) * num_vertices + np.maximum(a, b)
-    order = np.argsort(key, kind="stable")
-    k = key[order]
-    n = len(k)
-    same = k[1:] == k[:-1]
-    # a pair: k[i] == k[i+1], and neither k[i-1] nor k[i+2] equals it (exactly two faces)
-    start = np.zeros(n, dtype=bool)
-    start[:-1] = same
-    if n > 1:
-        start[1:-1] &= ~same[:-1]
-        start[:-2] &= ~same[1:]
-    i = np.flatnonzero(start)
-    h1, h2 = order[i], order[i + 1]
-    return h1 // 3, h2 // 3, h1 % 3, h2 % 3
 
 
 def _normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -247,8 +222,6 @@ def ring_share(qv: np.ndarray) -> float:
 
 def valence_regular_share(f: np.ndarray, num_vertices: int) -> float:
     """Share of interior vertices with 5, 6 or 7 neighbours (what decimators leave)."""
-    from .metrics import unique_edges
-
     edges, counts = unique_edges(f, max(num_vertices, 1))
     val = np.bincount(edges.reshape(-1), minlength=num_vertices)
     boundary = np.zeros(num_vertices, dtype=bool)
@@ -271,12 +244,14 @@ def measure_quality_numpy(vertices: np.ndarray, faces: np.ndarray) -> dict:
     out["mirror_share"] = mirror_share(vertices)
     out["ring_share"] = ring_share(vertices)
     out["valence_regular_share"] = valence_regular_share(f, len(v))
+    out.update(topology_measures(vertices, faces))
     return out
 
 
 def measure_quality(vertices: np.ndarray, faces: np.ndarray, impl: str = "auto") -> dict:
     """:data:`MEASURE_NAMES` for one quantized mesh; ``impl="auto"`` in C where built (the
-    same values bit for bit), ``"numpy"`` with :func:`measure_quality_numpy`."""
+    same values bit for bit; :data:`TOPOLOGY_NAMES` with numpy either way), ``"numpy"`` with
+    :func:`measure_quality_numpy`."""
     if impl == "auto" and _quality is not None:
         out = _quality.quality(
             np.ascontiguousarray(vertices, dtype=np.int16),
@@ -291,5 +266,6 @@ def measure_quality(vertices: np.ndarray, faces: np.ndarray, impl: str = "auto")
             RING_HALF,
         )
         if out is not None:
+            out.update(topology_measures(vertices, faces))
             return out
     return measure_quality_numpy(vertices, faces)

@@ -1,16 +1,17 @@
-"""The quality score: a quadratic logistic model over bptdata.quality's measures, with numpy.
+"""The quality score: a small random forest over bptdata.quality's measures, evaluated with numpy.
 
-``quality_model.json`` (shipped in the package, about 7 KB) holds, per input of
-:data:`FEATURES`, the value that fills a missing one (the training median) and the
-standardization (mean, std); the weights of each standardized input ``z_i`` (``w1``) and of each
-product ``z_i z_j``, i <= j (``w2``, in ``numpy.triu_indices`` order); and the intercept.
-``scripts/fit_quality.py`` fits them on data it makes from ../shared/corpus (artist files against
-decimated scans, a sculpt, symmetrized scans and remeshes) and validates them there leaving one
-source out. Quadratic logistic rather than trees or a linear model: on that data it kept more
-artist files and rejected more decimations held out (trees learned the sources; a linear model
-cannot see that a symmetric mesh is no modeller's if its bends are smooth). The score is the
-model's probability that a mesh is an artist's: 0..1, higher is more artist-like; the
-``decimated_scan`` filter rejects below ``[filters] min_quality``.
+``quality_model.json`` (shipped in the package) holds the forest's trees as flat node arrays
+(per node: the input it splits on, the threshold, the left and right child, -1 at a leaf, and
+the share of artist-made training weight reaching it) and the calibration ``(a, b)`` that maps
+the forest's vote ``p`` to the score ``sigmoid(a * logit(p) + b)``. ``scripts/fit_quality.py``
+fits it (scikit-learn, there only) on data that scripts/quality_data.py makes from
+../shared/corpus: artist files against scans and sculpts reduced by several tools, and remeshes.
+It validates it holding out one group at a time (an artist pack, or a scan with everything made
+from it), beside a random-forest baseline, and calibrates the score on those held-out folds:
+about nine in ten meshes scored near 0.9 there were artist-made (docs/pipeline.md, "The quality
+score"). A forest rather than the quadratic logistic model of before: held out by group, it
+kept as many artist files and rejected far more reduced scans. The ``decimated_scan`` filter
+rejects below ``[filters] min_quality``.
 """
 
 from __future__ import annotations
@@ -24,19 +25,26 @@ import numpy as np
 
 from .quality import MEASURE_NAMES
 
-#: the model's inputs, in order: bptdata.quality's measures and some of metrics.py's (not the
-#: face count: the decimations' counts are chosen, not seen in the wild)
+#: the model's inputs, in order: bptdata.quality's measures and some of metrics.py's (no
+#: absolute size: the reductions' face counts are chosen, not seen in the wild)
 FEATURES = [
     *MEASURE_NAMES,
     "edge_length_cv",
+    "valence_mean",
     "valence_std",
     "valence6_share",
     "flat_vertex_share",
+    "lattice_share",
     "boundary_edge_share",
     "nonmanifold_edge_share",
     "collapsed_share",
+    "duplicate_share",
     "log_components",
+    "faces_per_vertex",
+    "euler_per_part",
 ]
+#: what a missing input (NaN) becomes, in fitting and scoring alike
+MISSING = -1.0
 #: the shipped model (scripts/fit_quality.py writes it)
 MODEL_PATH = resources.files("bptdata") / "quality_model.json"
 
@@ -44,9 +52,14 @@ MODEL_PATH = resources.files("bptdata") / "quality_model.json"
 def features(m: dict) -> list[float]:
     """The model's inputs :data:`FEATURES` from one mesh's metrics (NaN where not measured)."""
     ne = m.get("num_edges") or 0
+    nf, nv = m.get("num_faces") or 0, m.get("num_vertices") or 0
+    parts = max(m["components"], 1)
     derived = {
         "boundary_edge_share": m["boundary_edges"] / ne if ne else math.nan,
-        "log_components": math.log10(max(m["components"], 1)),
+        "log_components": math.log10(parts),
+        "duplicate_share": m["duplicate_faces"] / m["faces_raw"] if m["faces_raw"] else math.nan,
+        "faces_per_vertex": nf / nv if nv else math.nan,
+        "euler_per_part": (nv - ne + nf) / parts if nv else math.nan,
     }
     out = []
     for name in FEATURES:
@@ -55,38 +68,39 @@ def features(m: dict) -> list[float]:
     return out
 
 
-def standardized(x: np.ndarray, model: dict) -> np.ndarray:
-    """Rows ``x`` (N, len(FEATURES)) standardized: NaN takes the model's ``fill``; z is clipped
-    to +-6 so one extreme value cannot decide alone."""
-    x = np.asarray(x, dtype=np.float64).reshape(-1, len(model["fill"]))
-    x = np.where(np.isnan(x), np.asarray(model["fill"]), x)
-    return np.clip((x - np.asarray(model["mean"])) / np.asarray(model["std"]), -6.0, 6.0)
-
-
-def design(z: np.ndarray) -> np.ndarray:
-    """The model's terms of standardized rows (N, k): z, then z_i z_j for i <= j."""
-    i, j = np.triu_indices(z.shape[1])
-    return np.concatenate([z, z[:, i] * z[:, j]], axis=1)
-
-
-def terms(x: np.ndarray, model: dict) -> np.ndarray:
-    """Each input's share of the logit (N, len(FEATURES)): its own terms, and half of each
-    product with another input."""
-    z = standardized(x, model)
-    k = z.shape[1]
-    i, j = np.triu_indices(k)
-    prod = z[:, i] * z[:, j] * np.asarray(model["w2"])
-    out = z * np.asarray(model["w1"])
-    np.add.at(out.T, i, prod.T / 2)
-    np.add.at(out.T, j, prod.T / 2)
-    return out
+def _walk(x: np.ndarray, model: dict, contrib: bool):
+    """The forest's vote (N,) for rows ``x`` (N, len(FEATURES)), and with ``contrib`` each
+    input's share of it (N, len(FEATURES)): the change of the artist share along each path at
+    the splits on that input, averaged over the trees."""
+    x = np.where(np.isnan(x), MISSING, np.asarray(x, dtype=np.float64).reshape(-1, len(FEATURES)))
+    feat, thr = np.asarray(model["feature"]), np.asarray(model["threshold"])
+    left, right, value = (np.asarray(model[k]) for k in ("left", "right", "value"))
+    roots = np.asarray(model["roots"])
+    n = len(x)
+    node = np.repeat(roots[None, :], n, axis=0)  # (N, T): each row's node in each tree
+    rows = np.arange(n)[:, None]
+    share = np.zeros((n, len(FEATURES))) if contrib else None
+    while True:
+        inner = left[node] >= 0
+        if not inner.any():
+            break
+        f = feat[node]
+        go = np.where(x[rows, np.maximum(f, 0)] <= thr[node], left[node], right[node])
+        nxt = np.where(inner, go, node)
+        if contrib:
+            who = np.broadcast_to(rows, f.shape)[inner]
+            np.add.at(share, (who, f[inner]), (value[nxt] - value[node])[inner])
+        node = nxt
+    vote = value[node].mean(axis=1)
+    return vote, (share / len(roots) if contrib else None)
 
 
 def score_features(x: np.ndarray, model: dict) -> np.ndarray:
-    """Scores (N,) in 0..1 of a feature matrix (N, len(FEATURES))."""
-    w = np.concatenate([model["w1"], model["w2"]])
-    logit = model["bias"] + design(standardized(x, model)) @ w
-    return 1.0 / (1.0 + np.exp(-np.clip(logit, -60.0, 60.0)))
+    """Scores (N,) in 0..1 of a feature matrix (N, len(FEATURES)): the forest's vote,
+    calibrated by the model's ``calibration`` (a, b) as ``sigmoid(a * logit(vote) + b)``."""
+    p = np.clip(_walk(np.asarray(x, dtype=np.float64), model, False)[0], 1e-3, 1 - 1e-3)
+    a, b = model.get("calibration", (1.0, 0.0))
+    return 1.0 / (1.0 + np.exp(-(a * np.log(p / (1 - p)) + b)))
 
 
 @lru_cache(maxsize=1)
@@ -106,6 +120,6 @@ def quality_score(m: dict) -> float:
 def explain(m: dict, top: int = 3, model: dict | None = None) -> str:
     """The inputs that pushed the score down most, with their values (for a reject's detail)."""
     x = np.array(features(m))
-    t = terms(x, model or load_model())[0]
+    t = _walk(x, model or load_model(), True)[1][0]
     order = [i for i in np.argsort(t, kind="stable")[:top] if t[i] < 0]
     return ", ".join(f"{FEATURES[i]}={x[i]:.3g}" for i in order)

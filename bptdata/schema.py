@@ -45,6 +45,12 @@ QUALITY_FIELDS = [
     pa.field("mirror_share", pa.float32()),  # vertices whose mirror image is a vertex (best axis)
     pa.field("ring_share", pa.float32()),  # vertices on a crowded coordinate plane (best axis)
     pa.field("valence_regular_share", pa.float32()),  # interior vertices of valence 5, 6 or 7
+    pa.field("quad_match_share", pa.float32()),  # faces paired across both's longest edge
+    pa.field("quad_regular_share", pa.float32()),  # interior vertices of 4 quad edges
+    pa.field("pole_share", pa.float32()),  # interior vertices of 3 or 5 quad edges
+    pa.field("part_area_cv", pa.float32()),  # face-area std / mean within parts (weighted)
+    pa.field("part_edge_cv", pa.float32()),  # edge-length std / mean within parts (weighted)
+    pa.field("log_closed_parts", pa.float32()),  # log10(1 + parts without a boundary edge)
     pa.field("quality", pa.float32()),  # 0..1, higher is more artist-like (quality_model.json)
 ]
 QUALITY_NAMES = [f.name for f in QUALITY_FIELDS]

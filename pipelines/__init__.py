@@ -1,1 +1,2 @@
-"""The ingest presets (``default.toml``, ``reference.toml``), installed as ``bptdata.pipelines``."""
+"""The ingest presets (``default.toml``, ``strict.toml``, ``reference.toml``), installed as
+``bptdata.pipelines``."""

@@ -121,34 +121,56 @@ def test_c_equals_numpy_on_irregular_input():
         both(v, f)
 
 
+def decimated_blob(faces: int = 800):
+    """A bumpy, stretched, noisy icosphere (a stand-in scan) reduced by quadric decimation."""
+    fs = pytest.importorskip("fast_simplification")
+    s = trimesh.creation.icosphere(subdivisions=5)
+    rng = np.random.default_rng(0)
+    bump = 1 + 0.15 * np.sin(5 * s.vertices[:, [0]]) * np.cos(4 * s.vertices[:, [1]])
+    v = s.vertices * (bump + 0.01 * rng.standard_normal((len(s.vertices), 1)))
+    v[:, 2] *= 1.6
+    dv, df = fs.simplify(v.astype(np.float32), s.faces.astype(np.int32), 1 - faces / len(s.faces))
+    q = preprocess(dv, df)
+    return q.vertices, q.faces
+
+
 def test_model_scores_and_shape():
     model = load_model()
     assert model["features"] == FEATURES
-    assert len(model["fill"]) == len(FEATURES)
-    grid = measure(*quad_grid(), quad_grid()[0].astype(float), 200, 0, 0)
-    sphere = measure(*decimated_sphere(), decimated_sphere()[0].astype(float), 800, 0, 0)
-    assert 0.0 <= sphere["quality"] < 0.5 <= grid["quality"] <= 1.0
-    assert quality_score({**sphere, "num_faces": 800}) == pytest.approx(sphere["quality"])
+    assert len(model["roots"]) > 1 and max(model["feature"]) < len(FEATURES)
+    grid = measure(*quad_grid(), quad_grid()[0].astype(float), 200, 0)
+    v, f = decimated_blob()
+    blob = measure(v, f, v.astype(float), len(f), 0)
+    assert 0.0 <= blob["quality"] < FilterConfig().min_quality < grid["quality"] <= 1.0
+    nv = len(v)
+    assert quality_score({**blob, "num_faces": len(f), "num_vertices": nv}) == pytest.approx(
+        blob["quality"]
+    )
+    sphere = measure(*decimated_sphere(), decimated_sphere()[0].astype(float), 800, 0)
     assert all(math.isfinite(x) or math.isnan(x) for x in features({**sphere, "num_faces": 1}))
 
 
 def test_decimated_scan_filter_reports_what_fired():
-    v, f = decimated_sphere()
+    v, f = decimated_blob()
     m = {
-        **measure(v, f, v.astype(float), len(f), 0, 0),
+        **measure(v, f, v.astype(float), len(f), 0),
         "num_faces": len(f),
         "num_vertices": len(v),
     }
     cfg = FilterConfig(rules=("decimated_scan",))
     reason, detail = apply_filters(m, cfg)
     assert reason == "decimated_scan"
-    assert "quality=" in detail and "min_quality=0.5" in detail and "lowest: " in detail
+    assert (
+        "quality=" in detail
+        and f"min_quality={FilterConfig().min_quality}" in detail
+        and "lowest: " in detail
+    )
     assert apply_filters({**m, "num_faces": 100}, cfg) is None  # under quality_min_faces
 
 
 def test_quality_measured_only_where_needed():
     v, f = quad_grid()
-    m = {**measure(v, f, v.astype(float), len(f), 0, 0, quality=False), "num_faces": len(f)}
+    m = {**measure(v, f, v.astype(float), len(f), 0, quality=False), "num_faces": len(f)}
     assert "quality" not in m
     calls = []
     cfg = FilterConfig(rules=("too_few_faces", "decimated_scan"))
@@ -162,6 +184,6 @@ def test_quality_measured_only_where_needed():
 
     assert apply_filters(m, cfg, add) is None
     assert calls == [1] and 0.0 <= m["quality"] <= 1.0  # measured once, before decimated_scan
-    kept = {**measure(v, f, v.astype(float), len(f), 0, 0, quality=False), "num_faces": len(f)}
+    kept = {**measure(v, f, v.astype(float), len(f), 0, quality=False), "num_faces": len(f)}
     apply_filters(kept, FilterConfig(rules=()), lambda: add_quality(kept, v, f))
     assert kept["quality"] == m["quality"]  # a kept row always carries them

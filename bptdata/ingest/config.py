@@ -112,7 +112,7 @@ class FilterConfig:
     min_decimation_residual: float = 0.0045
     overtessellated_max_edge_cv: float = 0.65
     quality_min_faces: int = 250
-    min_quality: float = 0.5
+    min_quality: float = 0.06
 
 
 @dataclass(frozen=True)

@@ -2,8 +2,8 @@
 
 A rule reads the metrics of :func:`bptdata.metrics.measure` and the thresholds of the pipeline's
 ``[filters]`` section (:class:`bptdata.ingest.config.FilterConfig`); the pipeline file lists which rules
-run, in order, and the first that fires names the reject. DESIGN.md section 5 gives the signals;
-the thresholds of ``pipelines/default.toml`` were calibrated on ../shared/corpus (docs/pipeline.md, "Filters").
+run, in order, and the first that fires names the reject. docs/pipeline.md ("Filters") gives the
+signals and how the thresholds of ``pipelines/default.toml`` were calibrated on ../shared/corpus.
 """
 
 from __future__ import annotations

@@ -134,10 +134,18 @@ def process_file(path: str, cfg: Pipeline, root: str | None = None, timer=None):
     try:
         with step("metrics"):
             m = measure(
-                q.vertices, q.faces, raw.vertices, len(raw.faces), q.collapsed, duplicates,
-                mc.decimate_fraction, mc.decimate_min_faces, mc.topology, mc.decimate_max_edge_cv,
+                q.vertices,
+                q.faces,
+                raw.vertices,
+                len(raw.faces),
+                q.collapsed,
+                duplicate_faces=duplicates,
+                decimate_fraction=mc.decimate_fraction,
+                decimate_min_faces=mc.decimate_min_faces,
+                with_topology=mc.topology,
+                decimate_max_edge_cv=mc.decimate_max_edge_cv,
                 quality=False,
-            )  # fmt: skip
+            )
     except MemoryError:
         return Reject(path, "metrics", "out_of_memory", "over the memory limit while measuring")
     except Exception as exc:  # a native metric library failing on odd input

@@ -16,6 +16,7 @@ from bptdata.metrics import measure
 from bptdata.quantize import preprocess
 
 from ..conftest import CORPUS, corpus_labels, need_shared
+from ..test_quality import decimated_blob
 
 CFG = FilterConfig()  # the default preset's thresholds
 
@@ -31,7 +32,7 @@ def metrics_of(vertices, faces, raw_vertices=None) -> dict:
         vertices if raw_vertices is None else raw_vertices,
         len(faces),
         q.collapsed,
-        dup,
+        duplicate_faces=dup,
     )
     m["num_faces"], m["num_vertices"] = len(q.faces), len(q.vertices)
     return m
@@ -113,13 +114,9 @@ def test_overtessellated():
 
 
 def test_decimated_scan():
-    # a noisy sphere (a stand-in scan) reduced by quadric decimation to 800 faces
-    fs = pytest.importorskip("fast_simplification")
-    s = trimesh.creation.icosphere(subdivisions=5)
-    rng = np.random.default_rng(0)
-    v = s.vertices * (1 + 0.01 * rng.standard_normal((len(s.vertices), 1)))
-    dv, df = fs.simplify(v.astype(np.float32), s.faces.astype(np.int32), 1 - 800 / len(s.faces))
-    m = metrics_of(dv, df)
+    # a bumpy, stretched, noisy sphere (a stand-in scan) reduced by quadric decimation
+    dv, df = decimated_blob(800)
+    m = metrics_of(dv.astype(np.float64), df)
     assert m["quality"] < CFG.min_quality
     assert filters.decimated_scan(m, CFG) == "decimated_scan"
     # a modeller's kit: boxes and cylinders, flat faces, right angles, mirror halves
@@ -164,6 +161,11 @@ def artist_metrics():
 KNOWN_LOSSES = {
     "artist/quaternius/ultimate_space_pack_Spaceship_BarbaraTheBee-transformed.glb",
     "artist/quaternius/ultimate_space_pack_Tree_Blob_2-transformed.glb",
+    "artist/quaternius-more/modular_men__Farmer.glb",
+    "artist/quaternius-more/platformer_game_pack__Bee.glb",
+    "artist/quaternius-more/ultimate_space_pack__Planet_3-transformed.glb",
+    "artist/quaternius-more/ultimate_space_pack__Planet_6-transformed.glb",
+    "artist/quaternius-more/ultimate_space_pack__Planet_10-transformed.glb",
 }
 
 
@@ -172,4 +174,4 @@ def test_rule_quiet_on_clean_artist_meshes(rule, artist_metrics):
     fn, _ = RULES[rule]
     fired = [p for p, m in artist_metrics.items() if p not in KNOWN_LOSSES and fn(m, CFG)]
     assert fired == []
-    assert len(artist_metrics) == 223
+    assert len(artist_metrics) == sum(k == "artist" for k in corpus_labels().values())
