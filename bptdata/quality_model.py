@@ -72,7 +72,9 @@ def _walk(x: np.ndarray, model: dict, contrib: bool):
     """The forest's vote (N,) for rows ``x`` (N, len(FEATURES)), and with ``contrib`` each
     input's share of it (N, len(FEATURES)): the change of the artist share along each path at
     the splits on that input, averaged over the trees."""
-    x = np.where(np.isnan(x), MISSING, np.asarray(x, dtype=np.float64).reshape(-1, len(FEATURES)))
+    x = np.asarray(x, dtype=np.float64).reshape(-1, len(FEATURES))
+    # scikit-learn compares float32 inputs with float64 thresholds: the same here
+    x = np.where(np.isnan(x), MISSING, x).astype(np.float32).astype(np.float64)
     feat, thr = np.asarray(model["feature"]), np.asarray(model["threshold"])
     left, right, value = (np.asarray(model[k]) for k in ("left", "right", "value"))
     roots = np.asarray(model["roots"])

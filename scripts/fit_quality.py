@@ -42,6 +42,8 @@ from bptdata.quality_model import (  # noqa: E402
 TREES, DEPTH, LEAF = 40, 8, 3
 #: the artist rows' share of the total weight (each group an equal part of it)
 ARTIST_WEIGHT = 0.5
+#: a poor group's weight on its corpus files as they are
+CORPUS_SHARE = 0.5
 SEED = 24
 
 
@@ -86,15 +88,22 @@ def vote(x: np.ndarray, model) -> np.ndarray:
 def weights(rows: list[dict]) -> np.ndarray:
     """Each artist group an equal share of ARTIST_WEIGHT (its files equal within it), each
     poor group an equal share of the rest: a big pack or a scan with many reductions does not
-    outweigh the others."""
+    outweigh the others. Within a poor group its corpus files as they are take CORPUS_SHARE
+    (real meshes, not what the script made of them)."""
     y = np.array([r["label"] for r in rows])
     groups = np.array([r["group"] for r in rows])
+    orig = np.array([r["target"] == -1 for r in rows])
     w = np.zeros(len(rows))
     for lab, share in ((1, ARTIST_WEIGHT), (0, 1 - ARTIST_WEIGHT)):
         gs = sorted(set(groups[y == lab]))
         for g in gs:
             m = (groups == g) & (y == lab)
-            w[m] = share / len(gs) / m.sum()
+            part = share / len(gs)
+            if lab == 0 and (m & orig).any() and (m & ~orig).any():
+                w[m & orig] = CORPUS_SHARE * part / (m & orig).sum()
+                w[m & ~orig] = (1 - CORPUS_SHARE) * part / (m & ~orig).sum()
+            else:
+                w[m] = part / m.sum()
     return w * len(rows)
 
 

@@ -1,9 +1,9 @@
 """Ingest pipeline configuration: a preset TOML file resolved into one frozen dataclass.
 
-Presets live in the top-level ``pipelines/`` folder (``default.toml``, ``reference.toml``), which
-the wheel ships as the package ``bptdata.pipelines``; any other TOML file with the same sections
-can be passed by path. Every key has a default here, so a file may set only what it changes; an
-unknown key is an error naming the file and the key.
+Presets live in the top-level ``pipelines/`` folder (``default.toml``, ``strict.toml``,
+``reference.toml``), which the wheel ships as the package ``bptdata.pipelines``; any other TOML
+file with the same sections can be passed by path. Every key has a default here, so a file may
+set only what it changes; an unknown key is an error naming the file and the key.
 
 Example
 -------
@@ -112,7 +112,7 @@ class FilterConfig:
     min_decimation_residual: float = 0.0045
     overtessellated_max_edge_cv: float = 0.65
     quality_min_faces: int = 250
-    min_quality: float = 0.06
+    min_quality: float = 0.16
 
 
 @dataclass(frozen=True)
@@ -148,7 +148,7 @@ _SECTIONS = {
 
 
 def preset_names() -> list[str]:
-    """Names of the shipped presets (``default``, ``reference``)."""
+    """Names of the shipped presets (``default``, ``strict``, ``reference``)."""
     return sorted(p.stem for p in preset_dir().glob("*.toml"))
 
 

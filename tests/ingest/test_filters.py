@@ -166,6 +166,7 @@ KNOWN_LOSSES = {
     "artist/quaternius-more/ultimate_space_pack__Planet_3-transformed.glb",
     "artist/quaternius-more/ultimate_space_pack__Planet_6-transformed.glb",
     "artist/quaternius-more/ultimate_space_pack__Planet_10-transformed.glb",
+    "artist/quaternius-more/real_time_strategy_pack__MountainLarge_Single.glb",  # decimated_scan
 }
 
 
