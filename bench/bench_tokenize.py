@@ -151,7 +151,7 @@ def main():
             r = run_child(src, out, args.points, args.shard_rows, workers)
             assert r["kept"] == n, r
             peak = r["self_mb"] if workers == 1 else max(r["self_mb"], r["workers_mb"])
-            disk = sum(p.stat().st_size for p in out.glob("shard-*.parquet")) / 2**20 / n
+            disk = sum(p.stat().st_size for p in out.glob("data/shard-*.parquet")) / 2**20 / n
             print(
                 f"{n:>7} {workers:>7} {r['seconds']:>8.1f} {n / r['seconds']:>9.1f}"
                 f" {peak:>8.0f} {disk:>16.2f}"
@@ -166,12 +166,11 @@ def main():
         r1, out1 = results[("N", 1)]
         r2, _ = results[("2N", 1)]
         print(f"\npeak memory 2N / N (1 worker): {r2['self_mb'] / r1['self_mb']:.2f}")
-        t2 = r2["timings"]
+        t2 = r2["timings"]["cpu_s"]
         per = 1e3 / (2 * args.meshes)
         print(
-            f"ms per mesh (2N, 1 worker): read {t2['read_s'] * per:.1f}, encode + sample "
-            f"{t2['encode_sample_s'] * per:.1f}, build table + write shard + rest "
-            f"{(r2['seconds'] - t2['read_s'] - t2['encode_sample_s']) * per:.1f}"
+            f"CPU ms per mesh (2N, 1 worker): read {t2['read'] * per:.1f}, encode + sample "
+            f"{t2['encode_sample'] * per:.1f}, build table + write shard {t2['write'] * per:.1f}"
         )
         enc, smp = split_encode_sample(items[: args.meshes], args.points)
         print(f"  in-process, ms per mesh: encode {enc:.1f}, sample {args.points} points {smp:.1f}")

@@ -366,13 +366,21 @@ def measure(
 
 
 def add_quality(
-    m: dict, vertices: np.ndarray, faces: np.ndarray, impl: str = "auto", score: bool = True
+    m: dict,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    impl: str = "auto",
+    score: bool = True,
+    model: str = "",
 ) -> dict:
-    """Add bptdata.quality's measures and the ``quality`` score to ``m`` (measure()'s dict)."""
+    """Add bptdata.quality's measures and the ``quality`` score to ``m`` (measure()'s dict);
+    ``model``: the quality model file (default: the shipped one)."""
     m.update(measure_quality(vertices, faces, impl))
     nf = len(faces)
     nv = len(vertices)
     m["quality"] = (
-        quality_score({**m, "num_faces": nf, "num_vertices": nv}) if score and nf else math.nan
+        quality_score({**m, "num_faces": nf, "num_vertices": nv}, model)
+        if score and nf
+        else math.nan
     )
     return m

@@ -10,7 +10,14 @@ the same folds. The held-out votes calibrate the shipped score (Platt scaling of
 ``quality`` near 0.9 means about nine in ten such meshes were artist-made on the folds.
 Deterministic (seeded).
 
+With ``--decisions DATASET/review.jsonl`` (``bptdata review``'s decisions) the curator's meshes
+join the data (scripts/quality_decisions.py), with ``--decision-share`` of the total weight; the
+tables are printed again with them, and the decided meshes' side of the default cut under the
+shipped model and held out; ``--out FILE`` writes the refitted model where a pipeline TOML names
+it (``[filters] quality_model = "FILE"``).
+
 Usage: python scripts/fit_quality.py [--cache /work/cache-q] [--baseline] [--write]
+       python scripts/fit_quality.py --cache DIR --decisions DATASET/review.jsonl --out model.json
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
 from quality_data import samples  # noqa: E402
+from quality_decisions import decided_rows, decided_table, with_decisions  # noqa: E402
 from quality_tables import report  # noqa: E402
 
 from bptdata.quality_model import (  # noqa: E402
@@ -134,11 +142,11 @@ def platt(s: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     return float(a), float(b)
 
 
-def ours(rows, x, y):
+def ours(rows, x, y, weigh=weights):
     """Held-out logits of the forest."""
 
     def fit_one(train, mask):
-        return forest(x[mask], y[mask], weights(train))
+        return forest(x[mask], y[mask], weigh(train))
 
     return held_out(rows, fit_one, lambda m, held: vote(x[held], m))
 
@@ -152,6 +160,12 @@ def main(argv=None) -> int:
     ap.add_argument("--default", type=float, default=None, help="the default preset's cut")
     ap.add_argument("--strict", type=float, default=None, help="the strict preset's cut")
     ap.add_argument("--cached", action="store_true", help="only the meshes already made")
+    ap.add_argument("--decisions", type=Path, help="a curator's decisions (bptdata review)")
+    ap.add_argument("--dataset", type=Path, help="the dataset decided on [the decisions' folder]")
+    ap.add_argument(
+        "--decision-share", type=float, default=0.25, help="the decided meshes' share of weight"
+    )
+    ap.add_argument("--out", type=Path, help="write the fitted model here (for a pipeline TOML)")
     args = ap.parse_args(argv)
     rows = samples(args.corpus, args.cache, make=not args.cached)
     x = matrix(rows)
@@ -165,8 +179,27 @@ def main(argv=None) -> int:
         from quality_baseline import forest_held_out
 
         base = forest_held_out(rows, args.corpus, args.cache, held_out)
+    if args.decisions:
+        print("\n=== before: the corpus alone ===")
     cuts = report(rows, s, base, args.default, args.strict)
-    final = forest(x, y, weights(rows))
+    weigh = weights
+    if args.decisions:
+        mine = decided_rows(args.decisions, args.dataset or args.decisions.parent)
+        if not mine:
+            print(f"{args.decisions}: no decided mesh could be measured", file=sys.stderr)
+            return 1
+        weigh, n = with_decisions(weights, args.decision_share), len(rows)
+        rows = rows + mine
+        x = matrix(rows)
+        y = np.array([r["label"] for r in rows], dtype=np.float64)
+        print(f"\n=== after: with {len(mine)} decided meshes ({args.decisions}) ===")
+        raw = ours(rows, x, y, weigh)
+        a, b = platt(raw, y)
+        s = 1.0 / (1.0 + np.exp(-np.clip(a * raw + b, -60, 60)))
+        report(rows[:n], s[:n], None, cuts["default"], cuts["strict"])
+        shipped = score_features(x[n:], json.loads(MODEL_PATH.read_text()))
+        decided_table(rows[n:], shipped, s[n:], cuts["default"])
+    final = forest(x, y, weigh(rows))
     model = export(final)
     model["calibration"] = [a, b]
     gap = np.abs(score_features(x, model) - 1 / (1 + np.exp(-(a * vote(x, final) + b))))
@@ -176,6 +209,9 @@ def main(argv=None) -> int:
         model["cuts"] = cuts
         MODEL_PATH.write_text(json.dumps(model, indent=1) + "\n")
         print(f"wrote {MODEL_PATH}")
+    if args.out:
+        args.out.write_text(json.dumps({**model, "fitted_by": "scripts/fit_quality.py"}) + "\n")
+        print(f"wrote {args.out}")
     return 0 if all(math.isfinite(t) for t in model["threshold"]) else 1
 
 

@@ -195,27 +195,39 @@ def tokenize(meshes_dir, out, max_len, num_points, workers, engine, address, sha
     help="Preset name in pipelines/ (default, reference) or a path to a TOML file.",
 )
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Workers.")
+@click.option(
+    "--overrides",
+    type=click.Path(exists=True, dir_okay=False),
+    help="A curator's decisions (bptdata review's DATASET/review.jsonl): rejected files are "
+    "rejected as reviewed_reject, kept ones kept despite a filter; matched by file sha256.",
+)
 @engine_options
-def ingest(sources, out, pipeline, workers, engine, address):
+def ingest(sources, out, pipeline, workers, overrides, engine, address):
     """Walk SOURCES and write a curated, de-duplicated meshes dataset to --out.
 
     \b
-    Every file ends up kept (a Parquet row) or rejected with a reason (rejects.parquet);
+    Every file ends up kept (a Parquet row) or rejected with a reason (rejects/);
     re-running the same command resumes. Prints a summary table of the outcomes.
     Example:
       bptdata ingest assets/ more-assets/ --out data/meshes --workers 4
       bptdata ingest assets/ --out data/meshes-ref --pipeline reference
+      bptdata ingest assets/ --out data/meshes-2 --overrides data/meshes/review.jsonl
     """
     from ..dataset import DatasetError
+    from ..dataset.write import arrow_without_pandas
     from ..ingest.config import PipelineError
     from ..ingest.stage import ingest as run_ingest
     from ..ingest.stage import summary_table
     from ..run.engine import EngineError
-    from ..units import arrow_without_pandas
 
     arrow_without_pandas()  # this process is the command's: no pandas needed
     with resumable("ingest"):
         try:
+            if overrides:  # the file's decisions now: the run applies what it holds at start
+                from ..ingest.config import load_pipeline
+                from ..ingest.overrides import with_overrides
+
+                pipeline = with_overrides(load_pipeline(pipeline), overrides)
             manifest = run_ingest(list(sources), out, pipeline, workers, engine, address)
         except (PipelineError, DatasetError, FileNotFoundError, EngineError) as exc:
             raise click.ClickException(str(exc)) from exc

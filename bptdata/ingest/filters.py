@@ -10,9 +10,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-from ..quality_model import explain
-from .config import FilterConfig
+from ..quality_model import explain, load_model
+
+if TYPE_CHECKING:  # for the annotations only: config imports this module (its rule names)
+    from .config import FilterConfig
 
 
 def _lt(x: float, t: float) -> bool:
@@ -137,7 +140,7 @@ def apply_filters(metrics: dict, cfg: FilterConfig, add_quality=None) -> tuple[s
                 f"{k}={_fmt(metrics[k])} ({th}={_fmt(getattr(cfg, th))})" for k, th in shown
             )
             if name in EXPLAIN:
-                detail += "; lowest: " + EXPLAIN[name](metrics)
+                detail += "; lowest: " + EXPLAIN[name](metrics, model=load_model(cfg.quality_model))
             return reason, detail
     if pending is not None:
         pending()
