@@ -20,6 +20,7 @@ from bptdata.ingest.config import load_pipeline
 from bptdata.schema import MESH_FIELDS, MESHES_SCHEMA
 
 from ..conftest import CORPUS, GOLDEN, corpus_labels, golden_paths, need_shared
+from .test_filters import KNOWN_LOSSES
 
 #: reasons that say nothing specific about the file
 GENERIC = {"load_error", "internal_error", "crashed", "timeout", "metrics_error"}
@@ -110,9 +111,9 @@ def test_artist_kept(corpus_run):
     assert n_kept / len(artist) >= 0.97, Counter(
         rejects[p]["reason"] for p in artist if p in rejects
     )
-    for p in artist:  # what is not kept is a duplicate of a kept mesh or a named filter
+    for p in artist:  # what is not kept is a duplicate of a kept mesh or a known filter loss
         if p in rejects:
-            assert rejects[p]["reason"] in ("duplicate", "overtessellated"), rejects[p]
+            assert rejects[p]["reason"] == "duplicate" or p in KNOWN_LOSSES, rejects[p]
 
 
 def test_duplicates_name_the_kept_source(corpus_run):
