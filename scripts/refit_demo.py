@@ -9,7 +9,7 @@ keeps are written to the dataset's review.jsonl (as ``bptdata review`` writes th
 writes the model, and the collection, with more surfaces never decided on, is ingested again
 with a pipeline TOML that names it.
 
-Usage: python scripts/refit_demo.py --cache CORPUS_CACHE.json [--work DIR]
+Usage: python scripts/refit_demo.py --cache CACHE_DIR [--work DIR]  (scripts/quality_data.py's cache)
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ def outcome(dataset: Path, prefix: str) -> tuple[int, int]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cache", type=Path, required=True, help="fit_quality.py's corpus cache")
+    ap.add_argument("--cache", type=Path, required=True, help="quality_data.py's cache folder")
     ap.add_argument("--work", type=Path, help="work folder [a temporary one]")
     args = ap.parse_args(argv)
     work = args.work or Path(tempfile.mkdtemp(prefix="refit-demo-"))

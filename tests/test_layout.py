@@ -93,15 +93,6 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return found
 
 
-#: KNOWN PENDING, to delete at merge: two cycles that other branches fix, metrics <-> quality
-#: (issue 24: ``unique_edges``, through quality_model) and train/checkpoint <-> release_io
-#: (issue 27). Any other cycle, or one of these grown, fails. (train/release <->
-#: release_encoder goes back only under TYPE_CHECKING, which is no import.)
-KNOWN_PENDING = [
-    {"bptdata.metrics", "bptdata.quality", "bptdata.quality_model"},
-]
-
-
 def test_the_cycle_finder_finds_a_cycle():
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
@@ -124,8 +115,7 @@ def test_no_import_cycle_between_modules():
     graph = import_graph()
     assert "bptdata.ingest.stage" in graph and "bptdata.dataset" in graph["bptdata.tokenize.stage"]
     assert "bptdata.run.ray" in graph["bptdata.run.engine"]  # a lazy import is counted
-    found = [c for c in cycles(graph) if set(c) not in KNOWN_PENDING]
-    assert found == []
+    assert cycles(graph) == []
 
 
 def test_every_import_the_docs_show_works():

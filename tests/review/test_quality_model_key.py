@@ -20,7 +20,7 @@ def test_a_named_model_scores_the_run(reviewed, tmp_path):
     }
     assert big  # artist assets the shipped model keeps
     model = json.loads(MODEL_PATH.read_text())
-    model["bias"] -= 200.0  # every mesh now scores 0
+    model["calibration"] = [1.0, -200.0]  # every mesh now scores 0
     (tmp_path / "harsh.json").write_text(json.dumps(model))
     toml = tmp_path / "harsh.toml"
     toml.write_text('[filters]\nquality_model = "harsh.json"\n')
