@@ -33,14 +33,34 @@ from bptdata.train.model import BOS, EOS
 from bptdata.train.release import ReleaseConfig, ReleaseModel
 
 SIZES = {
-    "small": dict(dim=64, depth=2, heads=4, max_seq_len=160, enc_width=48, enc_heads=4,
-                  enc_latents=16, enc_layers=2, enc_decoder_layers=1, enc_embed_dim=8,
-                  cond_dim=96),
-    "mid": dict(dim=256, depth=4, heads=4, max_seq_len=2048, enc_width=192, enc_heads=4,
-                enc_latents=64, enc_layers=2, enc_decoder_layers=1, enc_embed_dim=8,
-                cond_dim=256),
+    "small": dict(
+        dim=64,
+        depth=2,
+        heads=4,
+        max_seq_len=160,
+        enc_width=48,
+        enc_heads=4,
+        enc_latents=16,
+        enc_layers=2,
+        enc_decoder_layers=1,
+        enc_embed_dim=8,
+        cond_dim=96,
+    ),
+    "mid": dict(
+        dim=256,
+        depth=4,
+        heads=4,
+        max_seq_len=2048,
+        enc_width=192,
+        enc_heads=4,
+        enc_latents=64,
+        enc_layers=2,
+        enc_decoder_layers=1,
+        enc_embed_dim=8,
+        cond_dim=256,
+    ),
     "full": {},
-}  # fmt: skip
+}
 GiB = 2**30
 
 

@@ -116,8 +116,12 @@ def synthesize(out: Path, inputs: Path, rows: int, seed: int = 0) -> None:
             data = obj_bytes(v)
             (inputs / rel).parent.mkdir(parents=True, exist_ok=True)
             (inputs / rel).write_bytes(data)
-            metrics = {"num_faces": 4, "num_vertices": 4, "quality": float(rng.random()),
-                       "file_sha256": hashlib.sha256(data).hexdigest()}  # fmt: skip
+            metrics = {
+                "num_faces": 4,
+                "num_vertices": 4,
+                "quality": float(rng.random()),
+                "file_sha256": hashlib.sha256(data).hexdigest(),
+            }
             rejects.append(Reject(rel, "filter", "decimated_scan", "quality=0.3", metrics))
         table = pa.table(cols, schema=MESHES_SCHEMA)
         write_unit(out, u, UnitResult(table, rejects, {}, discovered=n + REJECTED))
@@ -126,8 +130,12 @@ def synthesize(out: Path, inputs: Path, rows: int, seed: int = 0) -> None:
 
 
 def measure(dataset: Path, all_read: bool) -> dict:
-    out = subprocess.run([sys.executable, "-c", MEASURE, str(dataset), str(int(all_read))],
-                         capture_output=True, text=True, check=True)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", MEASURE, str(dataset), str(int(all_read))],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -151,17 +159,21 @@ def main(argv=None) -> int:
         with open("/proc/loadavg") as fh:
             load = fh.read().split()[0]
         print(f"host: {os.cpu_count()} CPUs, load average {load} at the start")
-        print(f"{'start':7s} {'import':>7s} {'server':>7s} {'1st page':>9s} {'its CPU':>8s} "
-              f"{'shards read':>12s} {'24 thumbs':>10s} {'rejects':>8s} {'all read':>9s} "
-              f"{'page then':>10s}")  # fmt: skip
+        print(
+            f"{'start':7s} {'import':>7s} {'server':>7s} {'1st page':>9s} {'its CPU':>8s} "
+            f"{'shards read':>12s} {'24 thumbs':>10s} {'rejects':>8s} {'all read':>9s} "
+            f"{'page then':>10s}"
+        )
         items = 0
         for name in ("cold", "cached"):  # the second finds the 24 thumbnails made
             r = measure(dataset, all_read=name == "cold")
             items = max(items, r["items"])
             done = f"{r['all_read']:8.2f}s {r['full_page']:9.3f}s" if name == "cold" else ""
-            print(f"{name:7s} {r['import']:6.2f}s {r['start']:6.2f}s {r['first_page']:8.2f}s "
-                  f"{r['cpu']:7.2f}s {r['read_at_first']:5d}/{shards:<6d} {r['thumbs24']:9.2f}s "
-                  f"{r['rejects_in_24']:8d} {done}")  # fmt: skip
+            print(
+                f"{name:7s} {r['import']:6.2f}s {r['start']:6.2f}s {r['first_page']:8.2f}s "
+                f"{r['cpu']:7.2f}s {r['read_at_first']:5d}/{shards:<6d} {r['thumbs24']:9.2f}s "
+                f"{r['rejects_in_24']:8d} {done}"
+            )
         print(f"items: {items}; 1st page: from the process's start (imports included) to")
         print("the first page's JSON; its CPU: that process's CPU seconds by then;")
         print("shards read: how many the page had seen then (the rest are read in the background);")

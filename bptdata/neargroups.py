@@ -170,9 +170,12 @@ def find_groups(
     fits = (np.abs(asp[a] - asp[b]) <= np.log(MAX_STRETCH)).all(axis=1)
     pairs, a, b = pairs[fits], a[fits], b[fits]
     agree = np.concatenate(
-        [(sk[pairs[k : k + 65536, 0]] == sk[pairs[k : k + 65536, 1]]).mean(axis=1)
-         for k in range(0, len(pairs), 65536)] or [np.zeros(0)]
-    )  # fmt: skip
+        [
+            (sk[pairs[k : k + 65536, 0]] == sk[pairs[k : k + 65536, 1]]).mean(axis=1)
+            for k in range(0, len(pairs), 65536)
+        ]
+        or [np.zeros(0)]
+    )
     code = np.unique(
         np.minimum(a, b)[agree >= MIN_AGREEMENT] * len(sks)
         + np.maximum(a, b)[agree >= MIN_AGREEMENT]

@@ -75,11 +75,14 @@ def main(argv=None) -> int:
     log = DecisionLog(meshes / "review.jsonl")
     for i in sorted(wrong, key=lambda i: ix.source[i])[:DECIDED]:
         log.append(ix.sha256[i], ix.source[i], "reject", "a decimated scan")
-    print(f"{len(wrong)} decimated scans of decided/ kept by the shipped model; "
-          f"{min(DECIDED, len(wrong))} reject decisions written to {log.path}")  # fmt: skip
+    print(
+        f"{len(wrong)} decimated scans of decided/ kept by the shipped model; "
+        f"{min(DECIDED, len(wrong))} reject decisions written to {log.path}"
+    )
     model = work / "quality-reviewed.json"
-    rc = fit_quality.main(["--cache", str(args.cache), "--decisions", str(log.path),
-                           "--out", str(model)])  # fmt: skip
+    rc = fit_quality.main(
+        ["--cache", str(args.cache), "--decisions", str(log.path), "--out", str(model)]
+    )
     if rc:
         return rc
     toml = work / "reviewed.toml"
@@ -87,9 +90,11 @@ def main(argv=None) -> int:
     again = work / "meshes-refit"
     ingest([coll], again, load_pipeline(toml))
     print(f"\n{'ingest of the collection':34s} {'shipped model':>22s} {'refitted model':>22s}")
-    for prefix, what in (("decided/", "decided/ (kept, rejected)"),
-                         ("unseen/", "unseen/ (kept, rejected)"),
-                         ("assets/", "assets/ (kept, rejected)")):  # fmt: skip
+    for prefix, what in (
+        ("decided/", "decided/ (kept, rejected)"),
+        ("unseen/", "unseen/ (kept, rejected)"),
+        ("assets/", "assets/ (kept, rejected)"),
+    ):
         print(f"{what:34s} {str(outcome(meshes, prefix)):>22s} {str(outcome(again, prefix)):>22s}")
     return 0
 

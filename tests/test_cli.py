@@ -23,10 +23,22 @@ def test_engine_ray_without_ray_is_a_clear_error(tmp_path):
     src.mkdir()
     trimesh.creation.box().export(src / "box.obj")
     proc = subprocess.run(
-        [sys.executable, "-c", _NO_RAY, "ingest", str(src), "--out", str(tmp_path / "out"),
-         "--engine", "ray"],
-        capture_output=True, text=True, timeout=120, cwd=ROOT,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-c",
+            _NO_RAY,
+            "ingest",
+            str(src),
+            "--out",
+            str(tmp_path / "out"),
+            "--engine",
+            "ray",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
     assert proc.returncode == 1, proc.stderr
     assert "Traceback" not in proc.stderr
     assert "--engine ray needs Ray" in proc.stderr and "bptdata[ray]" in proc.stderr

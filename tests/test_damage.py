@@ -108,11 +108,17 @@ def test_eval_finds_references_through_samples_json_and_a_tree(tmp_path):
     box.export(gen / "crate.obj")
     trimesh.creation.icosahedron().export(gen / "ball.obj")
     samples = [
-        {"input": "elsewhere/crate.obj", "input_path": str(inputs / "crate.obj"),
-         "output": str(gen / "crate.obj")},
-        {"input": "ball.ply", "input_path": str(inputs / "ball.ply"),
-         "output": str(gen / "ball.obj")},
-    ]  # fmt: skip
+        {
+            "input": "elsewhere/crate.obj",
+            "input_path": str(inputs / "crate.obj"),
+            "output": str(gen / "crate.obj"),
+        },
+        {
+            "input": "ball.ply",
+            "input_path": str(inputs / "ball.ply"),
+            "output": str(gen / "ball.obj"),
+        },
+    ]
     (gen / "samples.json").write_text(json.dumps({"samples": samples}))
     res = evaluate(gen, num_points=256)
     assert res["evaluated"] == 2 and res["failed"] == 0

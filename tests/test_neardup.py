@@ -10,9 +10,21 @@ from bptdata.neargroups import band_keys, candidate_pairs, find_groups
 from bptdata.quantize import preprocess
 
 _BOX_F = np.array(
-    [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-     [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]
-)  # fmt: skip
+    [
+        [0, 1, 3],
+        [0, 3, 2],
+        [4, 6, 7],
+        [4, 7, 5],
+        [0, 4, 5],
+        [0, 5, 1],
+        [2, 3, 7],
+        [2, 7, 6],
+        [0, 2, 6],
+        [0, 6, 4],
+        [1, 5, 7],
+        [1, 7, 3],
+    ]
+)
 
 
 def boxes(spec) -> tuple[np.ndarray, np.ndarray]:
@@ -37,8 +49,13 @@ def table():
 
 
 def lamp():
-    return boxes([((0.3, 0, 0.3), (0.7, 0.05, 0.7)), ((0.47, 0, 0.47), (0.53, 1.6, 0.53)),
-                  ((0.2, 1.3, 0.2), (0.8, 1.7, 0.8))])  # fmt: skip
+    return boxes(
+        [
+            ((0.3, 0, 0.3), (0.7, 0.05, 0.7)),
+            ((0.47, 0, 0.47), (0.53, 1.6, 0.53)),
+            ((0.2, 1.3, 0.2), (0.8, 1.7, 0.8)),
+        ]
+    )
 
 
 def stairs():
@@ -227,8 +244,12 @@ def test_ingest_step_names_the_kept_source_and_does_not_depend_on_unit_order():
     rows = signature_rows(recs)
     groups, drops = near_duplicates(rows, roots=2)
     chair_uid = recs[1].uid
-    assert groups == {recs[0].uid: chair_uid, chair_uid: chair_uid,
-                      recs[2].uid: recs[2].uid, recs[3].uid: chair_uid}  # fmt: skip
+    assert groups == {
+        recs[0].uid: chair_uid,
+        chair_uid: chair_uid,
+        recs[2].uid: recs[2].uid,
+        recs[3].uid: chair_uid,
+    }
     assert set(drops) == {recs[0].uid, recs[3].uid}
     assert drops[recs[0].uid].startswith("near-duplicate of a/chair.obj in input 0 (kept)")
     # units in another order (another worker count): the same groups and details

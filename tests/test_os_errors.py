@@ -100,10 +100,16 @@ COMMANDS = {
     "stats": lambda b, out: ("stats", b / "train", "--no-compare", "--report", out / "x"),
     "train": lambda b, out: ("train", b / "train", "--out", out / "x", "--config", b / "cfg.toml"),
     "sample": lambda b, out: (
-        "sample", b / "run", "--input", b / "assets" / "cube.obj", "--out", out / "x",
-        "--max-tokens", 30,
+        "sample",
+        b / "run",
+        "--input",
+        b / "assets" / "cube.obj",
+        "--out",
+        out / "x",
+        "--max-tokens",
+        30,
     ),
-}  # fmt: skip
+}
 
 
 def _one_line(res) -> str:

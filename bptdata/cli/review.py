@@ -7,10 +7,19 @@ import click
 
 @click.command()
 @click.argument("dataset", type=click.Path(exists=True, file_okay=False))
-@click.option("--port", default=8765, show_default=True, type=click.IntRange(0, 65535),
-              help="Port to listen on (0: any free one).")  # fmt: skip
-@click.option("--host", default="127.0.0.1", show_default=True,
-              help="Address to bind; anything but 127.0.0.1 lets other machines try the token.")  # fmt: skip
+@click.option(
+    "--port",
+    default=8765,
+    show_default=True,
+    type=click.IntRange(0, 65535),
+    help="Port to listen on (0: any free one).",
+)
+@click.option(
+    "--host",
+    default="127.0.0.1",
+    show_default=True,
+    help="Address to bind; anything but 127.0.0.1 lets other machines try the token.",
+)
 def review(dataset, port, host):
     """Open a local web page over DATASET (meshes or training) to keep or reject meshes.
 

@@ -131,8 +131,10 @@ class ReviewIndex:
 
     def _add(self, part: dict) -> None:
         """Append items (ids of earlier items stay) and redo the order and the filters' codes."""
-        part["folder"] = [_folder(s, self._roots[r] if r < len(self._roots) else "input")
-                          for s, r in zip(part["source"], part["root"].tolist())]  # fmt: skip
+        part["folder"] = [
+            _folder(s, self._roots[r] if r < len(self._roots) else "input")
+            for s, r in zip(part["source"], part["root"].tolist())
+        ]
         cols = {k: _cat(self._cols[k], v) for k, v in part.items()} if self._cols else part
         order = _order(cols, self.threshold)
         reasons, folders = sorted(set(cols["reason"])), sorted(set(cols["folder"]))
@@ -223,9 +225,21 @@ class ReviewIndex:
         n = 0 if t is None else t.num_rows
         if not n:
             empty = np.zeros(0, np.int64)
-            return {"shard": empty, "row": empty, "source": [], "uid": [], "sha256": [],
-                    "reason": [], "detail": [], "review": [], "root": empty, "faces": empty,
-                    "vertices": empty, "tokens": empty, "quality": np.zeros(0)}  # fmt: skip
+            return {
+                "shard": empty,
+                "row": empty,
+                "source": [],
+                "uid": [],
+                "sha256": [],
+                "reason": [],
+                "detail": [],
+                "review": [],
+                "root": empty,
+                "faces": empty,
+                "vertices": empty,
+                "tokens": empty,
+                "quality": np.zeros(0),
+            }
         m = t.column("metrics").combine_chunks()
         faces = _from_metrics(m, "num_faces", True)
         verts = _from_metrics(m, "num_vertices", True)

@@ -34,8 +34,15 @@ class MeshUnavailable(Exception):
     """An item's mesh cannot be shown (its input file changed or is gone); one line why."""
 
 
-def _load_input(path: str, root: str, sha256: str, max_bytes: int, max_faces: int, bits: int,
-                drop_duplicates: bool):  # fmt: skip
+def _load_input(
+    path: str,
+    root: str,
+    sha256: str,
+    max_bytes: int,
+    max_faces: int,
+    bits: int,
+    drop_duplicates: bool,
+):
     """In a sandbox child: the quantized mesh of an input file, if its bytes are still
     ``sha256`` (else the reason as a string)."""
     from ..ingest.process import read_input
@@ -84,8 +91,9 @@ class MeshStore:
         """
         ix = self.index
         if ix.shard[i] >= 0:
-            t = read_rows(ix.shards[ix.shard[i]], int(ix.row[i]), int(ix.row[i]) + 1,
-                          ["vertices", "faces"])  # fmt: skip
+            t = read_rows(
+                ix.shards[ix.shard[i]], int(ix.row[i]), int(ix.row[i]) + 1, ["vertices", "faces"]
+            )
             cols = columns_of(t)
             return cols["vertices"][0], cols["faces"][0]
         where = ix.input_path(i)

@@ -75,8 +75,9 @@ class ReviewServer(ThreadingHTTPServer):
 
     daemon_threads = True
 
-    def __init__(self, dataset, host: str = "127.0.0.1", port: int = 8765, token=None,
-                 decisions=None):  # fmt: skip
+    def __init__(
+        self, dataset, host: str = "127.0.0.1", port: int = 8765, token=None, decisions=None
+    ):
         self.index = ReviewIndex(dataset, wait=False)  # the shards are read in the background
         self.store = MeshStore(self.index)
         self.log = DecisionLog(decisions or Path(dataset) / DECISIONS_FILE)
@@ -151,8 +152,14 @@ class ReviewServer(ThreadingHTTPServer):
     def _page_json(self, q: dict) -> dict:
         ix = self.index
         reasons = [r for r in q.get("reason", "").split(",") if r]
-        ids = ix.select(reasons, q.get("folder") or None, _num(q.get("min")), _num(q.get("max")),
-                        self.decided, q.get("status", "all"))  # fmt: skip
+        ids = ix.select(
+            reasons,
+            q.get("folder") or None,
+            _num(q.get("min")),
+            _num(q.get("max")),
+            self.decided,
+            q.get("status", "all"),
+        )
         offset = max(0, int(_num(q.get("offset")) or 0))
         limit = min(MAX_PAGE, max(1, int(_num(q.get("limit")) or 60)))
         items = []
@@ -162,14 +169,24 @@ class ReviewServer(ThreadingHTTPServer):
             it["decision"] = {1: "keep", 2: "reject"}.get(int(self.decided[i]), "")
             it["note"] = self.notes.get(i, "")
             items.append(it)
-        return {"total": int(len(ids)), "offset": offset, "items": items,
-                "counts": self.counts(ids), "all": self.counts(), **self.progress()}  # fmt: skip
+        return {
+            "total": int(len(ids)),
+            "offset": offset,
+            "items": items,
+            "counts": self.counts(ids),
+            "all": self.counts(),
+            **self.progress(),
+        }
 
     def progress(self) -> dict:
         """How much of the dataset is read: ``{"complete", "shards_read", "shards", "error"}``."""
         ix = self.index
-        return {"complete": ix.complete, "shards_read": ix.shards_read,
-                "shards": len(ix.shards), "error": self.error}  # fmt: skip
+        return {
+            "complete": ix.complete,
+            "shards_read": ix.shards_read,
+            "shards": len(ix.shards),
+            "error": self.error,
+        }
 
     def meta_json(self) -> dict:
         ix = self.index

@@ -91,8 +91,16 @@ def _plots(stats: dict, img: Path) -> list[tuple[str, str]]:
         if key == "tokens":
             for label, lim in TOKEN_LIMITS.items():
                 ax.axvline(lim, color="#c44", lw=0.8, ls="--")
-                ax.text(lim, ax.get_ylim()[1], label, fontsize=7, color="#c44",
-                        rotation=90, va="top", ha="right")  # fmt: skip
+                ax.text(
+                    lim,
+                    ax.get_ylim()[1],
+                    label,
+                    fontsize=7,
+                    color="#c44",
+                    rotation=90,
+                    va="top",
+                    ha="right",
+                )
         save(fig, f"hist_{key}.png", f"{xlabel} per mesh")
     h = d["ratio"]["hist"]
     fig, ax = plt.subplots(figsize=(5, 3.2))

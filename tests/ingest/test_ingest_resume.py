@@ -259,8 +259,11 @@ def test_the_commit_finds_copies_whatever_order_the_units_ran_in(tmp_path, monke
 
     monkeypatch.setattr(I, "_rewrite_job", rewrite)
     got = {}
-    for name, order, workers in [("late", [1, 2, 3, 0], 1), ("ordered", [0, 1, 2, 3], 1),
-                                 ("two", [3, 2, 1, 0], 2)]:  # fmt: skip
+    for name, order, workers in [
+        ("late", [1, 2, 3, 0], 1),
+        ("ordered", [0, 1, 2, 3], 1),
+        ("two", [3, 2, 1, 0], 2),
+    ]:
         run_in_order(monkeypatch, order)
         rewrites.clear()
         ingest([src], tmp_path / name, pipe, workers=workers)

@@ -115,8 +115,12 @@ def test_other_origins_and_hosts_are_refused(server):
 
 
 def test_bad_decisions_are_refused(server):
-    for body in ({"id": "0", "decision": "keep"}, {"id": 10**9, "decision": "keep"},
-                 {"id": 0, "decision": "delete"}, {"decision": "keep"}):  # fmt: skip
+    for body in (
+        {"id": "0", "decision": "keep"},
+        {"id": 10**9, "decision": "keep"},
+        {"id": 0, "decision": "delete"},
+        {"decision": "keep"},
+    ):
         assert request(server, "POST", "/api/decide", body)[0] == 400, body
     assert not server.log.path.exists()
 

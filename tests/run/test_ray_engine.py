@@ -303,10 +303,26 @@ def test_ray_joins_a_cluster_started_with_ray_start(tmp_path, ray_session):
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     head = subprocess.Popen(
-        [str(ray_bin), "start", "--head", "--block", "--port", str(port), "--num-cpus", "2",
-         "--include-dashboard", "false", "--disable-usage-stats", "--temp-dir", temp],
-        stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
-    )  # fmt: skip
+        [
+            str(ray_bin),
+            "start",
+            "--head",
+            "--block",
+            "--port",
+            str(port),
+            "--num-cpus",
+            "2",
+            "--include-dashboard",
+            "false",
+            "--disable-usage-stats",
+            "--temp-dir",
+            temp,
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env=env,
+        start_new_session=True,
+    )
     try:
         deadline = time.monotonic() + 60
         started = False
@@ -319,8 +335,12 @@ def test_ray_joins_a_cluster_started_with_ray_start(tmp_path, ray_session):
         script.write_text(_SCRIPT.format(root=str(ROOT)))
         proc = subprocess.run(
             [sys.executable, str(script), str(tmp_path / "joined"), address],
-            capture_output=True, text=True, timeout=120, cwd=ROOT, env=env,
-        )  # fmt: skip
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=ROOT,
+            env=env,
+        )
         assert proc.returncode == 0, proc.stderr[-3000:]
         assert folder_bytes(tmp_path / "joined") == folder_bytes(tmp_path / "local")
     finally:

@@ -55,9 +55,18 @@ def test_every_stage_writes_the_same_manifest_keys(tmp_path):
     keys = {json.dumps(sorted(load_manifest(d))) for d in (tmp_path / "sq", tmp_path / "t")}
     assert len(keys) == 1
     assert sorted(load_manifest(tmp_path / "t")) == [
-        "bptdata_version", "columns", "config", "counts", "format", "inputs", "kind",
-        "licences", "rejects", "shards", "stage",
-    ]  # fmt: skip
+        "bptdata_version",
+        "columns",
+        "config",
+        "counts",
+        "format",
+        "inputs",
+        "kind",
+        "licences",
+        "rejects",
+        "shards",
+        "stage",
+    ]
 
 
 def licence_unit(unit: Unit, out: str):

@@ -187,8 +187,9 @@ def test_token_limit_shares(tmp_path):
 def test_train_tokens_that_do_not_match_are_reported(tmp_path):
     v, f = grid_mesh(3, 3)
     wrong = encode(*grid_mesh(3, 3, scale=5))
-    d = write_dataset(tmp_path / "ds", [("a.obj", v, f), ("b.obj", v, f)], "train",
-                      tokens=[encode(v, f), wrong])  # fmt: skip
+    d = write_dataset(
+        tmp_path / "ds", [("a.obj", v, f), ("b.obj", v, f)], "train", tokens=[encode(v, f), wrong]
+    )
     s = compute_stats(d)
     assert s["tokenizers"]["meshes"] == 1 and s["tokenizers"]["errors"] == 1
     assert any("not compared" in w for w in s["warnings"])
@@ -269,8 +270,7 @@ def test_artist_corpus_ratio_equals_golden(tmp_path):
     # ordering the paper's Table 1 shows: BPT < block-only < AMT < vanilla
     assert rows["bpt"]["ratio"] < rows["block"]["ratio"] < rows["amt"]["ratio"] < 1.0
     # a training dataset holding the golden tokens gives the same ratio from its stored tokens
-    t = write_dataset(tmp_path / "train", meshes, "train", unit_rows=100,
-                      tokens=[g[3] for g in gm])  # fmt: skip
+    t = write_dataset(tmp_path / "train", meshes, "train", unit_rows=100, tokens=[g[3] for g in gm])
     st = compute_stats(t, compare=False)
     assert st["ratio"]["total"] == expect
     assert st["totals"] == s["totals"]

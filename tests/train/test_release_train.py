@@ -87,8 +87,17 @@ def test_finetune_loss_falls_and_resumes(finetuned):
     model, meta = load_checkpoint(run / "full")
     assert meta["model"]["kind"] == "release" and meta["init"].endswith("small.pt")
     cfg = release_config(max_steps=12, lr=2e-3, warmup_steps=2)
-    cfg["model"].update(dim=8, depth=1, heads=1, enc_width=16, enc_heads=1, enc_latents=2,
-                        enc_layers=1, enc_decoder_layers=1, cond_dim=8)  # fmt: skip
+    cfg["model"].update(
+        dim=8,
+        depth=1,
+        heads=1,
+        enc_width=16,
+        enc_heads=1,
+        enc_latents=2,
+        enc_layers=1,
+        enc_decoder_layers=1,
+        cond_dim=8,
+    )
     with pytest.raises(ValueError, match="small.pt: pass it again"):
         train(meta["data"]["path"], run / "full", cfg, resume=True)  # no --init: other sizes
     assert model.config.dim == 64 and model.config.max_seq_len == 160
@@ -129,8 +138,9 @@ def test_cli_samples_a_release_file_and_exports(finetuned, tmp_path):
     r = CliRunner().invoke(main, [*args, "--no-grammar"])
     assert "unconstrained samples did not decode" in r.output
     out = tmp_path / "e.pt"
-    r = CliRunner().invoke(main, ["export", str(finetuned[0] / "full"), "--format", "release",
-                                  "--out", str(out)])  # fmt: skip
+    r = CliRunner().invoke(
+        main, ["export", str(finetuned[0] / "full"), "--format", "release", "--out", str(out)]
+    )
     assert r.exit_code == 0 and out.exists(), r.output
 
 
