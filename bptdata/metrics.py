@@ -278,6 +278,8 @@ def measure(
     impl: str = "auto",
     score: bool = True,
     quality: bool = True,
+    mesh_nodes: int = 0,
+    materials: int = 0,
 ) -> dict:
     """Every metric of :data:`METRIC_FIELDS` for one quantized mesh.
 
@@ -313,6 +315,9 @@ def measure(
     quality : bool
         Measure :data:`~bptdata.schema.QUALITY_FIELDS` at all (else absent: ingest adds them
         with :func:`add_quality` only to meshes the cheaper rules keep).
+    mesh_nodes, materials : int
+        The file's own evidence (:class:`bptdata.io.scene.RawMesh`), stored as they are (0:
+        the file or its loader does not say).
     """
     if impl not in ("auto", "numpy"):
         raise ValueError(f"impl must be 'auto' or 'numpy', not {impl!r}")
@@ -352,6 +357,8 @@ def measure(
         "genus": -1,
         "holes": -1,
         "refused_references": 0,
+        "mesh_nodes": int(mesh_nodes),
+        "materials": int(materials),
     }
     cv = out["edge_length_cv"]
     if nf >= decimate_min_faces and (decimate_max_edge_cv <= 0 or cv < decimate_max_edge_cv):

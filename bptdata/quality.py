@@ -17,6 +17,7 @@ import math
 import numpy as np
 
 from .meshgraph import interior_pairs, unique_edges
+from .quality_local import LOCAL_NAMES, local_measures
 from .quality_topology import TOPOLOGY_NAMES, topology_measures
 from .schema import QUALITY_NAMES
 
@@ -26,9 +27,9 @@ except ImportError:  # pragma: no cover - built without a C compiler
     _quality = None
 
 #: the measures :func:`measure_quality` returns (everything but the score); the C fast path
-#: computes those before :data:`TOPOLOGY_NAMES`
+#: computes those before :data:`TOPOLOGY_NAMES` and :data:`LOCAL_NAMES`
 MEASURE_NAMES = QUALITY_NAMES[:-1]
-C_NAMES = [n for n in MEASURE_NAMES if n not in TOPOLOGY_NAMES]
+C_NAMES = [n for n in MEASURE_NAMES if n not in TOPOLOGY_NAMES and n not in LOCAL_NAMES]
 
 #: dihedral angles (whole degrees) bounding "smooth" bends; above the upper one is a crease
 SMOOTH_LO, CREASE = 2, 40
@@ -245,12 +246,14 @@ def measure_quality_numpy(vertices: np.ndarray, faces: np.ndarray) -> dict:
     out["ring_share"] = ring_share(vertices)
     out["valence_regular_share"] = valence_regular_share(f, len(v))
     out.update(topology_measures(vertices, faces))
+    out.update(local_measures(vertices, faces))
     return out
 
 
 def measure_quality(vertices: np.ndarray, faces: np.ndarray, impl: str = "auto") -> dict:
     """:data:`MEASURE_NAMES` for one quantized mesh; ``impl="auto"`` in C where built (the
-    same values bit for bit; :data:`TOPOLOGY_NAMES` with numpy either way), ``"numpy"`` with
+    same values bit for bit; :data:`TOPOLOGY_NAMES` and :data:`LOCAL_NAMES` with numpy either
+    way), ``"numpy"`` with
     :func:`measure_quality_numpy`."""
     if impl == "auto" and _quality is not None:
         out = _quality.quality(
@@ -267,5 +270,6 @@ def measure_quality(vertices: np.ndarray, faces: np.ndarray, impl: str = "auto")
         )
         if out is not None:
             out.update(topology_measures(vertices, faces))
+            out.update(local_measures(vertices, faces))
             return out
     return measure_quality_numpy(vertices, faces)

@@ -25,8 +25,9 @@ import numpy as np
 
 from .quality import MEASURE_NAMES
 
-#: the model's inputs, in order: bptdata.quality's measures and some of metrics.py's (no
-#: absolute size: the reductions' face counts are chosen, not seen in the wild)
+#: the model's inputs, in order: bptdata.quality's measures, some of metrics.py's (no
+#: absolute size: the reductions' face counts are chosen, not seen in the wild) and the
+#: file's evidence (its materials and mesh nodes, log10)
 FEATURES = [
     *MEASURE_NAMES,
     "edge_length_cv",
@@ -42,7 +43,13 @@ FEATURES = [
     "log_components",
     "faces_per_vertex",
     "euler_per_part",
+    "log_materials",
+    "log_mesh_nodes",
 ]
+#: the inputs that come from the file's own evidence, not its geometry (missing where the file
+#: or its loader says nothing; scripts/fit_quality.py removes them from a random half of the
+#: rows, so that their presence is not the label)
+EVIDENCE = ["log_materials", "log_mesh_nodes"]
 #: what a missing input (NaN) becomes, in fitting and scoring alike
 MISSING = -1.0
 #: the shipped model (scripts/fit_quality.py writes it)
@@ -60,6 +67,8 @@ def features(m: dict) -> list[float]:
         "duplicate_share": m["duplicate_faces"] / m["faces_raw"] if m["faces_raw"] else math.nan,
         "faces_per_vertex": nf / nv if nv else math.nan,
         "euler_per_part": (nv - ne + nf) / parts if nv else math.nan,
+        "log_materials": math.log10(m["materials"]) if m.get("materials", 0) > 0 else math.nan,
+        "log_mesh_nodes": math.log10(m["mesh_nodes"]) if m.get("mesh_nodes", 0) > 0 else math.nan,
     }
     out = []
     for name in FEATURES:

@@ -51,6 +51,10 @@ QUALITY_FIELDS = [
     pa.field("part_area_cv", pa.float32()),  # face-area std / mean within parts (weighted)
     pa.field("part_edge_cv", pa.float32()),  # edge-length std / mean within parts (weighted)
     pa.field("log_closed_parts", pa.float32()),  # log10(1 + parts without a boundary edge)
+    pa.field("local_edge_cv", pa.float32()),  # median over vertices of their edges' length cv
+    pa.field("equilateral_share", pa.float32()),  # faces with every corner near 60 deg
+    pa.field("edge_repeat_share", pa.float32()),  # long edges whose exact vector repeats
+    pa.field("twin_part_share", pa.float32()),  # faces in a part another part matches
     pa.field("quality", pa.float32()),  # 0..1, higher is more artist-like (quality_model.json)
 ]
 QUALITY_NAMES = [f.name for f in QUALITY_FIELDS]
@@ -78,6 +82,8 @@ METRIC_FIELDS = [
     pa.field("genus", pa.int32()),  # pymeshlab (-1: not a closed 2-manifold or not measured)
     pa.field("holes", pa.int32()),  # pymeshlab (-1: not a 2-manifold or not measured)
     pa.field("refused_references", pa.int32()),  # references outside the folder not read
+    pa.field("mesh_nodes", pa.int32()),  # mesh instances the file's scene places (0: unknown)
+    pa.field("materials", pa.int32()),  # distinct materials they use (0: none named)
     *QUALITY_FIELDS,
 ]
 METRIC_NAMES = [f.name for f in METRIC_FIELDS]

@@ -17,6 +17,7 @@ shipped model and held out; ``--out FILE`` writes the refitted model where a pip
 it (``[filters] quality_model = "FILE"``).
 
 Usage: python scripts/fit_quality.py [--cache /work/cache-q] [--baseline] [--write]
+       python scripts/fit_quality.py --cached --without evidence   (an ablation)
        python scripts/fit_quality.py --cache DIR --decisions DATASET/review.jsonl --out model.json
 """
 
@@ -38,16 +39,21 @@ from quality_data import samples  # noqa: E402
 from quality_decisions import decided_rows, decided_table, with_decisions  # noqa: E402
 from quality_tables import report  # noqa: E402
 
+from bptdata.quality_local import LOCAL_NAMES  # noqa: E402
 from bptdata.quality_model import (  # noqa: E402
+    EVIDENCE,
     FEATURES,
     MISSING,
     MODEL_PATH,
     features,
     score_features,
 )
+from bptdata.quality_topology import TOPOLOGY_NAMES  # noqa: E402
 
-#: the forest: trees, their depth at most, and rows a leaf holds at least
-TREES, DEPTH, LEAF = 40, 8, 3
+#: the forest: trees, their depth at most, and rows a leaf holds at least (about 300 KB of JSON)
+TREES, DEPTH, LEAF = 60, 8, 5
+#: measure groups that ``--without`` leaves out (the ablation)
+GROUPS = {"local": LOCAL_NAMES, "topology": TOPOLOGY_NAMES, "evidence": EVIDENCE}
 #: the artist rows' share of the total weight (each group an equal part of it)
 ARTIST_WEIGHT = 0.5
 #: a poor group's weight on its corpus files as they are
@@ -55,8 +61,11 @@ CORPUS_SHARE = 0.5
 SEED = 24
 
 
-def matrix(rows: list[dict]) -> np.ndarray:
+def matrix(rows: list[dict], without=()) -> np.ndarray:
+    """The model's inputs (N, len(FEATURES)); the groups ``without`` all MISSING (never split on)."""
     x = np.array([features(r) for r in rows], dtype=np.float64)
+    for g in without:
+        x[:, [FEATURES.index(n) for n in GROUPS[g]]] = np.nan
     return np.where(np.isnan(x), MISSING, x)
 
 
@@ -166,9 +175,12 @@ def main(argv=None) -> int:
         "--decision-share", type=float, default=0.25, help="the decided meshes' share of weight"
     )
     ap.add_argument("--out", type=Path, help="write the fitted model here (for a pipeline TOML)")
+    ap.add_argument(
+        "--without", action="append", default=[], choices=sorted(GROUPS), help="ablation"
+    )
     args = ap.parse_args(argv)
     rows = samples(args.corpus, args.cache, make=not args.cached)
-    x = matrix(rows)
+    x = matrix(rows, args.without)
     y = np.array([r["label"] for r in rows], dtype=np.float64)
     print(f"{len(rows)} samples: {int(y.sum())} artist, {int(len(y) - y.sum())} poor")
     raw = ours(rows, x, y)
@@ -190,7 +202,7 @@ def main(argv=None) -> int:
             return 1
         weigh, n = with_decisions(weights, args.decision_share), len(rows)
         rows = rows + mine
-        x = matrix(rows)
+        x = matrix(rows, args.without)
         y = np.array([r["label"] for r in rows], dtype=np.float64)
         print(f"\n=== after: with {len(mine)} decided meshes ({args.decisions}) ===")
         raw = ours(rows, x, y, weigh)
@@ -207,7 +219,7 @@ def main(argv=None) -> int:
     if args.write:
         model["fitted_by"] = "scripts/fit_quality.py"
         model["cuts"] = cuts
-        MODEL_PATH.write_text(json.dumps(model, indent=1) + "\n")
+        MODEL_PATH.write_text(json.dumps(model, separators=(",", ":")) + "\n")
         print(f"wrote {MODEL_PATH}")
     if args.out:
         args.out.write_text(json.dumps({**model, "fitted_by": "scripts/fit_quality.py"}) + "\n")

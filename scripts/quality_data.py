@@ -28,6 +28,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+from quality_tools import TOOLS, fs_quadric, isotropic  # noqa: E402
 
 from bptdata.ingest.config import MetricsConfig  # noqa: E402
 from bptdata.io.load import load_mesh  # noqa: E402
@@ -56,8 +59,9 @@ MC_SOURCE = {
 }
 #: artist files remeshed (isotropic, fine) before the tools reduce them, and tools per file
 ARTIST_REMESHES, TOOLS_PER_REMESH = 24, 3
-#: the tools, each ``(vertices, faces, target, rng) -> (vertices, faces)``; defined below
-TOOLS: dict = {}
+#: the share of rows whose file evidence is removed; of the meshes made from scans, the share
+#: that carry a textured scan's evidence, and of those the share in several texture pages
+EVIDENCE_REMOVED, SCANNED_EXPORT, PAGES = 0.5, 0.5, 0.2
 
 
 def artist_group(path: str, packs=()) -> str:
@@ -77,155 +81,6 @@ def artist_group(path: str, packs=()) -> str:
     return "quaternius/" + m.group(1)
 
 
-def _ms(v, f):
-    import pymeshlab
-
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(np.asarray(v, np.float64), np.asarray(f, np.int32)))
-    return ms
-
-
-def _out(ms):
-    m = ms.current_mesh()
-    return m.vertex_matrix(), m.face_matrix()
-
-
-def fs_quadric(v, f, target, rng):
-    """fast-simplification's quadric decimation."""
-    import fast_simplification
-
-    if target >= len(f):
-        return v, f
-    return fast_simplification.simplify(
-        np.asarray(v, np.float32), np.asarray(f, np.int32), target_reduction=1 - target / len(f)
-    )
-
-
-def ml_quadric(v, f, target, rng, **opts):
-    """MeshLab's quadric edge collapse, its default options unless ``opts``."""
-    ms = _ms(v, f)
-    ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target), **opts)
-    return _out(ms)
-
-
-def ml_quadric_opts(v, f, target, rng):
-    """MeshLab's quadric edge collapse with planar quadric, boundary and normal preservation
-    and optimal placement each drawn at random (at least one off its default)."""
-    while True:
-        o = {k: bool(rng.integers(2)) for k in ("planarquadric", "preserveboundary")}
-        o.update(preservenormal=bool(rng.integers(2)), optimalplacement=bool(rng.integers(2)))
-        if o["planarquadric"] or o["preserveboundary"] or o["preservenormal"]:
-            break
-        if not o["optimalplacement"]:
-            break
-    return ml_quadric(v, f, target, rng, **o)
-
-
-def _search(make, target, x):
-    """The output of ``make(x)`` (a cell size: faces fall as its square grows) with about
-    ``target`` faces: three secant steps on faces ~ x ** -2 from the first guess ``x``."""
-    best = None
-    for _ in range(3):
-        v, f = make(x)
-        if best is None or abs(len(f) - target) < abs(len(best[1]) - target):
-            best = (v, f)
-        if abs(len(f) - target) < 0.15 * target:
-            break
-        x *= float(np.sqrt(max(len(f), 1) / target))
-    return best
-
-
-def clustering(v, f, target, rng):
-    """MeshLab's vertex clustering, its cell size searched for the target."""
-    import pymeshlab
-
-    def make(pct):
-        ms = _ms(v, f)
-        ms.meshing_decimation_clustering(threshold=pymeshlab.PercentageValue(pct))
-        return _out(ms)
-
-    return _search(make, target, 100 * _edge_for(v, f, target) / _diag(v))
-
-
-def _edge_for(v, f, target):
-    """The equilateral edge length that tiles the mesh's area with ``target`` triangles."""
-    p = np.asarray(v, np.float64)[np.asarray(f, np.int64)]
-    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum()
-    return float(np.sqrt(4 * area / (np.sqrt(3) * target)))
-
-
-def _diag(v):
-    v = np.asarray(v, np.float64)
-    return float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
-
-
-def isotropic(v, f, target, rng):
-    """MeshLab's isotropic explicit remeshing at the edge length that gives about ``target``."""
-    import pymeshlab
-
-    ms = _ms(v, f)
-    length = _edge_for(v, f, target)
-    ms.meshing_isotropic_explicit_remeshing(
-        iterations=int(rng.integers(3, 6)), targetlen=pymeshlab.PureValue(length)
-    )
-    return _out(ms)
-
-
-def poisson(v, f, target, rng):
-    """Screened Poisson reconstruction from the vertices and their normals, then quadric
-    decimation to the target where it made more (a reconstructed scan as shipped)."""
-    ms = _ms(v, f)
-    ms.compute_normal_per_vertex()
-    ms.generate_surface_reconstruction_screened_poisson(
-        depth=int(rng.integers(5, 7 if target < 2000 else 8)), threads=1, preclean=True
-    )
-    pv, pf = _out(ms)
-    return fs_quadric(pv, pf, target, rng)
-
-
-def voxel_mc(v, f, target, rng):
-    """MeshLab's uniform resampling (a distance field's marching cubes), the cell size searched
-    for about twice the target, then quadric decimation to it half the time."""
-    import pymeshlab
-
-    def make(pct):
-        ms = _ms(v, f)
-        ms.generate_resampled_uniform_mesh(cellsize=pymeshlab.PercentageValue(pct))
-        return _out(ms)
-
-    aim = 2 * target if rng.integers(2) else target
-    mv, mf = _search(make, aim, 100 * _edge_for(v, f, aim) / _diag(v))
-    return fs_quadric(mv, mf, target, rng) if len(mf) > target else (mv, mf)
-
-
-def mirrored(v, f, target, rng):
-    """A quadric decimation's half left of the bounding box's mid-plane and its mirror image,
-    welded on the plane: a sculpt made with symmetry on, a symmetrized scan."""
-    dv, df = fs_quadric(v, f, target, rng)
-    d = np.asarray(dv, np.float64).copy()
-    g = np.asarray(df, np.int64)
-    m = (d[:, 0].min() + d[:, 0].max()) / 2
-    g = g[d[g, 0].mean(axis=1) <= m]
-    d[:, 0] = np.minimum(d[:, 0], m)
-    w = d.copy()
-    w[:, 0] = 2 * m - w[:, 0]
-    uniq, inv = np.unique(np.concatenate([d, w]), axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    h = np.concatenate([inv[g], inv[g[:, ::-1] + len(d)]])
-    h = h[(h[:, 0] != h[:, 1]) & (h[:, 1] != h[:, 2]) & (h[:, 0] != h[:, 2])]
-    return uniq, h
-
-
-TOOLS.update(
-    fs_quadric=fs_quadric,
-    ml_quadric=ml_quadric,
-    ml_quadric_opts=ml_quadric_opts,
-    clustering=clustering,
-    isotropic=isotropic,
-    poisson=poisson,
-    voxel_mc=voxel_mc,
-    mirrored=mirrored,
-)
 #: tools that get a lighter copy of a big source (the rest read all of it, as a user would)
 LIGHT = {"isotropic", "poisson", "voxel_mc", "clustering"}
 
@@ -326,13 +181,23 @@ def jobs(corpus: Path, cache: Path) -> tuple[list, list]:
 def code_hash() -> str:
     """A hash of the code that measures: a change re-measures everything."""
     h = hashlib.sha256()
-    for name in ("metrics.py", "quality.py", "quantize.py", "_quality.c", "_mesh.c"):
+    for name in (
+        "metrics.py",
+        "quality.py",
+        "quality_topology.py",
+        "quality_local.py",
+        "quantize.py",
+        "_quality.c",
+        "_mesh.c",
+        "io/scene.py",
+    ):
         h.update((ROOT / "bptdata" / name).read_bytes())
     return h.hexdigest()[:12]
 
 
-def measured(v, f) -> dict | None:
-    """The metrics ingest would store for this mesh (its preprocessing and measures)."""
+def measured(v, f, mesh_nodes: int = 0, materials: int = 0) -> dict | None:
+    """The metrics ingest would store for this mesh (its preprocessing and measures; the file's
+    evidence as given)."""
     q = preprocess(np.asarray(v, np.float64), np.asarray(f, np.int64), 7, True)
     if len(q.faces) < 4:
         return None
@@ -348,6 +213,8 @@ def measured(v, f) -> dict | None:
         decimate_min_faces=c.decimate_min_faces,
         decimate_max_edge_cv=c.decimate_max_edge_cv,
         score=False,
+        mesh_nodes=mesh_nodes,
+        materials=materials,
     )
     m["num_faces"], m["num_vertices"] = len(q.faces), len(q.vertices)
     return m
@@ -357,12 +224,9 @@ def _measure(job):
     row, corpus, cache = job
     if row["target"] in (0, -1):
         raw = load_mesh(corpus / row["src"])
-        v, f = raw.vertices, raw.faces
-    else:
-        z = np.load(cache / "meshes" / (row["id"] + ".npz"))
-        v, f = z["v"], z["f"]
-    m = measured(v, f)
-    return row["id"], m
+        return row["id"], measured(raw.vertices, raw.faces, raw.mesh_nodes, raw.materials)
+    z = np.load(cache / "meshes" / (row["id"] + ".npz"))
+    return row["id"], measured(z["v"], z["f"])
 
 
 def _cached(job) -> list[dict]:
@@ -412,7 +276,31 @@ def samples(corpus: Path, cache: Path, procs: int = 2, make: bool = True) -> lis
         m = known[r["id"]]
         if m is not None:
             out.append({**m, **r, "label": int(r["kind"] == "artist")})
-    return out
+    return with_evidence(out)
+
+
+def with_evidence(rows: list[dict]) -> list[dict]:
+    """Each row's file evidence (``mesh_nodes``, ``materials``) as the world would give it.
+
+    A corpus file keeps its own. A mesh made from a source carries the source file's (an
+    artist remesh its artist file's), or, for a scan or sculpt source, with SCANNED_EXPORT
+    chance what a textured scan's export carries: one mesh and one material, or with PAGES
+    chance several texture pages (2 to 8 materials, as many meshes or one). Then every row,
+    artist or not, loses its evidence with EVIDENCE_REMOVED chance (a format without it), so
+    that having evidence is not the label. Seeded by the row's id.
+    """
+    own = {r["src"]: (r["mesh_nodes"], r["materials"]) for r in rows if r["target"] in (0, -1)}
+    for r in rows:
+        rng = np.random.default_rng(_seed("evidence", r["id"]))
+        if r["target"] not in (0, -1):
+            nodes, mats = own.get(r["src"], (0, 0))
+            if r["group"].startswith("scan:") and rng.random() < SCANNED_EXPORT:
+                mats = int(rng.integers(2, 9)) if rng.random() < PAGES else 1
+                nodes = mats if rng.random() < 0.5 else 1
+            r["mesh_nodes"], r["materials"] = nodes, mats
+        if rng.random() < EVIDENCE_REMOVED:
+            r["mesh_nodes"] = r["materials"] = 0
+    return rows
 
 
 if __name__ == "__main__":

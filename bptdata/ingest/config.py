@@ -91,7 +91,7 @@ class QuantizeConfig:
 @dataclass(frozen=True)
 class MetricsConfig:
     decimate_fraction: float = bounded(0.1, low=0, high=1, above=True)
-    decimate_min_faces: int = 2000
+    decimate_min_faces: int = 8000
     decimate_max_edge_cv: float = 0.65
     topology: bool = False
 
@@ -112,16 +112,16 @@ class FilterConfig:
     max_collapsed_share: float = bounded(0.6, high=1)
     max_nonmanifold_edge_share: float = bounded(0.5, high=1)
     max_components: int = bounded(2000, low=1)
-    dense_min_faces: int = 1000
+    dense_min_faces: int = 2000
     dense_max_edge_cv: float = 0.40
     dense_max_valence_std: float = 1.5
     lattice_min_faces: int = 1000
     max_lattice_share: float = bounded(0.5, high=1)
-    overtessellated_min_faces: int = 2000
+    overtessellated_min_faces: int = 8000
     min_decimation_residual: float = 0.0045
     overtessellated_max_edge_cv: float = 0.65
-    quality_min_faces: int = 250
-    min_quality: float = 0.16
+    quality_min_faces: int = 150
+    min_quality: float = 0.06
     # the quality model's file ("": the shipped one); scripts/fit_quality.py --out writes one
     quality_model: str = ""
     quality_model_sha256: str = ""  # filled when read: a resume compares the model's bytes

@@ -161,6 +161,8 @@ def process_file(path: str, cfg: Pipeline, root: str | None = None, timer=None):
                 with_topology=mc.topology,
                 decimate_max_edge_cv=mc.decimate_max_edge_cv,
                 quality=False,
+                mesh_nodes=raw.mesh_nodes,
+                materials=raw.materials,
             )
     except MemoryError:
         return Reject(path, "metrics", "out_of_memory", "over the memory limit while measuring")

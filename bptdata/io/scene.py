@@ -106,10 +106,15 @@ def missing_package(path: str | os.PathLike, detail: str, member=None) -> LoadEr
 
 @dataclass(frozen=True)
 class RawMesh:
-    """A mesh as loaded: float vertices (V, 3) and int64 triangle faces (F, 3)."""
+    """A mesh as loaded: float vertices (V, 3) and int64 triangle faces (F, 3), and what the
+    file says of how it was made: ``mesh_nodes``, the mesh instances its scene placed, and
+    ``materials``, the distinct materials they use (0: none named, or a loader that does not
+    read them). A modeller's file often has several of each; a scan, one or none."""
 
     vertices: np.ndarray
     faces: np.ndarray
+    mesh_nodes: int = 0
+    materials: int = 0
 
 
 def scene_to_arrays(scene: trimesh.Scene, max_faces: int | None = None) -> RawMesh:
@@ -127,16 +132,27 @@ def scene_to_arrays(scene: trimesh.Scene, max_faces: int | None = None) -> RawMe
         if isinstance(geom, trimesh.Trimesh):
             instances.append((transform, geom))
     placed = [(np.asarray(t, dtype=np.float64), g.vertices, g.faces) for t, g in instances]
-    return join_instances(placed, max_faces)
+    return join_instances(placed, max_faces, count_materials(g for _, g in instances))
 
 
-def join_instances(instances: list, max_faces: int | None = None) -> RawMesh:
+def count_materials(geometries) -> int:
+    """Distinct materials of trimesh geometries (by name, else by object): 0 when none has one."""
+    seen = set()
+    for g in geometries:
+        m = getattr(getattr(g, "visual", None), "material", None)
+        if m is not None:
+            seen.add(getattr(m, "name", None) or id(m))
+    return len(seen)
+
+
+def join_instances(instances: list, max_faces: int | None = None, materials: int = 0) -> RawMesh:
     """One mesh of ``(transform (4, 4), vertices (V, 3), faces (F, 3))`` instances, each placed
     by its transform as trimesh places a scene's (a mirroring one reverses the winding).
 
     The one way every loader (trimesh scenes, FBX, USD, Blender) joins what it read, so that
     one asset read from any format gets the same arrays. ``max_faces``: counted before any
-    copy (``too_many_faces``, path empty).
+    copy (``too_many_faces``, path empty). ``materials``: the instances' distinct materials
+    (:class:`RawMesh`); ``mesh_nodes`` is the number of instances.
     """
     if max_faces is not None:
         total = sum(len(faces) for _, _, faces in instances)
@@ -157,7 +173,7 @@ def join_instances(instances: list, max_faces: int | None = None) -> RawMesh:
         offset += len(v)
     if not verts:
         return RawMesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
-    return RawMesh(np.concatenate(verts), np.concatenate(faces))
+    return RawMesh(np.concatenate(verts), np.concatenate(faces), len(verts), materials)
 
 
 def file_type(path: str | os.PathLike) -> str:

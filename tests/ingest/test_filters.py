@@ -157,16 +157,12 @@ def artist_metrics():
     return out
 
 
-#: the artist meshes the default thresholds reject (documented in docs/pipeline.md, "Filters")
+#: the artist meshes the default thresholds reject (documented in docs/pipeline.md, "Filters"),
+#: each with its reason
 KNOWN_LOSSES = {
-    "artist/quaternius/ultimate_space_pack_Spaceship_BarbaraTheBee-transformed.glb",
-    "artist/quaternius/ultimate_space_pack_Tree_Blob_2-transformed.glb",
-    "artist/quaternius-more/modular_men__Farmer.glb",
-    "artist/quaternius-more/platformer_game_pack__Bee.glb",
-    "artist/quaternius-more/ultimate_space_pack__Planet_3-transformed.glb",
-    "artist/quaternius-more/ultimate_space_pack__Planet_6-transformed.glb",
-    "artist/quaternius-more/ultimate_space_pack__Planet_10-transformed.glb",
-    "artist/quaternius-more/real_time_strategy_pack__MountainLarge_Single.glb",  # decimated_scan
+    # decimated_scan: one smooth, irregular shell of 628 faces, mirror- and ring-free, with a
+    # decimator's edge spread: as a decimated scan of a mountain would be (quality 0.045)
+    "artist/quaternius-more/real_time_strategy_pack__MountainLarge_Single.glb",
 }
 
 
