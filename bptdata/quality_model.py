@@ -1,17 +1,16 @@
-"""The quality score: a small random forest over bptdata.quality's measures, evaluated with numpy.
+"""The quality score: a small tree forest over bptdata.quality's measures, evaluated with numpy.
 
-``quality_model.json`` (shipped in the package) holds the forest's trees as flat node arrays
-(per node: the input it splits on, the threshold, the left and right child, -1 at a leaf, and
-the share of artist-made training weight reaching it) and the calibration ``(a, b)`` that maps
-the forest's vote ``p`` to the score ``sigmoid(a * logit(p) + b)``. ``scripts/fit_quality.py``
-fits it (scikit-learn, there only) on data that scripts/quality_data.py makes from
-../shared/corpus: artist files against scans and sculpts reduced by several tools, and remeshes.
-It validates it holding out one group at a time (an artist pack, or a scan with everything made
-from it), beside a random-forest baseline, and calibrates the score on those held-out folds:
-about nine in ten meshes scored near 0.9 there were artist-made (docs/pipeline.md, "The quality
-score"). A forest rather than the quadratic logistic model of before: held out by group, it
-kept as many artist files and rejected far more reduced scans. The ``decimated_scan`` filter
-rejects below ``[filters] min_quality``.
+``quality_model.json`` (shipped in the package) holds the forest's trees as flat node arrays,
+each tree depth first (per node: the input it splits on, -1 at a leaf, the threshold, the
+right child (the left is the next node), and the share of artist-made training weight
+reaching it) and the calibration ``(a, b)`` that maps the forest's vote ``p`` to the score
+``sigmoid(a * logit(p) + b)``. ``scripts/fit_quality.py`` fits it (scikit-learn, there only)
+on data that scripts/quality_data.py makes from ../shared/corpus: artist files against scans
+and sculpts reduced by several tools, and remeshes. It validates it holding out one group at
+a time (an artist pack, or a scan with everything made from it), beside a random-forest
+baseline, and calibrates the score on those held-out folds: about nine in ten meshes scored
+near 0.9 there were artist-made (docs/pipeline.md, "The quality score"). The
+``decimated_scan`` filter rejects below ``[filters] min_quality``.
 """
 
 from __future__ import annotations
@@ -77,6 +76,18 @@ def features(m: dict) -> list[float]:
     return out
 
 
+def arrays(model: dict) -> tuple:
+    """The forest's node arrays: feature, threshold, left, right, value (each (nodes,)) and
+    roots (trees,). The file stores each tree depth first, so a split's left child is the next
+    node and only the right one is written; thresholds are float32 (the largest at or below
+    scikit-learn's, the same split for float32 inputs)."""
+    feat = np.asarray(model["feature"], dtype=np.int64)
+    thr = np.asarray(model["threshold"], dtype=np.float64).astype(np.float32).astype(np.float64)
+    left = np.where(feat >= 0, np.arange(len(feat)) + 1, -1)
+    right = np.asarray(model["right"], dtype=np.int64)
+    return feat, thr, left, right, np.asarray(model["value"]), np.asarray(model["roots"])
+
+
 def _walk(x: np.ndarray, model: dict, contrib: bool):
     """The forest's vote (N,) for rows ``x`` (N, len(FEATURES)), and with ``contrib`` each
     input's share of it (N, len(FEATURES)): the change of the artist share along each path at
@@ -84,9 +95,7 @@ def _walk(x: np.ndarray, model: dict, contrib: bool):
     x = np.asarray(x, dtype=np.float64).reshape(-1, len(FEATURES))
     # scikit-learn compares float32 inputs with float64 thresholds: the same here
     x = np.where(np.isnan(x), MISSING, x).astype(np.float32).astype(np.float64)
-    feat, thr = np.asarray(model["feature"]), np.asarray(model["threshold"])
-    left, right, value = (np.asarray(model[k]) for k in ("left", "right", "value"))
-    roots = np.asarray(model["roots"])
+    feat, thr, left, right, value, roots = model.get("_np") or arrays(model)
     n = len(x)
     node = np.repeat(roots[None, :], n, axis=0)  # (N, T): each row's node in each tree
     rows = np.arange(n)[:, None]
@@ -124,8 +133,9 @@ def load_model(path: str = "") -> dict:
         model = json.loads(where.read_text() if not path else open(path).read())
     except (OSError, ValueError) as exc:
         raise ValueError(f"{where}: cannot read the quality model ({exc})") from None
-    if model.get("features") != FEATURES:
+    if model.get("features") != FEATURES or "right" not in model:
         raise ValueError(f"{where}: fitted on other features; rerun scripts/fit_quality.py")
+    model["_np"] = arrays(model)  # converted once per process
     return model
 
 

@@ -51,7 +51,7 @@ from bptdata.quality_model import (  # noqa: E402
 from bptdata.quality_topology import TOPOLOGY_NAMES  # noqa: E402
 
 #: the forest: trees, their depth at most, and rows a leaf holds at least (about 300 KB of JSON)
-TREES, DEPTH, LEAF = 60, 8, 5
+TREES, DEPTH, LEAF = 40, 12, 2
 #: measure groups that ``--without`` leaves out (the ablation)
 GROUPS = {"local": LOCAL_NAMES, "topology": TOPOLOGY_NAMES, "evidence": EVIDENCE}
 #: the artist rows' share of the total weight (each group an equal part of it)
@@ -70,10 +70,11 @@ def matrix(rows: list[dict], without=()) -> np.ndarray:
 
 
 def forest(x: np.ndarray, y: np.ndarray, w: np.ndarray):
-    """A random forest (scikit-learn) on rows ``x`` weighted by ``w``."""
-    from sklearn.ensemble import RandomForestClassifier
+    """An extremely randomized forest (scikit-learn) on rows ``x`` weighted by ``w``: random
+    split points generalize to unseen packs better than a random forest's best ones."""
+    from sklearn.ensemble import ExtraTreesClassifier
 
-    f = RandomForestClassifier(
+    f = ExtraTreesClassifier(
         n_estimators=TREES, max_depth=DEPTH, min_samples_leaf=LEAF, random_state=SEED
     )
     return f.fit(x, y, sample_weight=w)
@@ -81,18 +82,23 @@ def forest(x: np.ndarray, y: np.ndarray, w: np.ndarray):
 
 def export(f) -> dict:
     """The forest as :mod:`bptdata.quality_model` reads it: every tree's nodes end to end."""
-    keys = {"feature": [], "threshold": [], "left": [], "right": [], "value": [], "roots": []}
+    keys = {"feature": [], "threshold": [], "right": [], "value": [], "roots": []}
     for est in f.estimators_:
         t = est.tree_
         off = len(keys["feature"])
         keys["roots"].append(off)
         leaf = t.children_left < 0
+        inner = np.flatnonzero(~leaf)
+        assert (t.children_left[inner] == inner + 1).all()  # depth first: left is the next
+        # the largest float32 at or below each threshold splits float32 inputs the same
+        thr = t.threshold.astype(np.float32)
+        thr = np.where(thr > t.threshold, np.nextafter(thr, np.float32(-np.inf)), thr)
         keys["feature"] += np.where(leaf, -1, t.feature).tolist()
-        keys["threshold"] += np.where(leaf, 0.0, t.threshold).tolist()
-        keys["left"] += np.where(leaf, -1, t.children_left + off).tolist()
+        # written as float32's shortest decimal: bptdata.quality_model reads it back as float32
+        keys["threshold"] += [float(str(c)) if c else 0 for c in np.where(leaf, 0, thr)]
         keys["right"] += np.where(leaf, -1, t.children_right + off).tolist()
         v = t.value[:, 0, :]
-        keys["value"] += (v[:, 1] / v.sum(axis=1)).round(5).tolist()
+        keys["value"] += (v[:, 1] / v.sum(axis=1)).round(4).tolist()
     return {"features": FEATURES, **keys}
 
 

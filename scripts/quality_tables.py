@@ -56,26 +56,16 @@ def _pct(m: np.ndarray) -> str:
 
 
 def pick_cuts(rows, s, out: Outcome) -> tuple[float, float]:
-    """The default cut (the highest that keeps ARTIST_KEEP of the artist files and PACK_KEEP of
-    every pack of PACK_MIN files that the cheaper rules leave at PACK_KEEP) and the strict one (the lowest that rejects STRICT_REJECT of
-    the scan-derived meshes)."""
+    """The default cut (the highest that keeps ARTIST_KEEP of the artist files) and the strict
+    one (the lowest that rejects STRICT_REJECT of the scan-derived meshes), on a 0.01 grid of
+    the held-out scores (so the figures at these cuts are slightly optimistic); the packs under
+    PACK_KEEP at the default cut are printed, not used to pick it."""
     y = np.array([r["label"] for r in rows])
-    g = np.array([r["group"] for r in rows])
     scan = np.array([r["group"].startswith("scan:") for r in rows])
     grid = np.round(np.arange(0.01, 0.99, 0.01), 2)
-    low = out.kept(s, grid[0])  # a pack the other rules already take below PACK_KEEP: not a bar
-    packs = [
-        p
-        for p in set(g[y == 1])
-        if ((g == p) & (y == 1)).sum() >= PACK_MIN and low[(g == p) & (y == 1)].mean() >= PACK_KEEP
-    ]
-    default = 0.01
-    for c in grid:
-        k = out.kept(s, c)
-        if k[y == 1].mean() >= ARTIST_KEEP and all(
-            k[(g == p) & (y == 1)].mean() >= PACK_KEEP for p in packs
-        ):
-            default = float(c)
+    default = max(
+        (float(c) for c in grid if out.kept(s, c)[y == 1].mean() >= ARTIST_KEEP), default=0.01
+    )
     strict = next((float(c) for c in grid if (~out.kept(s, c))[scan].mean() >= STRICT_REJECT), 0.98)
     return default, strict
 
@@ -155,6 +145,11 @@ def report(rows, s, base, default=None, strict=None) -> dict:
         m = (s >= lo) & ((s < hi) | (hi == 1))
         if m.any():
             print(f"{lo:.1f}-{hi:.1f} {m.sum():5d} {s[m].mean():10.3f} {y[m].mean():7.3f}")
+    g = np.array([r["group"] for r in rows])
+    for p in sorted(set(g[y == 1])):
+        m = (g == p) & (y == 1)
+        if m.sum() >= PACK_MIN and kd[m].mean() < PACK_KEEP:
+            print(f"pack under {PACK_KEEP:.0%} at the default cut: {p} {kd[m].mean():.1%}")
     print("\nartist files lost at the default cut (held-out score):")
     for i in np.argsort(s, kind="stable"):
         if rows[i]["label"] == 1 and not kd[i]:

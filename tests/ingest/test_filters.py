@@ -161,7 +161,8 @@ def artist_metrics():
 #: each with its reason
 KNOWN_LOSSES = {
     # decimated_scan: one smooth, irregular shell of 628 faces, mirror- and ring-free, with a
-    # decimator's edge spread: as a decimated scan of a mountain would be (quality 0.045)
+    # decimator's edge spread: as a decimated scan of a mountain would be (quality just under
+    # the cut with the shipped model; 0.003 held out)
     "artist/quaternius-more/real_time_strategy_pack__MountainLarge_Single.glb",
 }
 
