@@ -134,11 +134,26 @@ def decimated_blob(faces: int = 800):
     return q.vertices, q.faces
 
 
+def modeller_kit() -> tuple[np.ndarray, np.ndarray]:
+    """A modeller's kit, quantized: boxes and cylinders, flat faces, right angles, mirror halves."""
+    parts = [
+        trimesh.creation.box(extents=(1, 0.5, 2)).apply_translation((3 * (k % 6), 3 * (k // 6), 0))
+        for k in range(24)
+    ] + [
+        trimesh.creation.cylinder(0.5, 2, sections=16).apply_translation((k, -3, 0))
+        for k in range(4)
+    ]
+    kit = trimesh.util.concatenate(parts)
+    q = preprocess(np.asarray(kit.vertices), np.asarray(kit.faces))
+    return q.vertices, q.faces
+
+
 def test_model_scores_and_shape():
     model = load_model()
     assert model["features"] == FEATURES
     assert len(model["roots"]) > 1 and max(model["feature"]) < len(FEATURES)
-    grid = measure(*quad_grid(), quad_grid()[0].astype(float), 200, 0)
+    kv, kf = modeller_kit()
+    grid = measure(kv, kf, kv.astype(float), len(kf), 0)
     v, f = decimated_blob()
     blob = measure(v, f, v.astype(float), len(f), 0)
     assert 0.0 <= blob["quality"] < FilterConfig().min_quality < grid["quality"] <= 1.0
@@ -169,7 +184,7 @@ def test_decimated_scan_filter_reports_what_fired():
 
 
 def test_quality_measured_only_where_needed():
-    v, f = quad_grid()
+    v, f = modeller_kit()
     m = {**measure(v, f, v.astype(float), len(f), 0, quality=False), "num_faces": len(f)}
     assert "quality" not in m
     calls = []

@@ -16,7 +16,7 @@ from bptdata.metrics import measure
 from bptdata.quantize import preprocess
 
 from ..conftest import CORPUS, corpus_labels, need_shared
-from ..test_quality import decimated_blob
+from ..test_quality import decimated_blob, modeller_kit
 
 CFG = FilterConfig()  # the default preset's thresholds
 
@@ -119,16 +119,7 @@ def test_decimated_scan():
     m = metrics_of(dv.astype(np.float64), df)
     assert m["quality"] < CFG.min_quality
     assert filters.decimated_scan(m, CFG) == "decimated_scan"
-    # a modeller's kit: boxes and cylinders, flat faces, right angles, mirror halves
-    parts = [
-        trimesh.creation.box(extents=(1, 0.5, 2)).apply_translation((3 * (k % 6), 3 * (k // 6), 0))
-        for k in range(24)
-    ] + [
-        trimesh.creation.cylinder(0.5, 2, sections=16).apply_translation((k, -3, 0))
-        for k in range(4)
-    ]
-    kit = trimesh.util.concatenate(parts)
-    m = metrics_of(kit.vertices, kit.faces)
+    m = metrics_of(*modeller_kit())  # boxes and cylinders: flat faces, right angles, mirrors
     assert m["num_faces"] >= CFG.quality_min_faces
     assert filters.decimated_scan(m, CFG) is None
 
