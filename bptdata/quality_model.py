@@ -2,10 +2,10 @@
 
 ``quality_model.json`` (shipped in the package) holds the forest's trees as flat node arrays,
 each tree depth first (per node: the input it splits on, -1 at a leaf, the threshold, the
-right child (the left is the next node), and the share of artist-made training weight
-reaching it) and the calibration ``(a, b)`` that maps the forest's vote ``p`` to the score
-``sigmoid(a * logit(p) + b)``. ``scripts/fit_quality.py`` fits it (scikit-learn, there only)
-on data that scripts/quality_data.py makes from ../shared/corpus: artist files against scans
+right child's offset (the left is the next node), and the share of artist-made training
+weight reaching it) and the calibration ``(a, b)`` that maps the forest's vote ``p`` to the
+score ``sigmoid(a * logit(p) + b)``. ``scripts/fit_quality.py`` fits it (scikit-learn, there
+only) on data that scripts/quality_data.py makes from ../shared/corpus: artist files against scans
 and sculpts reduced by several tools, and remeshes. It validates it holding out one group at
 a time (an artist pack, or a scan with everything made from it), beside a random-forest
 baseline, and calibrates the score on those held-out folds: about nine in ten meshes scored
@@ -79,12 +79,13 @@ def features(m: dict) -> list[float]:
 def arrays(model: dict) -> tuple:
     """The forest's node arrays: feature, threshold, left, right, value (each (nodes,)) and
     roots (trees,). The file stores each tree depth first, so a split's left child is the next
-    node and only the right one is written; thresholds are float32 (the largest at or below
-    scikit-learn's, the same split for float32 inputs)."""
+    node and only the right one is written, as its offset from the split; thresholds are
+    float32 (the largest at or below scikit-learn's: the same split for float32 inputs)."""
     feat = np.asarray(model["feature"], dtype=np.int64)
     thr = np.asarray(model["threshold"], dtype=np.float64).astype(np.float32).astype(np.float64)
-    left = np.where(feat >= 0, np.arange(len(feat)) + 1, -1)
-    right = np.asarray(model["right"], dtype=np.int64)
+    at = np.arange(len(feat))
+    left = np.where(feat >= 0, at + 1, -1)
+    right = np.where(feat >= 0, at + np.asarray(model["right"], dtype=np.int64), -1)
     return feat, thr, left, right, np.asarray(model["value"]), np.asarray(model["roots"])
 
 

@@ -50,8 +50,8 @@ from bptdata.quality_model import (  # noqa: E402
 )
 from bptdata.quality_topology import TOPOLOGY_NAMES  # noqa: E402
 
-#: the forest: trees, their depth at most, and rows a leaf holds at least (about 300 KB of JSON)
-TREES, DEPTH, LEAF = 40, 12, 2
+#: the forest: trees, their depth at most, and rows a leaf holds at least (about 550 KB of JSON)
+TREES, DEPTH, LEAF = 80, 12, 2
 #: measure groups that ``--without`` leaves out (the ablation)
 GROUPS = {"local": LOCAL_NAMES, "topology": TOPOLOGY_NAMES, "evidence": EVIDENCE}
 #: the artist rows' share of the total weight (each group an equal part of it)
@@ -96,7 +96,8 @@ def export(f) -> dict:
         keys["feature"] += np.where(leaf, -1, t.feature).tolist()
         # written as float32's shortest decimal: bptdata.quality_model reads it back as float32
         keys["threshold"] += [float(str(c)) if c else 0 for c in np.where(leaf, 0, thr)]
-        keys["right"] += np.where(leaf, -1, t.children_right + off).tolist()
+        # the right child as an offset from its parent (short numbers), 0 at a leaf
+        keys["right"] += np.where(leaf, 0, t.children_right - np.arange(len(leaf))).tolist()
         v = t.value[:, 0, :]
         keys["value"] += (v[:, 1] / v.sum(axis=1)).round(4).tolist()
     return {"features": FEATURES, **keys}
