@@ -17,7 +17,7 @@ shipped model and held out; ``--out FILE`` writes the refitted model where a pip
 it (``[filters] quality_model = "FILE"``).
 
 Usage: python scripts/fit_quality.py [--cache /work/cache-q] [--baseline] [--write]
-       python scripts/fit_quality.py --cached --without evidence   (an ablation)
+       python scripts/fit_quality.py --cached --without local   (an ablation; --evidence)
        python scripts/fit_quality.py --cache DIR --decisions DATASET/review.jsonl --out model.json
 """
 
@@ -185,7 +185,12 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--without", action="append", default=[], choices=sorted(GROUPS), help="ablation"
     )
+    ap.add_argument(
+        "--evidence", action="store_true", help="fit on the file's evidence too (not shipped)"
+    )
     args = ap.parse_args(argv)
+    if not args.evidence:  # held out it buys nothing (docs/pipeline.md): the shipped fit
+        args.without.append("evidence")
     rows = samples(args.corpus, args.cache, make=not args.cached)
     x = matrix(rows, args.without)
     y = np.array([r["label"] for r in rows], dtype=np.float64)

@@ -3,13 +3,14 @@
 Every artist file of labels.csv is a positive, in its group (a Kenney kit, a Quaternius pack:
 the file name's prefix). The negatives are made as the world makes them, from the corpus's scan
 and sculpt sources and from isotropic remeshes of a seeded sample of artist files, by the
-reduction tools of :data:`TOOLS` to face counts from 300 to 10,000; each negative belongs to
+reduction tools of scripts/quality_tools.py to face counts from 300 to 10,000; each negative belongs to
 its source's group (a scan with every mesh derived from it; an artist remesh with its pack), so
 that a group held out takes everything made from it along.
 
 The meshes made are cached under ``--cache`` (outside the repository: ``meshes/*.npz``), so a
 second run only measures; :func:`samples` measures each with bptdata's own preprocessing and
-measures and caches those too (``features-<hash of the measuring code>.json``). Seeded: the
+measures and caches those too (``features-<hash of the measuring code>.json``), and gives each
+row the file evidence a real file of its kind would carry (:func:`with_evidence`). Seeded: the
 same corpus gives the same meshes. Used by scripts/fit_quality.py.
 """
 
