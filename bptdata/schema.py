@@ -87,8 +87,11 @@ SOURCE_FIELDS = [
     pa.field("review", pa.string()),  # "keep": a curator kept the file (ingest --overrides)
     pa.field("review_overrode", pa.string()),  # the filter reason that keep overrode, or ""
 ]
-#: the columns of a meshes-dataset shard: MESH_FIELDS, the metrics, provenance
-MESHES_SCHEMA = pa.schema(MESH_FIELDS + METRIC_FIELDS + SOURCE_FIELDS)
+#: the near-duplicate group: the uid of the row's group's representative (its own uid when it
+#: has no near-duplicate); last, and only where the run grouped (``[neardup] mode`` not "off")
+GROUP_FIELD = pa.field("group", pa.string())
+#: the columns of a meshes-dataset shard: MESH_FIELDS, the metrics, provenance, the group
+MESHES_SCHEMA = pa.schema(MESH_FIELDS + METRIC_FIELDS + SOURCE_FIELDS + [GROUP_FIELD])
 
 #: columns of a training-dataset row
 TRAIN_FIELDS = [
@@ -105,8 +108,19 @@ TRAIN_FIELDS = [
     pa.field("faces", TRIPLE_I32),
     pa.field("points", TRIPLE_F16),  # (N, 3) surface points in [-1, 1]
     pa.field("normals", TRIPLE_F16),  # (N, 3) unit face normals of the points
+    GROUP_FIELD,  # the meshes row's group, where the meshes dataset has one
 ]
 TRAIN_SCHEMA = pa.schema(TRAIN_FIELDS)
+
+
+def grouped_schema(schema: pa.Schema, grouped: bool) -> pa.Schema:
+    """``schema`` (:data:`MESHES_SCHEMA` or :data:`TRAIN_SCHEMA`) with its ``group`` column, or
+    without it: a run that does not group (``[neardup] mode = "off"``, the reference preset)
+    writes the columns of a bptdata before near-duplicates, byte for byte."""
+    if grouped:
+        return schema
+    return schema.remove(schema.get_field_index(GROUP_FIELD.name))
+
 
 REJECT_SCHEMA = pa.schema(
     [

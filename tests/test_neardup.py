@@ -244,15 +244,37 @@ def test_ingest_step_names_the_kept_source_and_does_not_depend_on_unit_order():
     rows = signature_rows(recs)
     groups, drops = near_duplicates(rows, roots=2)
     chair_uid = recs[1].uid
-    assert groups == {
-        recs[0].uid: chair_uid,
-        chair_uid: chair_uid,
-        recs[2].uid: recs[2].uid,
-        recs[3].uid: chair_uid,
-    }
-    assert set(drops) == {recs[0].uid, recs[3].uid}
-    assert drops[recs[0].uid].startswith("near-duplicate of a/chair.obj in input 0 (kept)")
+    assert groups == [chair_uid, chair_uid, recs[2].uid, chair_uid]
+    assert set(drops) == {0, 3}
+    assert drops[0].startswith("near-duplicate of a/chair.obj in input 0 (kept)")
     # units in another order (another worker count): the same groups and details
-    assert near_duplicates(rows[::-1], roots=2) == (groups, drops)
+    back_groups, back_drops = near_duplicates(rows[::-1], roots=2)
+    assert back_groups == groups[::-1] and back_drops == {3 - i: d for i, d in drops.items()}
     keep_groups, keep_drops = near_duplicates(rows, roots=2, reject=False)
     assert keep_groups == groups and keep_drops == {}
+
+
+def test_signatures_round_trip_through_their_file(tmp_path):
+    """A unit's signatures, written beside its marker and read back, are the same arrays
+    (whatever fields a Signature has), and a mesh without one stays without."""
+    import dataclasses
+
+    from bptdata.ingest.neardup import read_signatures, signature_rows, write_signatures
+
+    v, f = chair()
+    recs = [_record("a.obj", v, f), _record("b.obj", *lamp(), root=1)]
+    rows = signature_rows(recs) + [signature_rows(recs[:1])[0]]
+    rows[-1].signature, rows[-1].source = None, "c.obj"
+    write_signatures(tmp_path, 7, rows)
+    back = read_signatures(tmp_path, 7)
+    assert [(r.uid, r.source, r.root) for r in back] == [(r.uid, r.source, r.root) for r in rows]
+    assert back[2].signature is None
+    for a, b in zip(rows[:2], back[:2]):
+        for fld in dataclasses.fields(a.signature):
+            x, y = getattr(a.signature, fld.name), getattr(b.signature, fld.name)
+            if isinstance(x, list):
+                assert len(x) == len(y)
+                for p, q in zip(x, y):
+                    assert p.dtype == q.dtype and np.array_equal(p, q)
+            else:
+                assert x.dtype == y.dtype and np.array_equal(x, y)

@@ -96,6 +96,12 @@ def marker_path(out: str | os.PathLike, index: int) -> Path:
     return Path(out) / UNITS_DIR / f"{index:05d}.json"
 
 
+def sidecar_path(out: str | os.PathLike, index: int, kind: str) -> Path:
+    """A file a stage keeps beside unit ``index``'s done marker, written before it (ingest's
+    ``near``: its rows' near-duplicate signatures)."""
+    return Path(out) / UNITS_DIR / f"{index:05d}.{kind}.parquet"
+
+
 def write_unit(
     out: str | os.PathLike,
     index: int,

@@ -9,8 +9,8 @@ Example
 -------
 >>> from bptdata.ingest.config import load_pipeline
 >>> cfg = load_pipeline("reference")
->>> cfg.quantize.drop_duplicate_faces, cfg.dedup.enabled, cfg.filters.rules
-(False, False, ())
+>>> cfg.quantize.drop_duplicate_faces, cfg.dedup.enabled, cfg.filters.rules, cfg.neardup.mode
+(False, False, (), 'off')
 """
 
 from __future__ import annotations
@@ -133,6 +133,15 @@ class DedupConfig:
 
 
 @dataclass(frozen=True)
+class NeardupConfig:
+    """Near-duplicates (docs/neardup.md): ``reject`` keeps one row per group (the first in
+    discovery order) and rejects the others as ``near_duplicate``; ``group`` keeps them all;
+    both write the ``group`` column. ``off``: no search, no column."""
+
+    mode: str = choice("reject", ("reject", "group", "off"))
+
+
+@dataclass(frozen=True)
 class ReviewConfig:
     """A curator's decisions (``bptdata review``) that ingest applies by file sha256.
 
@@ -156,6 +165,7 @@ class Pipeline:
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     filters: FilterConfig = field(default_factory=FilterConfig)
     dedup: DedupConfig = field(default_factory=DedupConfig)
+    neardup: NeardupConfig = field(default_factory=NeardupConfig)
     review: ReviewConfig = field(default_factory=ReviewConfig)
 
     def to_dict(self) -> dict:
@@ -170,6 +180,7 @@ _SECTIONS = {
     "metrics": MetricsConfig,
     "filters": FilterConfig,
     "dedup": DedupConfig,
+    "neardup": NeardupConfig,
     "review": ReviewConfig,
 }
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import os
 import shutil
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import NamedTuple
 
@@ -34,6 +34,7 @@ from ..dataset.units import (
     UnitResult,
     done_units,
     marker_path,
+    sidecar_path,
     write_marker,
     write_unit,
 )
@@ -42,10 +43,14 @@ from ..errors import pack_os_error, raise_packed
 from ..record import MeshRecord, Reject
 from ..run.child import memory_budget
 from ..run.engine import run_units
-from ..schema import MESHES_SCHEMA, METRIC_NAMES
+from ..schema import GROUP_FIELD, MESHES_SCHEMA, METRIC_NAMES, grouped_schema
 from .config import Pipeline, load_pipeline
 from .pool import ingest_pool, write_timeout
 from .process import records_table
+
+#: a near-duplicate reject's stage and reason (:mod:`bptdata.ingest.neardup`), and the name of
+#: the unit file that holds its rows' signatures
+NEAR_STAGE, NEAR_REASON, NEAR = "neardup", "near_duplicate", "near"
 
 
 class KeptRow(NamedTuple):
@@ -70,12 +75,18 @@ class RewriteJob:
     """A staged unit to write into the output without the rows an earlier unit kept.
 
     ``dup_rows``: ``(row, detail)`` for each such row; ``kept``: uid -> the source kept for it,
-    for the uids of the unit's own duplicate rejects (their details are renamed).
+    for the uids of the unit's own duplicate rejects (their details are renamed);
+    ``near_rows``: ``(row, detail)`` of its near-duplicates; ``groups``: the group of each
+    row of its shard (None: as the shard holds them); ``committed``: the shard is the one in
+    the output (a committed unit whose groups moved), not the staged one.
     """
 
     marker: DoneMarker
     dup_rows: list[tuple[int, str]]
     kept: dict[str, str]
+    near_rows: list[tuple[int, str]] = field(default_factory=list)
+    groups: list[str] | None = None
+    committed: bool = False
 
 
 def duplicate_detail(label: str) -> str:
@@ -113,12 +124,13 @@ def _as_written(table: pa.Table) -> pa.Table:
     Parquet reads the list columns back with their items named ``element``, not ``item``;
     the layout is the same, so a view renames them without a copy.
     """
+    schema = grouped_schema(MESHES_SCHEMA, GROUP_FIELD.name in table.column_names)
     cols = []
-    for col, field in zip(table.columns, MESHES_SCHEMA):
-        if col.type != field.type:
-            col = pa.chunked_array([c.view(field.type) for c in col.chunks], field.type)
+    for col, f in zip(table.columns, schema):
+        if col.type != f.type:
+            col = pa.chunked_array([c.view(f.type) for c in col.chunks], f.type)
         cols.append(col)
-    return pa.Table.from_arrays(cols, schema=MESHES_SCHEMA)
+    return pa.Table.from_arrays(cols, schema=schema)
 
 
 def reject_order(r: Reject) -> tuple:
@@ -131,14 +143,17 @@ def reject_order(r: Reject) -> tuple:
 DUPLICATE_METRICS = ["uid", "num_vertices", "num_faces", *METRIC_NAMES, "file_sha256"]
 
 
-def _duplicate_rejects(picked: pa.Table, details: list[str]) -> list[Reject]:
-    """Rejects (stage ``dedup``) for the rows of ``picked``, one detail each."""
+def _duplicate_rejects(
+    picked: pa.Table, details: list[str], stage: str = "dedup", reason: str = "duplicate"
+) -> list[Reject]:
+    """Rejects (``duplicate``, or ``near_duplicate``) for the rows of ``picked``, one detail
+    each."""
     out = []
     for r, detail in zip(
         picked.select(["source", "root", *DUPLICATE_METRICS]).to_pylist(), details
     ):
         metrics = {k: r[k] for k in DUPLICATE_METRICS}
-        out.append(Reject(r["source"], "dedup", "duplicate", detail, metrics, r["root"]))
+        out.append(Reject(r["source"], stage, reason, detail, metrics, r["root"]))
     return out
 
 
@@ -182,14 +197,19 @@ def commit_units(
     workers: int = 1,
     run: str = "ingest",
     roots: int = 1,
+    near=None,
 ) -> dict[int, DoneMarker]:
     """Move staged units into ``out`` in unit order, rejecting later copies of a uid.
 
     A unit has already rejected the repeats inside it; here a row whose uid an earlier unit
     kept becomes a ``duplicate`` reject and its unit is rewritten. ``rows`` maps a unit index
     to its kept rows where this run staged the unit (:class:`StagedUnit`; ``roots`` is the
-    number of input roots, for the labels); other staged units are read from their shard. ``final`` and ``staged``: the
-    done markers of ``out`` and ``stage`` when the caller has them (else they are read).
+    number of input roots, for the labels); other staged units are read from their shard.
+    ``final`` and ``staged``: the done markers of ``out`` and ``stage`` when the caller has
+    them (else they are read). ``near``: the near-duplicate step
+    (:class:`bptdata.ingest.neardup.NearCommit`, None: none), which gives every unit's rows
+    and decides over those exact de-duplication keeps, after it; a unit with near-duplicates,
+    or rows grouped with another, is rewritten (a committed one too, where its groups moved).
     The rewrites run side by side, ``workers`` at a time, each in a sandbox child of this
     process's pool ``run`` (one that has written shards already: its allocator is warm).
     Returns the done markers of ``out``, by unit index.
@@ -198,24 +218,42 @@ def commit_units(
     final = dict(done_units(out) if final is None else final)
     staged = done_units(stage) if staged is None else staged
     seen: dict[str, str] = {}
-    rewrites: list[Unit] = []  # units with rows an earlier unit kept, one RewriteJob each
+    dups: dict[int, list[tuple[int, str]]] = {}  # unit -> (row, detail) of its exact copies
+    uids: dict[int, list[str]] = {}  # unit -> its staged rows' uids (with ``near``)
+    left: list[tuple[int, int]] = []  # (unit, row) exact de-duplication keeps (with ``near``)
+    for u in units:
+        i = u.index
+        marker = final.get(i) or staged[i]
+        if near is not None:
+            pairs = near.rows(out if i in final else stage, i)
+            uids[i] = [uid for uid, _ in pairs]
+        elif not (dedup and marker.shard):
+            continue
+        elif i in final:
+            pairs = _shard_rows(out / shard_name(i), roots)
+        else:
+            pairs = rows[i] if i in rows else _shard_rows(stage / shard_name(i), roots)
+        for j, (uid, src) in enumerate(pairs):
+            if dedup and uid in seen:
+                dups.setdefault(i, []).append((j, duplicate_detail(seen[uid])))
+            else:
+                seen.setdefault(uid, src)
+                left.append((i, j))
+    groups, near_rows = near.decide(left) if near is not None else ({}, {})
+    rewrites: list[Unit] = []  # units to rewrite, one RewriteJob each
     for u in units:
         i = u.index
         if i in final:
-            if dedup and final[i].shard:
-                for uid, label in _shard_rows(out / shard_name(i), roots):
-                    seen.setdefault(uid, label)
+            if near is not None:  # its groups may have moved (a unit redone since: a retry)
+                job = _regroup(out, i, final[i], uids[i], groups, near_rows)
+                rewrites += [Unit(i, [job])] if job else []
             continue
         marker = staged[i]
-        dup_rows = []
-        if dedup and marker.shard:
-            pairs = rows[i] if i in rows else _shard_rows(stage / shard_name(i), roots)
-            for j, (uid, src) in enumerate(pairs):
-                if uid in seen:
-                    dup_rows.append((j, duplicate_detail(seen[uid])))
-                else:
-                    seen[uid] = src
-        if not dup_rows:
+        job = RewriteJob(marker, dups.get(i, []), {})
+        if near is not None:  # its signatures first: the marker commits the unit
+            _link(sidecar_path(stage, i, NEAR), sidecar_path(out, i, NEAR))
+            _near_rows(job, i, uids[i], groups, near_rows)
+        if not job.dup_rows and not job.near_rows and job.groups is None:
             if marker.shard:
                 (out / shard_name(i)).parent.mkdir(exist_ok=True)
                 _link(stage / shard_name(i), out / shard_name(i))
@@ -226,7 +264,8 @@ def commit_units(
                 write_marker(out, fixed)
             final[i] = fixed
             continue
-        rewrites.append(Unit(i, [RewriteJob(marker, dup_rows, _kept_sources(marker, seen))]))
+        job.kept = _kept_sources(marker, seen)
+        rewrites.append(Unit(i, [job]))
     if rewrites:
         cfg = cfg or load_pipeline("default")
         for m in run_units(
@@ -263,10 +302,40 @@ def _kept_sources(marker: DoneMarker, seen: dict[str, str]) -> dict[str, str]:
     return {u: seen[u] for u in uids if u in seen}
 
 
+def _near_rows(job: RewriteJob, i: int, uids: list[str], groups: dict, near_rows: dict) -> None:
+    """Add to a staged unit's job its near-duplicate rows and, where any row's group is not
+    its own uid (as its child wrote it), the group of each row."""
+    left = [j for j in range(len(uids)) if (i, j) in groups]
+    job.near_rows = [(j, near_rows[i, j]) for j in left if (i, j) in near_rows]
+    if any(groups[i, j] != uids[j] for j in left):
+        job.groups = [groups.get((i, j), uid) for j, uid in enumerate(uids)]
+
+
+def _regroup(
+    out: Path, i: int, marker: DoneMarker, uids: list[str], groups: dict, near_rows: dict
+) -> RewriteJob | None:
+    """A committed unit's job where its rows' groups are no longer those its shard holds.
+
+    Whether a row is a near-duplicate depends only on the rows before it in discovery order,
+    which a resume never redoes while it keeps this unit; a group can move (a row read now
+    joins two groups), and the unit is rewritten with it.
+    """
+    want = [groups[i, j] for j in range(len(uids)) if (i, j) in groups and (i, j) not in near_rows]
+    have = _read(out / shard_name(i), ["group"]).column(0).to_pylist() if marker.shard else []
+    if want == have:
+        return None
+    if len(want) != len(have):
+        raise RuntimeError(
+            f"unit {i} of {out}: {len(have)} rows where its signatures keep {len(want)}; "
+            "delete the folder and run again"
+        )
+    return RewriteJob(marker, [], {}, groups=want, committed=True)
+
+
 def _rewrite_job(unit: Unit, out: str, stage: str, cfg: Pipeline, run: str) -> DoneMarker:
     """Run :func:`_rewrite_unit` for the unit's one :class:`RewriteJob` in a sandbox child."""
     (job,) = unit.items
-    args = (Path(out), Path(stage), unit.index, job.marker, job.dup_rows, job.kept)
+    args = (Path(out), Path(stage), unit.index, job)
     with ingest_pool(cfg, run).borrow() as box:
         res, _ = box.supervise(_rewrite_in_child, args, write_timeout(cfg))
     if res.status != "ok":
@@ -285,28 +354,38 @@ def _rewrite_in_child(*args) -> DoneMarker | dict:
         return pack_os_error(exc)
 
 
-def _rewrite_unit(
-    out: Path, stage: Path, i: int, marker: DoneMarker, dup_rows: list[tuple], seen: dict
-) -> DoneMarker:
-    """Write staged unit ``i`` to ``out`` without its duplicate rows, which become rejects.
+def _rewrite_unit(out: Path, stage: Path, i: int, job: RewriteJob) -> DoneMarker:
+    """Write unit ``i`` to ``out`` without its copies, which become rejects, and with the
+    groups ``job`` gives.
 
-    ``seen``: uid -> the source kept for it (the first in discovery order), for the uids of
+    ``job.kept``: uid -> the source kept for it (the first in discovery order), for the uids of
     the unit's in-unit repeats: one whose copy the unit kept is now a duplicate of an earlier
     unit's source, and its detail says so.
     """
     start = time.process_time()
-    drop = {j for j, _ in dup_rows}
+    marker = job.marker
+    drops = [(job.dup_rows, "dedup", "duplicate"), (job.near_rows, NEAR_STAGE, NEAR_REASON)]
+    drop = {j for rows, _, _ in drops for j, _ in rows}
     n = marker.shard["rows"]
     # a unit left with no rows (a folder that repeats another) needs no meshes read back
     columns = None if len(drop) < n else ["source", "root", *DUPLICATE_METRICS]
-    table = _read(stage / shard_name(i), columns, threads=False)  # a unit's: small
-    rejects = _with_details(marker, seen).rejects
-    # rows picked by slicing, not with pyarrow.compute (whose first use is slow to load)
-    picked = pa.concat_tables([table.slice(j, 1) for j, _ in dup_rows])
-    rejects += _duplicate_rejects(picked, [d for _, d in dup_rows])
+    src = (out if job.committed else stage) / shard_name(i)
+    table = _read(src, columns, threads=False)  # a unit's: small
+    rejects = _with_details(marker, job.kept).rejects
+    for rows, step, reason in drops:
+        # rows picked by slicing, not with pyarrow.compute (whose first use is slow to load)
+        if rows:
+            picked = pa.concat_tables([table.slice(j, 1) for j, _ in rows])
+            rejects += _duplicate_rejects(picked, [d for _, d in rows], step, reason)
     rejects.sort(key=reject_order)
-    kept = [table.slice(j, 1) for j in range(n) if j not in drop]
-    kept = _as_written(pa.concat_tables(kept).combine_chunks()) if kept else None
+    keep = [j for j in range(n) if j not in drop]
+    kept = None
+    if keep:
+        kept = pa.concat_tables([table.slice(j, 1) for j in keep]).combine_chunks()
+        if job.groups is not None:
+            values = pa.array([job.groups[j] for j in keep], GROUP_FIELD.type)
+            kept = kept.set_column(kept.schema.get_field_index("group"), GROUP_FIELD, values)
+        kept = _as_written(kept)
     cpu = dict(marker.cpu_s)  # the rewrite's CPU time is part of the commit's
     cpu["commit"] = cpu.get("commit", 0.0) + time.process_time() - start
     result = UnitResult(kept, rejects, cpu, marker.discovered)

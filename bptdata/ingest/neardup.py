@@ -1,24 +1,35 @@
 """The near-duplicate step of ingest: after exact de-duplication, over every kept row.
 
 :func:`signature_rows` runs where a unit's records are (its child, beside the quantized mesh):
-one :class:`~bptdata.neardup.Signature` per kept record. :func:`near_duplicates` runs once, at
-the commit, over the signatures of every unit: it returns the ``group`` of every kept row
-(the uid of its group's representative, the first of the group in discovery order) and, in
-``reject`` mode, the rows to drop as ``near_duplicate`` with a detail naming the kept source
-and the similarity. Both depend on the rows alone, never on the order units ran in.
+one :class:`~bptdata.neardup.Signature` per kept record, written beside the unit's shard
+(:func:`write_signatures`, ``_units/NNNNN.near.parquet``), so a resumed run or the commit
+never computes them again and a Ray worker's unit carries them. At the commit,
+:class:`NearCommit` reads them for every unit and :func:`near_duplicates` runs once over the
+rows exact de-duplication kept: the ``group`` of every row (the uid of its group's
+representative, the first of the group in discovery order) and, in ``reject`` mode, the rows
+to drop as ``near_duplicate`` with a detail naming the kept source and the similarity. Both
+depend on the rows alone, never on the order units ran in.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+import io
+from pathlib import Path
 
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ..dataset.units import DoneMarker, sidecar_path
+from ..dataset.write import write_parquet_atomic
 from ..neardup import Signature, signature
 from ..neargroups import find_groups
 from ..record import MeshRecord
-from .dedup import source_label
+from .dedup import NEAR, KeptRow, source_label
 
 
-@dataclass(slots=True)
+@dataclasses.dataclass(slots=True)
 class NearRow:
     """What the commit needs of one kept row: where it is, its order, its signature."""
 
@@ -33,12 +44,95 @@ def signature_rows(records: list[MeshRecord]) -> list[NearRow]:
     return [NearRow(r.uid, r.source, r.root, signature(r.vertices, r.faces)) for r in records]
 
 
+# ---------------------------------------------------------------------------- on disk
+
+
+def signature_path(folder: str | Path, index: int) -> Path:
+    """Where unit ``index``'s signatures are, in a dataset or staging folder."""
+    return sidecar_path(folder, index, NEAR)
+
+
+def _array_bytes(a: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
+    return buf.getvalue()
+
+
+def _array(b: bytes) -> np.ndarray:
+    return np.load(io.BytesIO(b), allow_pickle=False)
+
+
+def signatures_table(rows: list[NearRow]) -> pa.Table:
+    """Rows as a table: ``uid``, ``source``, ``root``, ``signed``, then one column per field of
+    :class:`~bptdata.neardup.Signature` (an array as its ``.npy`` bytes, a list of arrays as a
+    list of them), whatever fields it has."""
+    cols = {
+        "uid": pa.array([r.uid for r in rows], pa.string()),
+        "source": pa.array([r.source for r in rows], pa.string()),
+        "root": pa.array([r.root for r in rows], pa.int32()),
+        "signed": pa.array([r.signature is not None for r in rows], pa.bool_()),
+    }
+    for f in dataclasses.fields(Signature):
+        values = [None if r.signature is None else getattr(r.signature, f.name) for r in rows]
+        listed = any(isinstance(v, list) for v in values)
+        enc = [
+            None if v is None else [_array_bytes(a) for a in v] if listed else _array_bytes(v)
+            for v in values
+        ]
+        cols[f.name] = pa.array(enc, pa.list_(pa.binary()) if listed else pa.binary())
+    return pa.table(cols)
+
+
+def rows_from_table(table: pa.Table) -> list[NearRow]:
+    """Inverse of :func:`signatures_table`."""
+    names = [f.name for f in dataclasses.fields(Signature)]
+    d = table.to_pydict()
+    out = []
+    for k in range(table.num_rows):
+        sig = None
+        if d["signed"][k]:
+            parts = {}
+            for name in names:
+                v = d[name][k]
+                parts[name] = (
+                    None
+                    if v is None
+                    else [_array(b) for b in v]
+                    if isinstance(v, list)
+                    else _array(v)
+                )
+            sig = Signature(**parts)
+        out.append(NearRow(d["uid"][k], d["source"][k], d["root"][k], sig))
+    return out
+
+
+def write_signatures(folder: str | Path, index: int, rows: list[NearRow]) -> None:
+    """Write a unit's signatures atomically (before its done marker: the marker commits)."""
+    path = signature_path(folder, index)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_parquet_atomic(signatures_table(rows), path, use_dictionary=False)
+
+
+def read_signatures(folder: str | Path, index: int) -> list[NearRow]:
+    return rows_from_table(pq.ParquetFile(signature_path(folder, index)).read())
+
+
+def with_signatures(folder: str | Path, markers: dict[int, DoneMarker]) -> dict[int, DoneMarker]:
+    """The done markers whose unit's signatures are in ``folder`` (the others run again)."""
+    return {i: m for i, m in markers.items() if signature_path(folder, i).is_file()}
+
+
+# ---------------------------------------------------------------------------- the decision
+
+
 def near_duplicate_detail(label: str, similarity: float) -> str:
     """A near-duplicate reject's detail: the kept row's :func:`source_label`, the similarity."""
     return f"near-duplicate of {label} (kept), similarity {similarity:.3f}"
 
 
-def near_duplicates(rows: list[NearRow], roots: int = 1, reject: bool = True):
+def near_duplicates(
+    rows: list[NearRow], roots: int = 1, reject: bool = True
+) -> tuple[list[str], dict[int, str]]:
     """Groups over every kept row of a run, and the rows ``reject`` mode drops.
 
     Parameters
@@ -52,20 +146,47 @@ def near_duplicates(rows: list[NearRow], roots: int = 1, reject: bool = True):
 
     Returns
     -------
-    groups : dict uid -> group
-        The uid of each row's representative (its own where it has no near-duplicate).
-    drops : dict uid -> detail
+    groups : list of str
+        Per row, the uid of its group's representative (its own where it has no near-duplicate).
+    drops : dict row -> detail
         The rows to reject as ``near_duplicate`` (empty unless ``reject``).
     """
     keys = [(r.root, r.source) for r in rows]  # discovery order
     g = find_groups([r.signature for r in rows], keys, reject=reject)
-    groups = {r.uid: rows[g.group[i]].uid for i, r in enumerate(rows)}
+    groups = [rows[int(g.group[i])].uid for i in range(len(rows))]
     drops = {}
-    for i, r in enumerate(rows):
+    for i in range(len(rows)):
         j = int(g.match[i])
         if j >= 0:
             kept = rows[j]
-            drops[r.uid] = near_duplicate_detail(
+            drops[i] = near_duplicate_detail(
                 source_label(kept.source, kept.root, roots), float(g.score[i])
             )
     return groups, drops
+
+
+class NearCommit:
+    """The near-duplicate step of :func:`~bptdata.ingest.dedup.commit_units`.
+
+    The commit asks :meth:`rows` for each unit's staged rows (read from its signatures, in
+    ``out`` for a committed unit, else in the staging folder), walks them for exact copies,
+    then gives :meth:`decide` the rows that are left.
+    """
+
+    def __init__(self, roots: int, reject: bool):
+        self.roots, self.reject = roots, reject
+        self._rows: dict[int, list[NearRow]] = {}
+
+    def rows(self, folder: Path, index: int) -> list[KeptRow]:
+        """Unit ``index``'s staged rows, as exact de-duplication walks them."""
+        near = self._rows[index] = read_signatures(folder, index)
+        return [KeptRow(r.uid, source_label(r.source, r.root, self.roots)) for r in near]
+
+    def decide(
+        self, kept: list[tuple[int, int]]
+    ) -> tuple[dict[tuple[int, int], str], dict[tuple[int, int], str]]:
+        """``kept``: (unit, row) of every row exact de-duplication kept. Returns the group of
+        each, and the detail of each row to reject as ``near_duplicate``, by (unit, row)."""
+        rows = [self._rows[i][j] for i, j in kept]
+        groups, drops = near_duplicates(rows, self.roots, self.reject)
+        return dict(zip(kept, groups)), {kept[k]: d for k, d in drops.items()}

@@ -28,6 +28,7 @@ from ..schema import (
     SOURCE_FIELDS,
     TRIPLE_I16,
     TRIPLE_I32,
+    grouped_schema,
     mesh_uid,
     triples_column,
 )
@@ -185,11 +186,14 @@ def process_file(path: str, cfg: Pipeline, root: str | None = None, timer=None):
     return MeshRecord(uid, path, q.vertices, q.faces, m)
 
 
-def records_table(records: list[MeshRecord], meshes: bool = True) -> pa.Table | None:
+def records_table(
+    records: list[MeshRecord], meshes: bool = True, grouped: bool = False
+) -> pa.Table | None:
     """Kept records as a table of :data:`~bptdata.schema.MESHES_SCHEMA` (None when empty).
 
     ``meshes=False``: without the ``vertices`` and ``faces`` columns (a duplicate's reject
-    keeps only the others).
+    keeps only the others). ``grouped``: with the ``group`` column, each row's own uid (the
+    commit moves the rows of a near-duplicate group to its representative's).
     """
     if not records:
         return None
@@ -207,4 +211,6 @@ def records_table(records: list[MeshRecord], meshes: bool = True) -> pa.Table | 
         cols[f.name] = pa.array([r.metrics[f.name] for r in records], f.type, from_pandas=True)
     if not meshes:
         return pa.table(cols)
-    return pa.table(cols, schema=MESHES_SCHEMA)
+    if grouped:
+        cols["group"] = cols["uid"]
+    return pa.table(cols, schema=grouped_schema(MESHES_SCHEMA, grouped))

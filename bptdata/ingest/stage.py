@@ -34,10 +34,11 @@ from ..record import MeshRecord, Reject
 from ..run.child import memory_budget
 from ..run.sandbox import close_pool
 from ..run.stage import Stage, run_stage
-from ..schema import MESHES_SCHEMA
+from ..schema import MESHES_SCHEMA, grouped_schema
 from .config import Pipeline, load_pipeline
 from .dedup import KeptRow, StagedUnit, commit_units, drop_duplicates, reject_order, source_label
 from .discover import discover
+from .neardup import NearCommit, signature_rows, with_signatures, write_signatures
 from .pool import ingest_pool, preload, write_timeout
 from .process import StepTimer, process_file, records_table
 
@@ -128,14 +129,20 @@ def _unit_in_child(
     progress(len(unit.items))  # writing
     memory_budget(0)
     arrow_without_pandas()
+    grouped = cfg.neardup.mode != "off"
     with timer("write"):
         if cfg.dedup.enabled:  # repeats inside the unit; the commit finds the others
             records = drop_duplicates(records, len(roots), rejects)
         rejects.sort(key=reject_order)
-        table = records_table(records)
+        table = records_table(records, grouped=grouped)
+    if grouped:
+        with timer("neardup"):
+            near = signature_rows(records)
     cpu = {k: float(v) for k, v in sorted(timer.t.items())}
     result = UnitResult(table, rejects, cpu, len(unit.items))
     try:
+        if grouped:  # before the marker, which commits the unit
+            write_signatures(stage, unit.index, near)
         marker = write_unit(stage, unit.index, result, timer="write")
     except OSError as exc:
         return pack_os_error(exc)
@@ -259,6 +266,7 @@ class IngestStage(Stage):
             self.inputs, cfg.discover, cfg.load.max_file_bytes, exclude
         )
         self.config = cfg.to_dict()
+        self.schema = grouped_schema(MESHES_SCHEMA, cfg.neardup.mode != "off")
         self.run = f"ingest-{uuid.uuid4().hex}"  # this call's sandbox pool: other runs keep theirs
         self.stage_dir: Path | None = None
         self.final: dict[int, DoneMarker] = {}
@@ -273,9 +281,10 @@ class IngestStage(Stage):
 
     def prepare(self, out: Path, fingerprint: dict) -> dict[int, DoneMarker]:
         self.stage_dir = prepare_output(out / STAGE_DIR, fingerprint, own=True)
-        self.final, self.staged = retry_missing_packages(
-            done_units(out), done_units(self.stage_dir)
-        )
+        final, staged = done_units(out), done_units(self.stage_dir)
+        if self.cfg.neardup.mode != "off":  # a unit without its signatures runs again
+            final, staged = with_signatures(out, final), with_signatures(self.stage_dir, staged)
+        self.final, self.staged = retry_missing_packages(final, staged)
         return {**self.final, **self.staged}
 
     def schedule(self, todo: list[Unit], workers: int) -> list[Unit]:
@@ -300,6 +309,7 @@ class IngestStage(Stage):
 
     def commit(self, out: Path, units: list[Unit], done: dict, results: list) -> dict:
         self.staged.update((r.marker.unit, r.marker) for r in results)
+        mode = self.cfg.neardup.mode
         return commit_units(
             out,
             self.stage_dir,
@@ -312,6 +322,7 @@ class IngestStage(Stage):
             workers=self.workers,
             run=self.run,
             roots=len(self.inputs),
+            near=None if mode == "off" else NearCommit(len(self.inputs), mode == "reject"),
         )
 
     def finish(self, out: Path) -> None:

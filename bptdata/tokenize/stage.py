@@ -47,7 +47,14 @@ from ..io.open import inside
 from ..points import NoSurface, sample_surface, uid_seed
 from ..record import MeshRecord, Reject
 from ..run.stage import Stage, run_stage
-from ..schema import TRAIN_SCHEMA, TRIPLE_F16, TRIPLE_I16, TRIPLE_I32, triples_column
+from ..schema import (
+    TRAIN_SCHEMA,
+    TRIPLE_F16,
+    TRIPLE_I16,
+    TRIPLE_I32,
+    grouped_schema,
+    triples_column,
+)
 
 STAGE = "tokenize"
 #: input rows per unit, hence at most this many rows per training shard. With 50k float16
@@ -56,9 +63,10 @@ SHARD_ROWS = 128
 #: rows per Parquet row group of a training shard: reading one mesh at random decodes at most
 #: this many rows (about 5 MB with 50k points)
 TRAIN_ROW_GROUP_ROWS = 8
-_INPUT_COLUMNS = ["uid", "source", "root", "quality", "vertices", "faces"]
-#: input columns a meshes dataset written by an older bptdata may lack
-_OPTIONAL_COLUMNS = ("root", "quality")
+_INPUT_COLUMNS = ["uid", "source", "root", "quality", "group", "vertices", "faces"]
+#: input columns a meshes dataset may lack (an older bptdata's; ``group``: a run that did not
+#: look for near-duplicates)
+_OPTIONAL_COLUMNS = ("root", "quality", "group")
 
 
 @dataclass(frozen=True)
@@ -171,7 +179,7 @@ def _unit_slices(shards: Sequence[InputShard], start: int, stop: int):
         pos += s.rows
 
 
-def _train_table(rows: list[MeshRecord]) -> pa.Table:
+def _train_table(rows: list[MeshRecord], grouped: bool = False) -> pa.Table:
     tok = [r.tokens for r in rows]
     offsets = np.zeros(len(tok) + 1, dtype=np.int32)
     np.cumsum([len(t) for t in tok], out=offsets[1:])
@@ -194,17 +202,24 @@ def _train_table(rows: list[MeshRecord]) -> pa.Table:
         "points": triples_column([r.points for r in rows], TRIPLE_F16),
         "normals": triples_column([r.normals for r in rows], TRIPLE_F16),
     }
-    return pa.Table.from_pydict(cols, schema=TRAIN_SCHEMA)
+    if grouped:
+        cols["group"] = pa.array([r.metrics["group"] for r in rows], pa.string())
+    return pa.Table.from_pydict(cols, schema=grouped_schema(TRAIN_SCHEMA, grouped))
 
 
 def tokenize_unit(
-    unit: Unit, shards: Sequence[InputShard], out: str, config: TokenizeConfig
+    unit: Unit,
+    shards: Sequence[InputShard],
+    out: str,
+    config: TokenizeConfig,
+    grouped: bool = False,
 ) -> DoneMarker:
     """Tokenize one unit (global input rows ``unit.items``) and write it; return its marker.
 
     Top-level and picklable: the local pool and the Ray engine both call it. Every input row
     ends as a kept row or a reject (stage ``tokenize``) whose metrics name its uid. The marker's
     ``cpu_s``: ``read``, ``encode_sample`` and ``write`` (CPU seconds, as ingest's steps).
+    ``grouped``: the meshes dataset has a ``group`` column, which the rows keep.
     """
     start, stop = unit.items[0], unit.items[-1] + 1
     kept: list[MeshRecord] = []
@@ -239,7 +254,7 @@ def tokenize_unit(
                 kept.append(out_rec)
         cpu["encode_sample"] += time.process_time() - t
     t = time.process_time()
-    table = _train_table(kept) if kept else None
+    table = _train_table(kept, grouped) if kept else None
     cpu["write"] = time.process_time() - t
     result = UnitResult(table, rejects, cpu, discovered=stop - start)
     # no dictionary pages: every column but the small counts holds unique values, and without
@@ -353,6 +368,9 @@ class TokenizeStage(Stage):
             InputShard(str(meshes_dir / s["path"]), int(s["rows"])) for s in src["shards"]
         ]
         self.total = sum(s.rows for s in self.shards)
+        # the near-duplicate groups travel with the rows, where the meshes dataset has them
+        self.grouped = bool(self.shards) and "group" in pq.read_schema(self.shards[0].path).names
+        self.schema = grouped_schema(TRAIN_SCHEMA, self.grouped)
         self.tcfg = config
         self.config = asdict(config)
         self.inputs = {
@@ -369,7 +387,7 @@ class TokenizeStage(Stage):
         return {"meshes_manifest_sha256": self.sha}  # not its path: the dataset may move
 
     def unit_args(self, out: Path) -> tuple:
-        return (self.shards, str(out), self.tcfg)
+        return (self.shards, str(out), self.tcfg, self.grouped)
 
     def head(self) -> dict:
         return {"licences": self.licences}
