@@ -76,7 +76,7 @@ class RewriteJob:
 
     ``dup_rows``: ``(row, detail)`` for each such row; ``kept``: uid -> the source kept for it,
     for the uids of the unit's own duplicate rejects (their details are renamed);
-    ``near_rows``: ``(row, detail)`` of its near-duplicates; ``groups``: the group of each
+    ``near_rows``: ``(row, detail, group)`` of its near-duplicates; ``groups``: the group of each
     row of its shard (None: as the shard holds them); ``committed``: the shard is the one in
     the output (a committed unit whose groups moved), not the staged one.
     """
@@ -84,7 +84,7 @@ class RewriteJob:
     marker: DoneMarker
     dup_rows: list[tuple[int, str]]
     kept: dict[str, str]
-    near_rows: list[tuple[int, str]] = field(default_factory=list)
+    near_rows: list[tuple[int, str, str]] = field(default_factory=list)
     groups: list[str] | None = None
     committed: bool = False
 
@@ -306,7 +306,7 @@ def _near_rows(job: RewriteJob, i: int, uids: list[str], groups: dict, near_rows
     """Add to a staged unit's job its near-duplicate rows and, where any row's group is not
     its own uid (as its child wrote it), the group of each row."""
     left = [j for j in range(len(uids)) if (i, j) in groups]
-    job.near_rows = [(j, near_rows[i, j]) for j in left if (i, j) in near_rows]
+    job.near_rows = [(j, near_rows[i, j], groups[i, j]) for j in left if (i, j) in near_rows]
     if any(groups[i, j] != uids[j] for j in left):
         job.groups = [groups.get((i, j), uid) for j, uid in enumerate(uids)]
 
@@ -365,7 +365,7 @@ def _rewrite_unit(out: Path, stage: Path, i: int, job: RewriteJob) -> DoneMarker
     start = time.process_time()
     marker = job.marker
     drops = [(job.dup_rows, "dedup", "duplicate"), (job.near_rows, NEAR_STAGE, NEAR_REASON)]
-    drop = {j for rows, _, _ in drops for j, _ in rows}
+    drop = {j for rows, _, _ in drops for j, *_ in rows}
     n = marker.shard["rows"]
     # a unit left with no rows (a folder that repeats another) needs no meshes read back
     columns = None if len(drop) < n else ["source", "root", *DUPLICATE_METRICS]
@@ -375,8 +375,12 @@ def _rewrite_unit(out: Path, stage: Path, i: int, job: RewriteJob) -> DoneMarker
     for rows, step, reason in drops:
         # rows picked by slicing, not with pyarrow.compute (whose first use is slow to load)
         if rows:
-            picked = pa.concat_tables([table.slice(j, 1) for j, _ in rows])
-            rejects += _duplicate_rejects(picked, [d for _, d in rows], step, reason)
+            picked = pa.concat_tables([table.slice(j, 1) for j, *_ in rows])
+            found = _duplicate_rejects(picked, [d for _, d, *_ in rows], step, reason)
+            if step == NEAR_STAGE:  # a near-duplicate's metrics name its group
+                for r, (_, _, group) in zip(found, rows):
+                    r.metrics["group"] = group
+            rejects += found
     rejects.sort(key=reject_order)
     keep = [j for j in range(n) if j not in drop]
     kept = None

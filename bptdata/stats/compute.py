@@ -22,6 +22,7 @@ import pyarrow.parquet as pq
 
 from .. import tokenizers as tk
 from ..dataset import load_manifest, rejects_path, shard_paths, verify_shard
+from .groups import dataset_groups
 from .shard import (
     AVD_TOKENIZERS,
     COMPARISON,
@@ -105,7 +106,9 @@ def compute_stats(
     dict
         JSON-serializable: ``dataset``, ``kind``, ``counts`` (manifest and what was read, per
         reason and per stage), ``totals``, ``ratio`` (total and per-mesh), ``distributions``
-        (faces, vertices, tokens, ratio), ``token_limits``, ``tokenizers`` (the comparison
+        (faces, vertices, tokens, ratio), ``groups`` (near-duplicate groups and the split's
+        sizes, :func:`~bptdata.stats.groups.dataset_groups`; None without a group column),
+        ``token_limits``, ``tokenizers`` (the comparison
         table), ``avd`` (curves), ``scatter`` (faces vs ratio sample), ``samples`` (where
         sampled kept rows live; sampled rejects), ``warnings``.
 
@@ -124,7 +127,8 @@ def compute_stats(
     kw = {"compare": compare, "max_t": max_t, "reservoir": reservoir, "samples": samples}
     kw.update(batch_rows=batch_rows, seed=seed)
     st = ShardState(max_t, reservoir, samples)
-    for part in shard_states(_jobs(shards, manifest, kind, kw, limit), workers):
+    jobs = _jobs(shards, manifest, kind, kw, limit)
+    for part in shard_states(jobs, workers):
         st.merge(part)
     rej = _read_rejects(rejects_path(root, manifest), seed, reject_samples)
     rows, mc = st.totals["rows"], manifest.get("counts", {})
@@ -159,6 +163,7 @@ def compute_stats(
         },
         "distributions": distributions,
         "quality": _quality(st, manifest),
+        "groups": dataset_groups([Path(j[0]) for j in jobs], rejects_path(root, manifest)),
         "token_limits": [
             {
                 "label": label,

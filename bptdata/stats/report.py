@@ -19,6 +19,7 @@ import numpy as np
 
 from ..dataset import shard_file
 from ..errors import named
+from .groups import group_members, group_sheet
 from .lookup import find_reject_geometry, read_row
 from .render import save_thumbnail
 from .shard import LABELS, TOKEN_LIMITS
@@ -258,6 +259,8 @@ def _write(stats: dict, out: Path, thumb_size: int, max_reject_thumbs: int) -> P
             )
     parts.append("</div>")
 
+    parts += _groups(stats, dataset, img, thumb_size)
+
     # the kept meshes of the lowest quality score: what a stricter cut would drop first
     lowest = (stats.get("quality") or {}).get("lowest_kept") or []
     if lowest:
@@ -327,6 +330,26 @@ def _thumb(dataset: Path, s: dict, img: Path, name: str, cap: str, alt: str, siz
             f"<figure><div class='missing'>no thumbnail: {esc(str(exc))}</div>"
             f"<figcaption>{cap}</figcaption></figure>"
         )
+
+
+def _groups(stats: dict, dataset: Path, img: Path, size: int, shown: int = 4) -> list[str]:
+    """The largest near-duplicate groups, one row of thumbnails each (representative first)."""
+    largest = ((stats.get("groups") or {}).get("largest") or [])[:shown]
+    if not largest:
+        return []
+    esc = html.escape
+    head = f"<h2>Near-duplicate groups (the {len(largest)} largest, representative first)</h2>"
+    try:
+        members = group_members(dataset, [g for g, _ in largest])
+        group_sheet(members, img / "groups.png", size=size)
+    except Exception as exc:  # noqa: BLE001 - one bad row must not sink the page
+        return [head, f"<p class='note'>no thumbnails: {esc(str(exc))}</p>"]
+    rows = ", ".join(f"{esc(g)} ({n} members)" for g, n in largest)
+    return [
+        head,
+        f"<p class='note'>One row per group: {rows}.</p>",
+        f"<img src='{IMG}/groups.png'>",
+    ]
 
 
 def _slug(s: str) -> str:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+from .groups import describe_groups
 from .shard import LABELS
 
 
@@ -65,6 +66,9 @@ def render_terminal(stats: dict) -> str:
             lines.append(f"  (quality: the decimated_scan filter rejects below {th})")
     if not d["faces"]["quantiles_exact"]:
         lines.append(f"  (quantiles from a uniform sample of {stats['config']['reservoir']:,})")
+    if stats.get("groups"):
+        lines.append("")
+        lines.append(describe_groups(stats["groups"]))
     lines.append("")
     t = stats["totals"]
     r = stats["ratio"]["total"]

@@ -10,6 +10,7 @@ from importlib import resources
 from pathlib import Path
 
 from ..config_table import ConfigError, bounded, choice, from_table
+from ..split import VAL_FRACTION
 from .model import ModelConfig
 from .release import ReleaseConfig
 
@@ -38,7 +39,9 @@ class TrainConfig:
     shuffle: bool = True  # units per epoch and rows through a buffer
     shuffle_buffer: int = 256
     num_workers: int = 2  # data loader workers per rank
-    val_fraction: float = bounded(0.01, high=1, below=True)  # share of uids held out (by hash)
+    val_fraction: float = bounded(
+        VAL_FRACTION, high=1, below=True
+    )  # share of uids held out (by hash)
     val_every: int = bounded(500, low=1)
     val_batches: int = 20  # per rank
     ckpt_every: int = bounded(1000, low=1)

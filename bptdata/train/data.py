@@ -8,8 +8,9 @@ rows as readers. It shuffles units per epoch and rows through a buffer, draws
 ``num_points`` of the stored points per sample, optionally augments (per-axis scale,
 re-quantize, re-tokenize) and batches by a token budget. Every random choice about a sample is
 seeded by (seed, epoch, uid), so a resumed run sees the same batches as an uninterrupted one.
-Validation rows are held out by a hash of their :func:`split_key` (:func:`is_val`): a
-near-duplicate ``group`` where the dataset has that column, else the uid.
+Validation rows are held out by a hash of their :func:`~bptdata.split.split_key`
+(:func:`~bptdata.split.is_val`): a near-duplicate ``group`` where the dataset has that column,
+else the uid.
 """
 
 from __future__ import annotations
@@ -27,22 +28,8 @@ from ..codec import encode
 from ..dataset import DatasetError, damaged, load_manifest, rows_of, verify_dataset
 from ..points import uid_seed
 from ..quantize import dequantize, preprocess
+from ..split import SPLIT_COLUMNS, is_val, split_key
 from .model import BOS, EOS, IGNORE, PAD
-
-
-def is_val(uid: str, fraction: float) -> bool:
-    """Whether ``uid`` is in the validation split (a stable hash of the uid below ``fraction``)."""
-    return fraction > 0 and uid_seed(uid, salt=0x7A1) / 2.0**64 < fraction
-
-
-#: the columns a split is decided from (``group`` only where the shards have it)
-SPLIT_COLUMNS = ["uid", "num_tokens", "group"]
-
-
-def split_key(row: dict) -> str:
-    """What a row's split is drawn from: its near-duplicate ``group`` where the dataset has
-    that column, else its uid (a group's members all land in the same split)."""
-    return row.get("group") or row["uid"]
 
 
 def augment_scale(
@@ -89,37 +76,53 @@ def count_rows(data_dir, max_len: int, val_fraction: float) -> dict:
 
     Returns
     -------
-    dict with, per split (``train``, ``val``): ``rows``, ``used``, ``too_long`` and
-    ``longest`` (tokens of its longest row); and ``context`` (the tokens a row may have) and
+    dict with, per split (``train``, ``val``): ``rows``, ``groups`` (distinct
+    near-duplicate groups, :func:`~bptdata.split.split_key`), ``used``, ``too_long`` and
+    ``longest`` (tokens of its longest row); ``split_by`` (``group``, or ``uid`` where the
+    dataset has no group column), ``val_fraction``; and ``context`` (the tokens a row may have) and
     ``fit_max_len`` (the ``tokenize --max-len`` that would make every row fit: the context).
     """
     counts = {s: {"rows": 0, "used": 0, "too_long": 0, "longest": 0} for s in ("train", "val")}
+    keys: dict[str, set] = {"train": set(), "val": set()}
+    grouped = False
     manifest = load_manifest(data_dir)
     for s in manifest["shards"]:
         shard = Path(data_dir) / s["path"]
         try:
             pf = pq.ParquetFile(shard)
             cols = [c for c in SPLIT_COLUMNS if c in pf.schema_arrow.names]
+            grouped = grouped or "group" in cols
             rows = pf.read(columns=cols).to_pylist()
         except pa.ArrowException as exc:
             raise damaged(shard, exc, manifest) from None
         for row in rows:
             n = row["num_tokens"]
-            c = counts["val" if is_val(split_key(row), val_fraction) else "train"]
+            key = split_key(row)
+            split = "val" if is_val(key, val_fraction) else "train"
+            c = counts[split]
+            keys[split].add(key)
             c["rows"] += 1
             c["longest"] = max(c["longest"], n)
             if n + 2 > max_len:
                 c["too_long"] += 1
             else:
                 c["used"] += 1
+    for split, k in keys.items():
+        counts[split]["groups"] = len(k)
+    counts["split_by"] = "group" if grouped else "uid"
+    counts["val_fraction"] = val_fraction
     counts["context"] = max_len - 2
     counts["fit_max_len"] = max_len - 2
     return counts
 
 
 def describe_counts(counts: dict) -> str:
-    """One line per split: rows used and skipped, and how to use every row."""
-    lines = []
+    """The split's sizes; one line per split: rows used and skipped; how to use every row."""
+    t, v = counts["train"], counts["val"]
+    lines = [
+        f"split by {counts['split_by']} (val_fraction {counts['val_fraction']:g}): train "
+        f"{t['rows']} rows in {t['groups']} groups, val {v['rows']} rows in {v['groups']} groups"
+    ]
     for split in ("train", "val"):
         c = counts[split]
         if not c["rows"]:
