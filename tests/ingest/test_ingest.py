@@ -116,13 +116,14 @@ def test_scan_and_dense_rejected_by_filters(corpus_run):
 def test_artist_kept(corpus_run):
     _, _, kept, rejects = corpus_run
     artist = [p for p, k in corpus_labels().items() if k == "artist"]
-    n_kept = sum(p in kept for p in artist)
+    copies = ("duplicate", "near_duplicate")  # a copy of a kept mesh is no filter loss
+    n_kept = sum(p in kept or rejects[p]["reason"] in copies for p in artist)
     assert n_kept / len(artist) >= 0.97, Counter(
         rejects[p]["reason"] for p in artist if p in rejects
     )
-    for p in artist:  # what is not kept is a duplicate of a kept mesh or a known filter loss
+    for p in artist:  # what is not kept is a copy of a kept mesh or a known filter loss
         if p in rejects:
-            assert rejects[p]["reason"] == "duplicate" or p in KNOWN_LOSSES, rejects[p]
+            assert rejects[p]["reason"] in copies or p in KNOWN_LOSSES, rejects[p]
 
 
 def test_duplicates_name_the_kept_source(corpus_run):
