@@ -108,18 +108,18 @@ TRAIN_FIELDS = [
     pa.field("faces", TRIPLE_I32),
     pa.field("points", TRIPLE_F16),  # (N, 3) surface points in [-1, 1]
     pa.field("normals", TRIPLE_F16),  # (N, 3) unit face normals of the points
-    GROUP_FIELD,  # the meshes row's group, where the meshes dataset has one
-]
+]  # then GROUP_FIELD, where the meshes dataset has it (grouped_schema)
 TRAIN_SCHEMA = pa.schema(TRAIN_FIELDS)
 
 
 def grouped_schema(schema: pa.Schema, grouped: bool) -> pa.Schema:
-    """``schema`` (:data:`MESHES_SCHEMA` or :data:`TRAIN_SCHEMA`) with its ``group`` column, or
-    without it: a run that does not group (``[neardup] mode = "off"``, the reference preset)
-    writes the columns of a bptdata before near-duplicates, byte for byte."""
+    """``schema`` (:data:`MESHES_SCHEMA` or :data:`TRAIN_SCHEMA`) with the ``group`` column
+    last, or without it: a run that does not group (``[neardup] mode = "off"``, the reference
+    preset) writes the columns of a bptdata before near-duplicates, byte for byte."""
+    at = schema.get_field_index(GROUP_FIELD.name)
     if grouped:
-        return schema
-    return schema.remove(schema.get_field_index(GROUP_FIELD.name))
+        return schema if at >= 0 else schema.append(GROUP_FIELD)
+    return schema if at < 0 else schema.remove(at)
 
 
 REJECT_SCHEMA = pa.schema(

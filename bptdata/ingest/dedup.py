@@ -218,7 +218,7 @@ def commit_units(
     final = dict(done_units(out) if final is None else final)
     staged = done_units(stage) if staged is None else staged
     seen: dict[str, str] = {}
-    dups: dict[int, list[tuple[int, str]]] = {}  # unit -> (row, detail) of its exact copies
+    dups: dict[int, list[tuple[int, str]]] = {}  # unit -> (row, uid) of its exact copies
     uids: dict[int, list[str]] = {}  # unit -> its staged rows' uids (with ``near``)
     left: list[tuple[int, int]] = []  # (unit, row) exact de-duplication keeps (with ``near``)
     for u in units:
@@ -235,11 +235,12 @@ def commit_units(
             pairs = rows[i] if i in rows else _shard_rows(stage / shard_name(i), roots)
         for j, (uid, src) in enumerate(pairs):
             if dedup and uid in seen:
-                dups.setdefault(i, []).append((j, duplicate_detail(seen[uid])))
+                dups.setdefault(i, []).append((j, uid))
             else:
                 seen.setdefault(uid, src)
                 left.append((i, j))
-    groups, near_rows = near.decide(left) if near is not None else ({}, {})
+    groups, near_rows, renamed = near.decide(left) if near is not None else ({}, {}, {})
+    seen.update(renamed)  # an exact copy of a near-duplicate names the row kept for both
     rewrites: list[Unit] = []  # units to rewrite, one RewriteJob each
     for u in units:
         i = u.index
@@ -249,7 +250,7 @@ def commit_units(
                 rewrites += [Unit(i, [job])] if job else []
             continue
         marker = staged[i]
-        job = RewriteJob(marker, dups.get(i, []), {})
+        job = RewriteJob(marker, [(j, duplicate_detail(seen[u])) for j, u in dups.get(i, [])], {})
         if near is not None:  # its signatures first: the marker commits the unit
             _link(sidecar_path(stage, i, NEAR), sidecar_path(out, i, NEAR))
             _near_rows(job, i, uids[i], groups, near_rows)

@@ -151,18 +151,24 @@ def near_duplicates(
     drops : dict row -> detail
         The rows to reject as ``near_duplicate`` (empty unless ``reject``).
     """
+    groups, matches = _search(rows, reject)
+    drops = {
+        i: near_duplicate_detail(_label(rows[j], roots), score) for i, (j, score) in matches.items()
+    }
+    return groups, drops
+
+
+def _search(rows: list[NearRow], reject: bool) -> tuple[list[str], dict[int, tuple[int, float]]]:
+    """Per row its group's uid; per dropped row the kept row it matched and the similarity."""
     keys = [(r.root, r.source) for r in rows]  # discovery order
     g = find_groups([r.signature for r in rows], keys, reject=reject)
     groups = [rows[int(g.group[i])].uid for i in range(len(rows))]
-    drops = {}
-    for i in range(len(rows)):
-        j = int(g.match[i])
-        if j >= 0:
-            kept = rows[j]
-            drops[i] = near_duplicate_detail(
-                source_label(kept.source, kept.root, roots), float(g.score[i])
-            )
-    return groups, drops
+    matches = {i: (int(g.match[i]), float(g.score[i])) for i in range(len(rows)) if g.match[i] >= 0}
+    return groups, matches
+
+
+def _label(row: NearRow, roots: int) -> str:
+    return source_label(row.source, row.root, roots)
 
 
 class NearCommit:
@@ -182,11 +188,17 @@ class NearCommit:
         near = self._rows[index] = read_signatures(folder, index)
         return [KeptRow(r.uid, source_label(r.source, r.root, self.roots)) for r in near]
 
-    def decide(
-        self, kept: list[tuple[int, int]]
-    ) -> tuple[dict[tuple[int, int], str], dict[tuple[int, int], str]]:
-        """``kept``: (unit, row) of every row exact de-duplication kept. Returns the group of
-        each, and the detail of each row to reject as ``near_duplicate``, by (unit, row)."""
-        rows = [self._rows[i][j] for i, j in kept]
-        groups, drops = near_duplicates(rows, self.roots, self.reject)
-        return dict(zip(kept, groups)), {kept[k]: d for k, d in drops.items()}
+    def decide(self, kept: list[tuple[int, int]]) -> tuple[dict, dict, dict]:
+        """``kept``: (unit, row) of every row exact de-duplication kept.
+
+        Returns the group of each and the detail of each row to reject as ``near_duplicate``,
+        by (unit, row); and for each such row's uid, how an exact copy's ``duplicate`` detail
+        names it (``a.obj, a near-duplicate of b.obj``: the row kept is b.obj).
+        """
+        rows, n = [self._rows[i][j] for i, j in kept], self.roots
+        groups, matches = _search(rows, self.reject)
+        drops, labels = {}, {}
+        for k, (j, score) in matches.items():
+            drops[kept[k]] = near_duplicate_detail(_label(rows[j], n), score)
+            labels[rows[k].uid] = f"{_label(rows[k], n)}, a near-duplicate of {_label(rows[j], n)}"
+        return dict(zip(kept, groups)), drops, labels

@@ -132,8 +132,14 @@ def test_duplicates_name_the_kept_source(corpus_run):
     assert dups
     for r in dups:
         src = r["detail"].split("same quantized mesh as ")[1].split(" (kept)")[0]
+        # a copy of a near-duplicate: "same quantized mesh as a.obj, a near-duplicate of b.obj"
+        copy, _, src = src.rpartition(", a near-duplicate of ")
         assert src in kept
-        assert json.loads(r["metrics"])["uid"] == kept[src]["uid"]
+        if copy:
+            assert rejects[copy]["reason"] == "near_duplicate"
+            assert json.loads(r["metrics"])["uid"] == json.loads(rejects[copy]["metrics"])["uid"]
+        else:
+            assert json.loads(r["metrics"])["uid"] == kept[src]["uid"]
     uids = [r["uid"] for r in kept.values()]
     assert len(uids) == len(set(uids))
 
