@@ -62,8 +62,15 @@ def test_rows_longer_than_the_context_are_counted_printed_and_stored(data, tmp_p
     assert f"--max-len {block - 2}" in text and f"block_size is at least {lengths[-1] + 2}" in text
     meta = json.loads((tmp_path / "run" / "meta_000001.json").read_text())
     rows = meta["data"]["rows"]
-    assert rows["train"] == {"rows": 8, "used": 6, "too_long": 2, "longest": lengths[-1]}
-    assert rows["fit_max_len"] == block - 2
+    assert rows["train"] == {
+        "rows": 8,
+        "groups": 8,  # no group column: each row is its own
+        "used": 6,
+        "too_long": 2,
+        "longest": lengths[-1],
+    }
+    assert rows["fit_max_len"] == block - 2 and rows["split_by"] == "uid"
+    assert "split by uid (val_fraction 0): train 8 rows in 8 groups, val 0 rows" in text
 
 
 def test_a_run_that_skips_most_rows_says_so_loudly(data, tmp_path):
