@@ -227,3 +227,29 @@ def test_corpus_near_duplicates_name_a_kept_row(tmp_path):
         assert g in kept
         label = r["detail"].removeprefix("near-duplicate of ").split(" (kept)")[0]
         assert label in {k["source"] for k in kept.values() if k["group"] == g}
+
+
+def test_a_committed_unit_whose_groups_moved_is_rewritten(assets, tmp_path):
+    """A resume that redoes a unit (a package installed since) may join two groups: a unit
+    committed before keeps its rows, and is rewritten with the new groups, its marker's sha256
+    that of the new shard."""
+    import pyarrow.parquet as pq
+
+    from bptdata.dataset.units import done_units
+    from bptdata.ingest.dedup import _regroup, _rewrite_unit
+    from bptdata.ingest.neardup import read_signatures
+
+    out = tmp_path / "group"
+    ingest([assets], out, _pipe(tmp_path, "group"), workers=1)
+    marker = done_units(out)[0]
+    shard = out / marker.shard["path"]
+    uids = [r.uid for r in read_signatures(out, 0)]
+    have = pq.read_table(shard, columns=["group"]).column(0).to_pylist()
+    same = {(0, j): g for j, g in enumerate(have)}
+    assert _regroup(out, 0, marker, uids, same, {}) is None  # nothing moved: left as it is
+    moved = dict(same) | {(0, 1): uids[0]}  # the table joins the chair's group
+    job = _regroup(out, 0, marker, uids, moved, {})
+    again = _rewrite_unit(out, out / "_stage", 0, job)
+    assert pq.read_table(shard, columns=["group"]).column(0).to_pylist() == [uids[0], uids[0]]
+    assert done_units(out)[0].shard == again.shard  # intact: a later resume keeps it
+    assert pq.read_table(shard, columns=["uid"]).column(0).to_pylist() == uids
