@@ -14,7 +14,6 @@ depend on the rows alone, never on the order units ran in.
 from __future__ import annotations
 
 import dataclasses
-import io
 from pathlib import Path
 
 import numpy as np
@@ -52,56 +51,79 @@ def signature_path(folder: str | Path, index: int) -> Path:
     return sidecar_path(folder, index, NEAR)
 
 
-def _array_bytes(a: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
-    return buf.getvalue()
+#: the schema metadata key that says which Signature fields are lists of arrays
+_KINDS = b"bptdata.signature.lists"
 
 
-def _array(b: bytes) -> np.ndarray:
-    return np.load(io.BytesIO(b), allow_pickle=False)
+def _column(values: list) -> tuple[pa.Array, pa.Array]:
+    """One Signature field over the rows (an array, a list of arrays or None each) as two
+    ``list<list<..>>`` columns: per row its arrays' values (flat, their own dtype) and their
+    shapes; a row without a signature is null."""
+    arrays = [a for v in values if v is not None for a in (v if isinstance(v, list) else [v])]
+    dtype = arrays[0].dtype if arrays else np.dtype(np.int32)
+    counts = [0 if v is None else len(v) if isinstance(v, list) else 1 for v in values]
+    outer = pa.array(np.concatenate([[0], np.cumsum(counts)]).astype(np.int32))
+    mask = pa.array([v is None for v in values])
+    sizes = np.concatenate([[0], np.cumsum([a.size for a in arrays])]).astype(np.int32)
+    flat = np.concatenate([a.ravel() for a in arrays]) if arrays else np.zeros(0, dtype)
+    inner = pa.ListArray.from_arrays(pa.array(sizes), pa.array(flat.astype(dtype, copy=False)))
+    dims = np.concatenate([[0], np.cumsum([a.ndim for a in arrays])]).astype(np.int32)
+    shape = [d for a in arrays for d in a.shape]
+    shapes = pa.ListArray.from_arrays(pa.array(dims), pa.array(shape, pa.int32()))
+    return (
+        pa.ListArray.from_arrays(outer, inner, mask=mask),
+        pa.ListArray.from_arrays(outer, shapes, mask=mask),
+    )
+
+
+def _arrays(column: pa.ChunkedArray, shapes: pa.ChunkedArray) -> list[list[np.ndarray] | None]:
+    """Inverse of :func:`_column`: per row its arrays (None: no signature)."""
+    col, shp = column.combine_chunks(), shapes.combine_chunks()
+    outer, valid = col.offsets.to_numpy(), col.is_valid().to_numpy(zero_copy_only=False)
+    inner = col.values.offsets.to_numpy()
+    flat = col.values.values.to_numpy(zero_copy_only=False).copy()  # writable, like np arrays
+    dims, dim = shp.values.offsets.to_numpy(), shp.values.values.to_numpy().tolist()
+    out = []
+    for k in range(len(col)):
+        ids = range(outer[k], outer[k + 1])
+        out.append(
+            [flat[inner[a] : inner[a + 1]].reshape(dim[dims[a] : dims[a + 1]]) for a in ids]
+            if valid[k]
+            else None
+        )
+    return out
 
 
 def signatures_table(rows: list[NearRow]) -> pa.Table:
-    """Rows as a table: ``uid``, ``source``, ``root``, ``signed``, then one column per field of
-    :class:`~bptdata.neardup.Signature` (an array as its ``.npy`` bytes, a list of arrays as a
-    list of them), whatever fields it has."""
+    """Rows as a table: ``uid``, ``source``, ``root``, ``signed``, then per field of
+    :class:`~bptdata.neardup.Signature`, whatever fields it has, its arrays' values (typed,
+    so sorted cells are delta-encoded) and ``FIELD.shape``."""
     cols = {
         "uid": pa.array([r.uid for r in rows], pa.string()),
         "source": pa.array([r.source for r in rows], pa.string()),
         "root": pa.array([r.root for r in rows], pa.int32()),
         "signed": pa.array([r.signature is not None for r in rows], pa.bool_()),
     }
+    lists = []
     for f in dataclasses.fields(Signature):
         values = [None if r.signature is None else getattr(r.signature, f.name) for r in rows]
-        listed = any(isinstance(v, list) for v in values)
-        enc = [
-            None if v is None else [_array_bytes(a) for a in v] if listed else _array_bytes(v)
-            for v in values
-        ]
-        cols[f.name] = pa.array(enc, pa.list_(pa.binary()) if listed else pa.binary())
-    return pa.table(cols)
+        if any(isinstance(v, list) for v in values):
+            lists.append(f.name)
+        cols[f.name], cols[f.name + ".shape"] = _column(values)
+    return pa.table(cols).replace_schema_metadata({_KINDS: ",".join(lists).encode()})
 
 
 def rows_from_table(table: pa.Table) -> list[NearRow]:
     """Inverse of :func:`signatures_table`."""
-    names = [f.name for f in dataclasses.fields(Signature)]
-    d = table.to_pydict()
+    lists = set((table.schema.metadata or {}).get(_KINDS, b"").decode().split(","))
+    fields = {}
+    for f in dataclasses.fields(Signature):
+        got = _arrays(table.column(f.name), table.column(f.name + ".shape"))
+        fields[f.name] = got if f.name in lists else [None if v is None else v[0] for v in got]
+    d = table.select(["uid", "source", "root", "signed"]).to_pydict()
     out = []
     for k in range(table.num_rows):
-        sig = None
-        if d["signed"][k]:
-            parts = {}
-            for name in names:
-                v = d[name][k]
-                parts[name] = (
-                    None
-                    if v is None
-                    else [_array(b) for b in v]
-                    if isinstance(v, list)
-                    else _array(v)
-                )
-            sig = Signature(**parts)
+        sig = Signature(**{n: v[k] for n, v in fields.items()}) if d["signed"][k] else None
         out.append(NearRow(d["uid"][k], d["source"][k], d["root"][k], sig))
     return out
 
