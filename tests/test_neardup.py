@@ -265,6 +265,8 @@ def test_signatures_round_trip_through_their_file(tmp_path):
     recs = [_record("a.obj", v, f), _record("b.obj", *lamp(), root=1)]
     rows = signature_rows(recs) + [signature_rows(recs[:1])[0]]
     rows[-1].signature, rows[-1].source = None, "c.obj"
+    write_signatures(tmp_path, 8, [])  # a unit that kept nothing
+    assert read_signatures(tmp_path, 8) == []
     write_signatures(tmp_path, 7, rows)
     back = read_signatures(tmp_path, 7)
     assert [(r.uid, r.source, r.root) for r in back] == [(r.uid, r.source, r.root) for r in rows]

@@ -63,7 +63,7 @@ def _column(values: list) -> tuple[pa.Array, pa.Array]:
     dtype = arrays[0].dtype if arrays else np.dtype(np.int32)
     counts = [0 if v is None else len(v) if isinstance(v, list) else 1 for v in values]
     outer = pa.array(np.concatenate([[0], np.cumsum(counts)]).astype(np.int32))
-    mask = pa.array([v is None for v in values])
+    mask = pa.array([v is None for v in values], pa.bool_())
     sizes = np.concatenate([[0], np.cumsum([a.size for a in arrays])]).astype(np.int32)
     flat = np.concatenate([a.ravel() for a in arrays]) if arrays else np.zeros(0, dtype)
     inner = pa.ListArray.from_arrays(pa.array(sizes), pa.array(flat.astype(dtype, copy=False)))
