@@ -17,6 +17,7 @@ shipped model and held out; ``--out FILE`` writes the refitted model where a pip
 it (``[filters] quality_model = "FILE"``).
 
 Usage: python scripts/fit_quality.py [--cache /work/cache-q] [--baseline] [--write]
+       python scripts/fit_quality.py --cached --without local   (an ablation; --evidence)
        python scripts/fit_quality.py --cache DIR --decisions DATASET/review.jsonl --out model.json
 """
 
@@ -38,16 +39,21 @@ from quality_data import samples  # noqa: E402
 from quality_decisions import decided_rows, decided_table, with_decisions  # noqa: E402
 from quality_tables import report  # noqa: E402
 
+from bptdata.quality_local import LOCAL_NAMES  # noqa: E402
 from bptdata.quality_model import (  # noqa: E402
+    EVIDENCE,
     FEATURES,
     MISSING,
     MODEL_PATH,
     features,
     score_features,
 )
+from bptdata.quality_topology import TOPOLOGY_NAMES  # noqa: E402
 
-#: the forest: trees, their depth at most, and rows a leaf holds at least
-TREES, DEPTH, LEAF = 40, 8, 3
+#: the forest: trees, their depth at most, and rows a leaf holds at least (about 550 KB of JSON)
+TREES, DEPTH, LEAF = 80, 12, 2
+#: measure groups that ``--without`` leaves out (the ablation)
+GROUPS = {"local": LOCAL_NAMES, "topology": TOPOLOGY_NAMES, "evidence": EVIDENCE}
 #: the artist rows' share of the total weight (each group an equal part of it)
 ARTIST_WEIGHT = 0.5
 #: a poor group's weight on its corpus files as they are
@@ -55,16 +61,20 @@ CORPUS_SHARE = 0.5
 SEED = 24
 
 
-def matrix(rows: list[dict]) -> np.ndarray:
+def matrix(rows: list[dict], without=()) -> np.ndarray:
+    """The model's inputs (N, len(FEATURES)); the groups ``without`` all MISSING (never split on)."""
     x = np.array([features(r) for r in rows], dtype=np.float64)
+    for g in without:
+        x[:, [FEATURES.index(n) for n in GROUPS[g]]] = np.nan
     return np.where(np.isnan(x), MISSING, x)
 
 
 def forest(x: np.ndarray, y: np.ndarray, w: np.ndarray):
-    """A random forest (scikit-learn) on rows ``x`` weighted by ``w``."""
-    from sklearn.ensemble import RandomForestClassifier
+    """An extremely randomized forest (scikit-learn) on rows ``x`` weighted by ``w``: random
+    split points generalize to unseen packs better than a random forest's best ones."""
+    from sklearn.ensemble import ExtraTreesClassifier
 
-    f = RandomForestClassifier(
+    f = ExtraTreesClassifier(
         n_estimators=TREES, max_depth=DEPTH, min_samples_leaf=LEAF, random_state=SEED
     )
     return f.fit(x, y, sample_weight=w)
@@ -72,18 +82,24 @@ def forest(x: np.ndarray, y: np.ndarray, w: np.ndarray):
 
 def export(f) -> dict:
     """The forest as :mod:`bptdata.quality_model` reads it: every tree's nodes end to end."""
-    keys = {"feature": [], "threshold": [], "left": [], "right": [], "value": [], "roots": []}
+    keys = {"feature": [], "threshold": [], "right": [], "value": [], "roots": []}
     for est in f.estimators_:
         t = est.tree_
         off = len(keys["feature"])
         keys["roots"].append(off)
         leaf = t.children_left < 0
+        inner = np.flatnonzero(~leaf)
+        assert (t.children_left[inner] == inner + 1).all()  # depth first: left is the next
+        # the largest float32 at or below each threshold splits float32 inputs the same
+        thr = t.threshold.astype(np.float32)
+        thr = np.where(thr > t.threshold, np.nextafter(thr, np.float32(-np.inf)), thr)
         keys["feature"] += np.where(leaf, -1, t.feature).tolist()
-        keys["threshold"] += np.where(leaf, 0.0, t.threshold).tolist()
-        keys["left"] += np.where(leaf, -1, t.children_left + off).tolist()
-        keys["right"] += np.where(leaf, -1, t.children_right + off).tolist()
+        # written as float32's shortest decimal: bptdata.quality_model reads it back as float32
+        keys["threshold"] += [float(str(c)) if c else 0 for c in np.where(leaf, 0, thr)]
+        # the right child as an offset from its parent (short numbers), 0 at a leaf
+        keys["right"] += np.where(leaf, 0, t.children_right - np.arange(len(leaf))).tolist()
         v = t.value[:, 0, :]
-        keys["value"] += (v[:, 1] / v.sum(axis=1)).round(5).tolist()
+        keys["value"] += (v[:, 1] / v.sum(axis=1)).round(4).tolist()
     return {"features": FEATURES, **keys}
 
 
@@ -166,9 +182,17 @@ def main(argv=None) -> int:
         "--decision-share", type=float, default=0.25, help="the decided meshes' share of weight"
     )
     ap.add_argument("--out", type=Path, help="write the fitted model here (for a pipeline TOML)")
+    ap.add_argument(
+        "--without", action="append", default=[], choices=sorted(GROUPS), help="ablation"
+    )
+    ap.add_argument(
+        "--evidence", action="store_true", help="fit on the file's evidence too (not shipped)"
+    )
     args = ap.parse_args(argv)
+    if not args.evidence:  # held out it buys nothing (docs/pipeline.md): the shipped fit
+        args.without.append("evidence")
     rows = samples(args.corpus, args.cache, make=not args.cached)
-    x = matrix(rows)
+    x = matrix(rows, args.without)
     y = np.array([r["label"] for r in rows], dtype=np.float64)
     print(f"{len(rows)} samples: {int(y.sum())} artist, {int(len(y) - y.sum())} poor")
     raw = ours(rows, x, y)
@@ -190,7 +214,7 @@ def main(argv=None) -> int:
             return 1
         weigh, n = with_decisions(weights, args.decision_share), len(rows)
         rows = rows + mine
-        x = matrix(rows)
+        x = matrix(rows, args.without)
         y = np.array([r["label"] for r in rows], dtype=np.float64)
         print(f"\n=== after: with {len(mine)} decided meshes ({args.decisions}) ===")
         raw = ours(rows, x, y, weigh)
@@ -207,7 +231,7 @@ def main(argv=None) -> int:
     if args.write:
         model["fitted_by"] = "scripts/fit_quality.py"
         model["cuts"] = cuts
-        MODEL_PATH.write_text(json.dumps(model, indent=1) + "\n")
+        MODEL_PATH.write_text(json.dumps(model, separators=(",", ":")) + "\n")
         print(f"wrote {MODEL_PATH}")
     if args.out:
         args.out.write_text(json.dumps({**model, "fitted_by": "scripts/fit_quality.py"}) + "\n")

@@ -16,7 +16,7 @@ from bptdata.metrics import measure
 from bptdata.quantize import preprocess
 
 from ..conftest import CORPUS, corpus_labels, need_shared
-from ..test_quality import decimated_blob
+from ..test_quality import decimated_blob, modeller_kit
 
 CFG = FilterConfig()  # the default preset's thresholds
 
@@ -119,16 +119,7 @@ def test_decimated_scan():
     m = metrics_of(dv.astype(np.float64), df)
     assert m["quality"] < CFG.min_quality
     assert filters.decimated_scan(m, CFG) == "decimated_scan"
-    # a modeller's kit: boxes and cylinders, flat faces, right angles, mirror halves
-    parts = [
-        trimesh.creation.box(extents=(1, 0.5, 2)).apply_translation((3 * (k % 6), 3 * (k // 6), 0))
-        for k in range(24)
-    ] + [
-        trimesh.creation.cylinder(0.5, 2, sections=16).apply_translation((k, -3, 0))
-        for k in range(4)
-    ]
-    kit = trimesh.util.concatenate(parts)
-    m = metrics_of(kit.vertices, kit.faces)
+    m = metrics_of(*modeller_kit())  # boxes and cylinders: flat faces, right angles, mirrors
     assert m["num_faces"] >= CFG.quality_min_faces
     assert filters.decimated_scan(m, CFG) is None
 
@@ -157,16 +148,13 @@ def artist_metrics():
     return out
 
 
-#: the artist meshes the default thresholds reject (documented in docs/pipeline.md, "Filters")
+#: the artist meshes the default thresholds reject (documented in docs/pipeline.md, "Filters"),
+#: each with its reason
 KNOWN_LOSSES = {
-    "artist/quaternius/ultimate_space_pack_Spaceship_BarbaraTheBee-transformed.glb",
-    "artist/quaternius/ultimate_space_pack_Tree_Blob_2-transformed.glb",
-    "artist/quaternius-more/modular_men__Farmer.glb",
-    "artist/quaternius-more/platformer_game_pack__Bee.glb",
-    "artist/quaternius-more/ultimate_space_pack__Planet_3-transformed.glb",
-    "artist/quaternius-more/ultimate_space_pack__Planet_6-transformed.glb",
-    "artist/quaternius-more/ultimate_space_pack__Planet_10-transformed.glb",
-    "artist/quaternius-more/real_time_strategy_pack__MountainLarge_Single.glb",  # decimated_scan
+    # decimated_scan: one smooth, irregular shell of 628 faces, mirror- and ring-free, with a
+    # decimator's edge spread: as a decimated scan of a mountain would be (quality just under
+    # the cut with the shipped model; 0.003 held out)
+    "artist/quaternius-more/real_time_strategy_pack__MountainLarge_Single.glb",
 }
 
 
