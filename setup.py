@@ -4,7 +4,9 @@
 - ``bptdata._mesh`` (bptdata/_mesh.c): ingest's preprocessing and per-mesh metrics, the same
   results as the numpy reference bit for bit; ``-ffp-contract=off`` keeps the compiler from
   fusing multiply-adds (which would round differently from numpy);
-- ``bptdata._quality`` (bptdata/_quality.c): the quality measures of bptdata.quality, likewise.
+- ``bptdata._quality`` (bptdata/_quality.c): the quality measures of bptdata.quality, likewise;
+- ``bptdata._neardup`` (bptdata/_neardup.c): near-duplicate signatures and the exact check of
+  bptdata.neardup, likewise.
 
 Without a C compiler the install still succeeds and bptdata runs its pure-Python/numpy
 implementations (same tokens, same rows, slower).
@@ -37,6 +39,12 @@ setup(
         Extension(
             "bptdata._quality",
             ["bptdata/_quality.c"],
+            optional=True,
+            extra_compile_args=["-ffp-contract=off", "-fno-fast-math"],
+        ),
+        Extension(
+            "bptdata._neardup",
+            ["bptdata/_neardup.c"],
             optional=True,
             extra_compile_args=["-ffp-contract=off", "-fno-fast-math"],
         ),

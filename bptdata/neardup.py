@@ -28,6 +28,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+try:  # the C fast path (bptdata/_neardup.c): the same signatures and scores bit for bit
+    from . import _neardup
+except ImportError:  # no compiler at install: numpy below
+    _neardup = None
+
 #: cells per axis of the grid the exact check compares (1/32 of the longest extent)
 VOXELS = 32
 #: surface samples per part (about 0.7 per surface cell of a cube; the check's one-cell
@@ -69,6 +74,9 @@ def _coarse_maps() -> np.ndarray:
 
 _MAPS = _coarse_maps()
 _CELL_HASH = np.random.default_rng(_SEED).integers(0, 2**32, size=COARSE**3, dtype=np.uint64)
+_PERM_TABLE = np.ascontiguousarray(np.concatenate([_ORDERS, _FLIPS], axis=1), dtype=np.int64)
+if _neardup is not None and _neardup.grid() != (VOXELS, COARSE, HASHES):
+    _neardup = None  # built for other grid sizes: numpy
 
 
 @dataclass(slots=True)
@@ -174,9 +182,11 @@ def frames(xyz: np.ndarray, aspect: np.ndarray) -> np.ndarray:
     """Indices into :data:`PERMS` of the canonical frames of cells (K, 3) of a part with
     proportions ``aspect`` (3,): axes by decreasing extent, each turned so its skew is
     positive; every frame where two extents or a skew are too close to call."""
-    d = xyz - (VOXELS - 1) / 2
-    skew = (d**3).mean(axis=0) / ((d * d).mean(axis=0) + 1e-9) ** 1.5
-    v, sk = aspect[_ORDERS] + 1e-6, skew[_ORDERS]  # (48, 3) in each frame's axis order
+    e = 2 * xyz.astype(np.int64) - (VOXELS - 1)  # twice the offset from the centre: exact
+    m2, m3 = (e * e).sum(axis=0) / len(e), (e * e * e).sum(axis=0) / len(e)
+    skew = m3 / (m2 * np.sqrt(m2))
+    v = np.asarray(aspect, dtype=np.float64)[_ORDERS] + 1e-6  # (48, 3) in each frame's order
+    sk = skew[_ORDERS]
     ordered = (v[:, 1] <= v[:, 0] * (1 + AMBIGUOUS)) & (v[:, 2] <= v[:, 1] * (1 + AMBIGUOUS))
     signs = np.where(_FLIPS, sk < AMBIGUOUS, sk > -AMBIGUOUS).all(axis=1)
     return np.nonzero(ordered & signs)[0]
@@ -208,7 +218,7 @@ def _part(cells: np.ndarray, aspect: np.ndarray) -> tuple:
     return cells.astype(np.uint16), sketches(coords(cells), aspect), aspect
 
 
-def signature(vertices: np.ndarray, faces: np.ndarray) -> Signature | None:
+def signature(vertices: np.ndarray, faces: np.ndarray, impl: str = "auto") -> Signature | None:
     """The near-duplicate signature of a quantized mesh (None: no face has area).
 
     Parameters
@@ -216,11 +226,29 @@ def signature(vertices: np.ndarray, faces: np.ndarray) -> Signature | None:
     vertices : (V, 3) int
         Quantized coordinates (any bits: only their ratios matter).
     faces : (F, 3) int
+    impl : {"auto", "numpy"}
+        ``"auto"``: the C fast path where it is built (the same arrays), else numpy.
     """
-    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    if len(f) == 0:
+    v = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64).reshape(-1, 3))
+    f = np.ascontiguousarray(np.asarray(faces, dtype=np.int64).reshape(-1, 3))
+    if len(f) == 0 or len(v) == 0:
         return None
+    if impl == "auto" and _neardup is not None:
+        parts = _neardup.signature(
+            v, f, SAMPLES, MIN_PART_SHARE, MAX_PARTS, _CELL_HASH, _PERM_TABLE, AMBIGUOUS
+        )
+        if parts is None:
+            return None
+        return Signature(
+            [np.frombuffer(c, dtype=np.uint16) for c, _, _ in parts],
+            [np.frombuffer(k, dtype=np.uint32).reshape(-1, HASHES) for _, k, _ in parts],
+            np.stack([np.frombuffer(a, dtype=np.float32) for _, _, a in parts]),
+        )
+    return signature_numpy(v, f)
+
+
+def signature_numpy(v: np.ndarray, f: np.ndarray) -> Signature | None:
+    """:func:`signature` in numpy (the reference the C fast path is tested against)."""
     corners = v[f]
     pts, _ = surface_samples(corners, SAMPLES)
     if len(pts) == 0:
@@ -238,10 +266,10 @@ def signature(vertices: np.ndarray, faces: np.ndarray) -> Signature | None:
             face_label = label[_cells(corners.mean(axis=1), lo, hi)]
             for c in sorted(big):
                 part = corners[face_label == c + 1]
-                if len(part) == 0:  # no face centre in the cluster's cells
+                p, _ = surface_samples(part, SAMPLES)
+                if len(p) == 0:  # no face of area has its centre in the cluster's cells
                     continue
                 flat = part.reshape(-1, 3)
-                p, _ = surface_samples(part, SAMPLES)
                 plo, phi = flat.min(axis=0), flat.max(axis=0)
                 cells = np.flatnonzero(_occupied(_cells(p, plo, phi)))
                 parts.append(_part(cells, _aspect(plo, phi)))
@@ -296,8 +324,8 @@ def similarity(
     The F-score of the cells found within one cell of the other part's cells. Permutations
     that put an axis of one part against an axis of the other more than ``MAX_STRETCH``
     times longer or shorter (relative to each part's largest) are ruled out; the others are
-    ranked by how well the parts' slice counts along each axis agree (cheap), and only the
-    best ``shortlist`` are scored. Symmetric.
+    ranked by how well the parts' slice counts along each axis agree (cheap, in integers),
+    and only the best ``shortlist`` are scored. Symmetric up to ties in that ranking.
 
     Parameters
     ----------
@@ -309,21 +337,64 @@ def similarity(
     if len(a) == 0 or len(b) == 0:
         return 0.0
     axyz, bxyz = coords(a), coords(b)
-    am = np.stack([np.bincount(axyz[:, k], minlength=VOXELS) for k in range(3)]) / len(a)
-    bm = np.stack([np.bincount(bxyz[:, k], minlength=VOXELS) for k in range(3)]) / len(b)
+    am = np.stack([np.bincount(axyz[:, k], minlength=VOXELS) for k in range(3)])
+    bm = np.stack([np.bincount(bxyz[:, k], minlength=VOXELS) for k in range(3)])
     pm = np.where(_FLIPS[..., None], bm[:, ::-1][_ORDERS], bm[_ORDERS])  # (48, 3, VOXELS)
-    cost = np.abs(pm - am).sum(axis=(1, 2))
+    cost = np.abs(pm * len(a) - am * len(b)).sum(axis=(1, 2))  # both shares, times |a| |b|
+    allowed = np.ones(len(PERMS), dtype=bool)
     if aspect_a is not None and aspect_b is not None:
-        ratio = np.log(np.maximum(aspect_b[_ORDERS], 1e-3) / np.maximum(aspect_a, 1e-3))
-        cost[np.abs(ratio).max(axis=1) > np.log(MAX_STRETCH)] = np.inf
+        x = np.maximum(np.asarray(aspect_a, dtype=np.float64), 1e-3)
+        y = np.maximum(np.asarray(aspect_b, dtype=np.float64), 1e-3)[_ORDERS]
+        allowed = ~((y / x > MAX_STRETCH) | (x / y > MAX_STRETCH)).any(axis=1)
     a_dil, b_dil = _dilate(_grid(axyz)), _dilate(_grid(bxyz))
     best = 0.0
-    for k in np.argsort(cost, kind="stable")[:shortlist]:
-        if not np.isfinite(cost[k]):
-            break
+    ranked = np.lexsort((np.arange(len(PERMS)), cost))
+    for k in ranked[allowed[ranked]][:shortlist]:
         g = _apply(bxyz, k)
         precision = a_dil[g[:, 0], g[:, 1], g[:, 2]].mean()
         recall = _apply_grid(b_dil, k)[axyz[:, 0], axyz[:, 1], axyz[:, 2]].mean()
         if precision + recall > 0:
             best = max(best, float(2 * precision * recall / (precision + recall)))
     return best
+
+
+def similarities(
+    voxels: list[np.ndarray],
+    aspects: np.ndarray,
+    pairs: np.ndarray,
+    shortlist: int = 4,
+    impl: str = "auto",
+) -> np.ndarray:
+    """:func:`similarity` of many pairs of parts at once (the exact check of a search).
+
+    Parameters
+    ----------
+    voxels : list of P (K,) uint16
+        The parts' cells.
+    aspects : (P, 3) float32
+        The parts' proportions.
+    pairs : (M, 2) int
+        Indices into ``voxels``; pairs sharing their first part are cheapest side by side.
+    impl : {"auto", "numpy"}
+
+    Returns
+    -------
+    (M,) float64
+    """
+    pairs = np.ascontiguousarray(np.asarray(pairs, dtype=np.int64).reshape(-1, 2))
+    if impl == "auto" and _neardup is not None:
+        cells = np.ascontiguousarray(np.concatenate(voxels or [np.zeros(0)]), dtype=np.uint16)
+        offsets = np.zeros(len(voxels) + 1, dtype=np.int64)
+        np.cumsum([len(x) for x in voxels], out=offsets[1:])
+        asp = np.ascontiguousarray(aspects, dtype=np.float32).reshape(-1, 3)
+        out = _neardup.similarities(
+            cells, offsets, asp, pairs, MAX_STRETCH, shortlist, 1, _PERM_TABLE
+        )
+        return np.frombuffer(out, dtype=np.float64)
+    return np.array(
+        [
+            similarity(voxels[x], voxels[y], aspects[x], aspects[y], shortlist)
+            for x, y in pairs.tolist()
+        ],
+        dtype=np.float64,
+    )

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .neardup import HASHES, MATCH, MAX_STRETCH, Signature, similarity
+from .neardup import HASHES, MATCH, MAX_STRETCH, Signature, similarities
 
 #: LSH layout: bands of rows hashes each (BANDS * ROWS == HASHES)
 BANDS, ROWS = 20, 5
@@ -165,8 +165,10 @@ def find_groups(
     pairs, a, b = pairs[ok], a[ok], b[ok]
     # the check rules out parts whose proportions differ by more than MAX_STRETCH under every
     # permutation: the sorted extents tell without trying them
-    asp = np.concatenate([signatures[rank[o]].aspect[p : p + 1] for o, p in zip(owner, part)])
-    asp = np.log(np.maximum(np.sort(asp, axis=1), 1e-3))
+    aspects = np.concatenate(
+        [signatures[rank[o]].aspect[p : p + 1] for o, p in zip(owner, part)]
+    )  # (parts, 3)
+    asp = np.log(np.maximum(np.sort(aspects, axis=1), 1e-3))
     fits = (np.abs(asp[a] - asp[b]) <= np.log(MAX_STRETCH)).all(axis=1)
     pairs, a, b = pairs[fits], a[fits], b[fits]
     agree = np.concatenate(
@@ -181,13 +183,11 @@ def find_groups(
         + np.maximum(a, b)[agree >= MIN_AGREEMENT]
     )
     part_pairs = np.stack([code // len(sks), code % len(sks)], axis=1)
+    vox = [signatures[rank[o]].voxels[p] for o, p in zip(owner, part)]
+    sim = similarities(vox, aspects, part_pairs)
     best: dict[tuple[int, int], float] = {}
-    for x, y in part_pairs:
+    for (x, y), s in zip(part_pairs.tolist(), sim.tolist()):
         ox, oy = int(owner[x]), int(owner[y])
-        sx, sy = signatures[rank[ox]], signatures[rank[oy]]
-        s = similarity(
-            sx.voxels[part[x]], sy.voxels[part[y]], sx.aspect[part[x]], sy.aspect[part[y]]
-        )
         k = (min(ox, oy), max(ox, oy))
         best[k] = max(best.get(k, 0.0), s)
     edges = sorted((x, y, s) for (x, y), s in best.items() if s >= match)
