@@ -32,10 +32,22 @@ typedef struct {
 
 /* ---- surface samples and their cells -------------------------------------------------- */
 
+/* The grid's box over lo..hi: each axis at least `thin` of the longest, centred. */
+static void grid_box(const double *lo, const double *hi, double thin, double *org, double *ext) {
+    double big = hi[0] - lo[0];
+    for (int k = 1; k < 3; k++)
+        if (hi[k] - lo[k] > big) big = hi[k] - lo[k];
+    big = thin * (big > 1e-12 ? big : 1e-12);
+    for (int k = 0; k < 3; k++) {
+        ext[k] = hi[k] - lo[k] > big ? hi[k] - lo[k] : big;
+        org[k] = lo[k] - (ext[k] - (hi[k] - lo[k])) * 0.5;
+    }
+}
+
 /* The cells (VX**3 grid index) of `count` area-stratified samples on the faces `fidx` (n of
  * them) of vertices `v`, in the box lo..hi; -1 when no face has area, -2 out of memory. */
 static int sample_cells(const double *v, const i64 *faces, const i64 *fidx, i64 n, int count,
-                        const double *lo, const double *hi, i64 *cells) {
+                        const double *lo, const double *hi, double thin, i64 *cells) {
     double *cum = malloc((size_t)(n > 0 ? n : 1) * sizeof(double));
     if (!cum) return -2;
     double total = 0.0;
@@ -54,11 +66,8 @@ static int sample_cells(const double *v, const i64 *faces, const i64 *fidx, i64 
         free(cum);
         return -1;
     }
-    double ext[3], big = hi[0] - lo[0];
-    for (int k = 1; k < 3; k++)
-        if (hi[k] - lo[k] > big) big = hi[k] - lo[k];
-    big = 1e-3 * (big > 1e-12 ? big : 1e-12);
-    for (int k = 0; k < 3; k++) ext[k] = hi[k] - lo[k] > big ? hi[k] - lo[k] : big;
+    double org[3], ext[3];
+    grid_box(lo, hi, thin, org, ext);
     const double g = 1.32471795724474602596, g2 = g * g;
     i64 face = 0;
     for (int i = 0; i < count; i++) {
@@ -76,7 +85,7 @@ static int sample_cells(const double *v, const i64 *faces, const i64 *fidx, i64 
         i64 q[3];
         for (int k = 0; k < 3; k++) {
             double p = a[k] + u * (b[k] - a[k]) + w * (c[k] - a[k]);
-            double t = (p - lo[k]) / ext[k] * VX;
+            double t = (p - org[k]) / ext[k] * VX;
             t = t < 0 ? 0 : (t > VX - 1 ? VX - 1 : t);
             q[k] = (i64)t;
         }
@@ -100,31 +109,41 @@ static void face_box(const double *v, const i64 *faces, const i64 *fidx, i64 n, 
 }
 
 /* 26-connected clusters of occupied cells, numbered 1.. in raster order of their first cell
- * (as scipy.ndimage.label numbers them); returns their count. */
+ * (as scipy.ndimage.label numbers them); returns their count. The walk runs on a grid padded
+ * by one cell, so a neighbour needs no bounds check. */
+#define PD (VX + 2)
 static int label_cells(const unsigned char *occ, uint16_t *label, uint16_t *stack) {
-    memset(label, 0, NCELL * sizeof(uint16_t));
+    unsigned char pad[PD * PD * PD];
+    uint16_t plab[PD * PD * PD];
+    int nb[26], m = 0;
+    for (int dx = -1; dx <= 1; dx++)
+        for (int dy = -1; dy <= 1; dy++)
+            for (int dz = -1; dz <= 1; dz++)
+                if (dx || dy || dz) nb[m++] = (dx * PD + dy) * PD + dz;
+    memset(pad, 0, sizeof(pad));
+    memset(plab, 0, sizeof(plab));
+    for (int c = 0; c < NCELL; c++)
+        pad[((c / (VX * VX) + 1) * PD + c / VX % VX + 1) * PD + c % VX + 1] = occ[c];
     int n = 0;
-    for (int s = 0; s < NCELL; s++) {
-        if (!occ[s] || label[s]) continue;
-        label[s] = (uint16_t)++n;
+    for (int c = 0; c < NCELL; c++) {
+        int s = ((c / (VX * VX) + 1) * PD + c / VX % VX + 1) * PD + c % VX + 1;
+        if (!pad[s] || plab[s]) continue;
+        plab[s] = (uint16_t)++n;
         int top = 0;
         stack[top++] = (uint16_t)s;
         while (top) {
-            int c = stack[--top];
-            int x = c / (VX * VX), y = (c / VX) % VX, z = c % VX;
-            for (int dx = -1; dx <= 1; dx++)
-                for (int dy = -1; dy <= 1; dy++)
-                    for (int dz = -1; dz <= 1; dz++) {
-                        int X = x + dx, Y = y + dy, Z = z + dz;
-                        if (X < 0 || Y < 0 || Z < 0 || X >= VX || Y >= VX || Z >= VX) continue;
-                        int d = (X * VX + Y) * VX + Z;
-                        if (occ[d] && !label[d]) {
-                            label[d] = (uint16_t)n;
-                            stack[top++] = (uint16_t)d;
-                        }
-                    }
+            int q = stack[--top];
+            for (int k = 0; k < 26; k++) {
+                int d = q + nb[k];
+                if (pad[d] && !plab[d]) {
+                    plab[d] = (uint16_t)n;
+                    stack[top++] = (uint16_t)d;
+                }
+            }
         }
     }
+    for (int c = 0; c < NCELL; c++)
+        label[c] = plab[((c / (VX * VX) + 1) * PD + c / VX % VX + 1) * PD + c % VX + 1];
     return n;
 }
 
@@ -280,9 +299,9 @@ static int read_perms(PyObject *obj, Perms *pm) {
 static PyObject *py_signature(PyObject *self, PyObject *args) {
     PyObject *vobj, *fobj, *hobj, *pobj;
     int count, max_parts;
-    double min_share, amb;
-    if (!PyArg_ParseTuple(args, "OOidiOOd", &vobj, &fobj, &count, &min_share, &max_parts, &hobj,
-                          &pobj, &amb))
+    double min_share, amb, thin;
+    if (!PyArg_ParseTuple(args, "OOidiOOdd", &vobj, &fobj, &count, &min_share, &max_parts, &hobj,
+                          &pobj, &amb, &thin))
         return NULL;
     Perms pm;
     if (count < 1 || max_parts < 1 || read_perms(pobj, &pm) < 0) {
@@ -336,7 +355,7 @@ static PyObject *py_signature(PyObject *self, PyObject *args) {
             if (v[3 * i + k] < lo[k]) lo[k] = v[3 * i + k];
             if (v[3 * i + k] > hi[k]) hi[k] = v[3 * i + k];
         }
-    int rc = nf > 0 ? sample_cells(v, faces, fidx, nf, count, lo, hi, samples) : -1;
+    int rc = nf > 0 ? sample_cells(v, faces, fidx, nf, count, lo, hi, thin, samples) : -1;
     if (rc == -2) {
         PyErr_NoMemory();
         goto done;
@@ -371,17 +390,14 @@ static PyObject *py_signature(PyObject *self, PyObject *args) {
         free(sh);
         if (nbig > 1) {
             qsort(big, (size_t)nbig, sizeof(int), int_cmp);
-            double ext[3], tiny = hi[0] - lo[0];
-            for (int k = 1; k < 3; k++)
-                if (hi[k] - lo[k] > tiny) tiny = hi[k] - lo[k];
-            tiny = 1e-3 * (tiny > 1e-12 ? tiny : 1e-12);
-            for (int k = 0; k < 3; k++) ext[k] = hi[k] - lo[k] > tiny ? hi[k] - lo[k] : tiny;
+            double org[3], ext[3];
+            grid_box(lo, hi, thin, org, ext);
             for (i64 i = 0; i < nf; i++) { /* each face's cluster: the cell of its centroid */
                 i64 q[3];
                 for (int k = 0; k < 3; k++) {
                     const i64 *f = faces + 3 * i;
                     double m = (v[3 * f[0] + k] + v[3 * f[1] + k] + v[3 * f[2] + k]) / 3.0;
-                    double t = (m - lo[k]) / ext[k] * VX;
+                    double t = (m - org[k]) / ext[k] * VX;
                     t = t < 0 ? 0 : (t > VX - 1 ? VX - 1 : t);
                     q[k] = (i64)t;
                 }
@@ -393,7 +409,7 @@ static PyObject *py_signature(PyObject *self, PyObject *args) {
                     if (flab[i] == big[b] + 1) fidx[m++] = i;
                 double plo[3], phi[3];
                 face_box(v, faces, fidx, m, plo, phi);
-                rc = m > 0 ? sample_cells(v, faces, fidx, m, count, plo, phi, samples) : -1;
+                rc = m > 0 ? sample_cells(v, faces, fidx, m, count, plo, phi, thin, samples) : -1;
                 if (rc == -2) {
                     PyErr_NoMemory();
                     goto done;
@@ -582,7 +598,8 @@ static PyObject *py_grid(PyObject *self, PyObject *noargs) {
 
 static PyMethodDef methods[] = {
     {"signature", py_signature, METH_VARARGS,
-     "signature(vertices, faces, samples, min_share, max_parts, cell_hash, perms, ambiguous)\n"
+     "signature(vertices, faces, samples, min_share, max_parts, cell_hash, perms, ambiguous,\n"
+     "thin)\n"
      "-> None (no face has area) or a list of (cells uint16 bytes, sketches uint32 bytes,\n"
      "aspect float32 bytes) per part; vertices (V, 3) float64, faces (F, 3) int64,\n"
      "cell_hash (COARSE**3,) uint64, perms (48, 6) int64 (axis order, flips), C-contiguous."},

@@ -51,6 +51,10 @@ MAX_STRETCH = 1.35
 COARSE, HASHES = 16, 100
 #: two spreads (or a skew and 0) closer than this leave the frame ambiguous
 AMBIGUOUS = 0.15
+#: each axis of the grid spans at least this share of the box's longest extent, centred on
+#: the part: a thin part keeps some detail across its thickness, but its noise (a
+#: re-export's jitter, a quantization step) is not stretched over the whole grid
+THIN = 0.5
 _SEED = 25
 
 #: the 48 signed permutations: (axis order, flipped axes), identity first
@@ -148,8 +152,9 @@ def _cells(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """The cell index of each point (N,) in the box ``lo..hi``, each axis stretched over the
     grid (a thin part keeps detail across its thickness; :attr:`Signature.aspect` keeps the
     proportions)."""
-    ext = np.maximum(hi - lo, 1e-3 * max(float((hi - lo).max()), 1e-12))
-    q = np.clip((points - lo) / ext * VOXELS, 0, VOXELS - 1).astype(np.int64)
+    ext = np.maximum(hi - lo, THIN * max(float((hi - lo).max()), 1e-12))
+    org = lo - (ext - (hi - lo)) * 0.5  # a thin axis centred in its longer span
+    q = np.clip((points - org) / ext * VOXELS, 0, VOXELS - 1).astype(np.int64)
     return (q[:, 0] * VOXELS + q[:, 1]) * VOXELS + q[:, 2]
 
 
@@ -235,7 +240,7 @@ def signature(vertices: np.ndarray, faces: np.ndarray, impl: str = "auto") -> Si
         return None
     if impl == "auto" and _neardup is not None:
         parts = _neardup.signature(
-            v, f, SAMPLES, MIN_PART_SHARE, MAX_PARTS, _CELL_HASH, _PERM_TABLE, AMBIGUOUS
+            v, f, SAMPLES, MIN_PART_SHARE, MAX_PARTS, _CELL_HASH, _PERM_TABLE, AMBIGUOUS, THIN
         )
         if parts is None:
             return None
