@@ -122,12 +122,14 @@ static int label_cells(const unsigned char *occ, uint16_t *label, uint16_t *stac
                 if (dx || dy || dz) nb[m++] = (dx * PD + dy) * PD + dz;
     memset(pad, 0, sizeof(pad));
     memset(plab, 0, sizeof(plab));
-    for (int c = 0; c < NCELL; c++)
-        pad[((c / (VX * VX) + 1) * PD + c / VX % VX + 1) * PD + c % VX + 1] = occ[c];
+    for (int x = 0; x < VX; x++)
+        for (int y = 0; y < VX; y++)
+            memcpy(pad + ((x + 1) * PD + y + 1) * PD + 1, occ + (x * VX + y) * VX, VX);
     int n = 0;
     for (int c = 0; c < NCELL; c++) {
+        if (!occ[c]) continue;
         int s = ((c / (VX * VX) + 1) * PD + c / VX % VX + 1) * PD + c % VX + 1;
-        if (!pad[s] || plab[s]) continue;
+        if (plab[s]) continue;
         plab[s] = (uint16_t)++n;
         int top = 0;
         stack[top++] = (uint16_t)s;
@@ -142,8 +144,10 @@ static int label_cells(const unsigned char *occ, uint16_t *label, uint16_t *stac
             }
         }
     }
-    for (int c = 0; c < NCELL; c++)
-        label[c] = plab[((c / (VX * VX) + 1) * PD + c / VX % VX + 1) * PD + c % VX + 1];
+    for (int x = 0; x < VX; x++)
+        for (int y = 0; y < VX; y++)
+            memcpy(label + (x * VX + y) * VX, plab + ((x + 1) * PD + y + 1) * PD + 1,
+                   VX * sizeof(uint16_t));
     return n;
 }
 
@@ -462,8 +466,6 @@ static void dilate(const u32 *g, u32 *out) {
         }
 }
 
-static int bit(const u32 *g, int x, int y, int z) { return (g[x * VX + y] >> z) & 1; }
-
 typedef struct {
     i64 cost;
     int k;
@@ -475,10 +477,24 @@ static int rank_cmp(const void *x, const void *y) {
     return (a->k > b->k) - (a->k < b->k);
 }
 
-/* similarity of parts a and b (see bptdata.neardup.similarity) */
+static i64 popcount_and(const u32 *x, const u32 *y) {
+    i64 n = 0;
+    for (int r = 0; r < VX * VX; r++) { /* SWAR: no popcnt instruction assumed */
+        u32 w = x[r] & y[r];
+        w = w - ((w >> 1) & 0x55555555u);
+        w = (w & 0x33333333u) + ((w >> 2) & 0x33333333u);
+        n += (((w + (w >> 4)) & 0x0F0F0F0Fu) * 0x01010101u) >> 24;
+    }
+    return n;
+}
+
+/* similarity of parts a and b (see bptdata.neardup.similarity); abits and adil: a's cells and
+ * a grown by a cell, as bit rows. Each shortlisted permutation turns b's cells into a's frame
+ * (tb); precision counts them in a grown, recall counts a's cells in tb grown (growing commutes
+ * with a signed permutation, so this is numpy's lookup of a in b grown, turned). */
 static double similar(const uint16_t *a, i64 na, const uint16_t *b, i64 nb, const float *asa,
                       const float *asb, double stretch, int shortlist, const Perms *pm,
-                      const u32 *adil, const u32 *bdil) {
+                      const u32 *abits, const u32 *adil) {
     if (na == 0 || nb == 0) return 0.0;
     i64 am[3][VX], bm[3][VX];
     memset(am, 0, sizeof(am));
@@ -507,19 +523,28 @@ static double similar(const uint16_t *a, i64 na, const uint16_t *b, i64 nb, cons
     }
     qsort(r, (size_t)m, sizeof(Rank), rank_cmp);
     double best = 0.0;
+    u32 tb[VX * VX], tdil[VX * VX];
+    unsigned char bc[3][4096]; /* b's coordinates (a part has at most one cell per sample) */
+    for (i64 i = 0; i < nb && i < 4096; i++)
+        bc[0][i] = (unsigned char)(b[i] / (VX * VX)), bc[1][i] = (unsigned char)(b[i] / VX % VX),
+        bc[2][i] = (unsigned char)(b[i] % VX);
     for (int s = 0; s < m && s < shortlist; s++) {
         const int *o = pm->order[r[s].k], *f = pm->flip[r[s].k];
-        i64 hp = 0, hr = 0;
-        for (i64 i = 0; i < nb; i++) { /* b's cells turned into a's frame, against a grown */
-            int c[3] = {b[i] / (VX * VX), b[i] / VX % VX, b[i] % VX}, t[3];
-            for (int j = 0; j < 3; j++) t[j] = f[j] ? VX - 1 - c[o[j]] : c[o[j]];
-            hp += bit(adil, t[0], t[1], t[2]);
+        memset(tb, 0, sizeof(tb));
+        if (nb <= 4096) { /* VX - 1 - c == c ^ (VX - 1) on 0..VX - 1 */
+            const unsigned char *c0 = bc[o[0]], *c1 = bc[o[1]], *c2 = bc[o[2]];
+            const int m0 = f[0] ? VX - 1 : 0, m1 = f[1] ? VX - 1 : 0, m2 = f[2] ? VX - 1 : 0;
+            for (i64 i = 0; i < nb; i++)
+                tb[(c0[i] ^ m0) * VX + (c1[i] ^ m1)] |= (u32)1 << (c2[i] ^ m2);
+        } else {
+            for (i64 i = 0; i < nb; i++) {
+                int c[3] = {b[i] / (VX * VX), b[i] / VX % VX, b[i] % VX}, t[3];
+                for (int j = 0; j < 3; j++) t[j] = f[j] ? VX - 1 - c[o[j]] : c[o[j]];
+                tb[t[0] * VX + t[1]] |= (u32)1 << t[2];
+            }
         }
-        for (i64 i = 0; i < na; i++) { /* a's cells turned back into b's frame, against b grown */
-            int c[3] = {a[i] / (VX * VX), a[i] / VX % VX, a[i] % VX}, t[3];
-            for (int j = 0; j < 3; j++) t[o[j]] = f[j] ? VX - 1 - c[j] : c[j];
-            hr += bit(bdil, t[0], t[1], t[2]);
-        }
+        dilate(tb, tdil);
+        i64 hp = popcount_and(tb, adil), hr = popcount_and(abits, tdil);
         double precision = (double)hp / (double)nb, recall = (double)hr / (double)na;
         if (precision + recall > 0) {
             double fs = 2 * precision * recall / (precision + recall);
@@ -571,20 +596,18 @@ static PyObject *py_similarities(PyObject *self, PyObject *args) {
     double *score = (double *)PyBytes_AS_STRING(out);
     /* pairs arrive grouped by their first part: its grown grid is made once per run */
     i64 last_a = -1;
-    u32 g[VX * VX], adil[VX * VX], bdil[VX * VX];
+    u32 abits[VX * VX], adil[VX * VX];
     Py_BEGIN_ALLOW_THREADS
     for (i64 i = 0; i < npairs; i++) {
         i64 x = pairs[2 * i], y = pairs[2 * i + 1];
         if (x != last_a) {
-            to_bits(cells + off[x], off[x + 1] - off[x], g);
-            dilate(g, adil);
+            to_bits(cells + off[x], off[x + 1] - off[x], abits);
+            dilate(abits, adil);
             last_a = x;
         }
-        to_bits(cells + off[y], off[y + 1] - off[y], g);
-        dilate(g, bdil);
         score[i] = similar(cells + off[x], off[x + 1] - off[x], cells + off[y],
                            off[y + 1] - off[y], use_aspect ? asp + 3 * x : NULL,
-                           use_aspect ? asp + 3 * y : NULL, stretch, shortlist, &pm, adil, bdil);
+                           use_aspect ? asp + 3 * y : NULL, stretch, shortlist, &pm, abits, adil);
     }
     Py_END_ALLOW_THREADS
 done:

@@ -37,6 +37,14 @@ MIN_AGREEMENT = 0.6
 WINDOW = 32
 _MIX = np.random.default_rng(26).integers(1, 2**63, size=ROWS + 1, dtype=np.uint64) | np.uint64(1)
 assert BANDS * ROWS == HASHES
+#: a MinHash bin no cell fell in
+EMPTY = np.uint32(2**32 - 1)
+
+
+def _distinct(x: np.ndarray) -> np.ndarray:
+    """The sorted distinct values of int64 codes (a sort: numpy's hashed unique is slower)."""
+    x = np.sort(x)
+    return x[np.concatenate([[True], x[1:] != x[:-1]])] if len(x) else x
 
 
 def band_keys(sk: np.ndarray) -> np.ndarray:
@@ -69,7 +77,7 @@ def candidate_pairs(
         found.append(np.minimum(i, j) * n + np.maximum(i, j))
     if not found:
         return np.zeros((0, 2), dtype=np.int64)
-    code = np.unique(np.concatenate(found))
+    code = _distinct(np.concatenate(found))
     code = code[code // n != code % n]
     return np.stack([code // n, code % n], axis=1)
 
@@ -159,7 +167,10 @@ def find_groups(
     of = np.repeat(np.arange(len(sks)), [len(x) for x in sks])  # entry -> part
     keys = band_keys(sk)
     near = np.roll(keys, -1, axis=1)  # inside a band's bucket: by the next band's key
-    pairs = candidate_pairs(keys.ravel(), np.repeat(np.arange(len(sk)), BANDS), near=near.ravel())
+    # a band of empty bins (a small part leaves most bins empty) says nothing: no bucket
+    told = ~(sk.reshape(len(sk), BANDS, ROWS) == EMPTY).all(axis=2).ravel()
+    entry = np.repeat(np.arange(len(sk)), BANDS)
+    pairs = candidate_pairs(keys.ravel()[told], entry[told], near=near.ravel()[told])
     a, b = of[pairs[:, 0]], of[pairs[:, 1]]
     ok = (owner[a] != owner[b]) & ((part[a] == 0) | (part[b] == 0))
     pairs, a, b = pairs[ok], a[ok], b[ok]
@@ -178,7 +189,7 @@ def find_groups(
         ]
         or [np.zeros(0)]
     )
-    code = np.unique(
+    code = _distinct(
         np.minimum(a, b)[agree >= MIN_AGREEMENT] * len(sks)
         + np.maximum(a, b)[agree >= MIN_AGREEMENT]
     )

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bptdata.neardup import PERMS, coords, frames, signature, similarity
+from bptdata import neardup
+from bptdata.neardup import PERMS, coords, frames, signature, similarities, similarity
 from bptdata.neargroups import band_keys, candidate_pairs, find_groups
 from bptdata.quantize import preprocess
 
@@ -256,3 +257,61 @@ def test_ingest_step_names_the_kept_source_and_does_not_depend_on_unit_order():
     assert near_duplicates(rows[::-1], roots=2) == (groups, drops)
     keep_groups, keep_drops = near_duplicates(rows, roots=2, reject=False)
     assert keep_groups == groups and keep_drops == {}
+
+
+def _meshes_for_parity():
+    (cv, cf), (tv, tf), (lv, lf) = chair(), table(), lamp()
+    scene_v = np.concatenate([cv, tv + [2.5, 0, 0], lv + [5.0, 0, 0]])
+    scene_f = np.concatenate([cf, tf + len(cv), lf + len(cv) + len(tv)])
+    sv, sf = subdivided(*stairs())
+    jit = sv + np.random.default_rng(3).normal(0, 0.01, sv.shape)
+    return [
+        quantized(cv, cf),
+        quantized(turned(tv, 21), tf),
+        quantized(lv, lf),
+        quantized(scene_v, scene_f),
+        quantized(jit, sf),
+        (np.array([[0, 0, 0], [9, 0, 0], [0, 9, 0], [0, 0, 1]]), np.array([[0, 1, 2], [0, 1, 3]])),
+    ]
+
+
+@pytest.mark.skipif(neardup._neardup is None, reason="the C fast path is not built")
+def test_c_and_numpy_give_identical_signatures():
+    for v, f in _meshes_for_parity():
+        c, n = signature(v, f), signature(v, f, impl="numpy")
+        assert c.parts == n.parts
+        for x, y in zip(c.voxels + c.sketches, n.voxels + n.sketches):
+            assert x.dtype == y.dtype and np.array_equal(x, y)
+        assert c.aspect.dtype == n.aspect.dtype and np.array_equal(c.aspect, n.aspect)
+
+
+@pytest.mark.skipif(neardup._neardup is None, reason="the C fast path is not built")
+def test_c_and_numpy_give_identical_similarities():
+    sigs = [signature(*m) for m in _meshes_for_parity()]
+    vox = [v for s in sigs for v in s.voxels]
+    asp = np.concatenate([s.aspect for s in sigs])
+    pairs = np.array([(i, j) for i in range(len(vox)) for j in range(len(vox))])
+    c = similarities(vox, asp, pairs)
+    assert np.array_equal(c, similarities(vox, asp, pairs, impl="numpy"))
+    assert (c[pairs[:, 0] == pairs[:, 1]] == 1.0).all()
+
+
+def test_copies_with_a_part_added_or_removed_are_grouped():
+    legs = [((x, 0, z), (x + 0.1, 0.5, z + 0.1)) for x in (0, 0.5) for z in (0, 0.5)]
+    body = [((0, 0.5, 0), (0.6, 0.6, 0.6)), ((0, 0.6, 0), (0.6, 1.3, 0.08))]
+    variants = [
+        boxes(legs + body),
+        boxes(legs + body + [((0.2, 0.6, 0.2), (0.35, 0.7, 0.35))]),  # a cushion added
+        boxes(legs[1:] + body),  # a leg removed
+    ]
+    g = find_groups([signature(*quantized(v, f)) for v, f in variants], ["a", "b", "c"])
+    assert g.group.tolist() == [0, 0, 0]
+
+
+def test_jittered_thin_plate_is_grouped_and_a_thicker_one_is_not():
+    v, f = boxes([((0, 0, 0), (1.0, 0.02, 0.7))])
+    sv, sf = subdivided(*subdivided(v, f))
+    jit = sv + np.random.default_rng(1).normal(0, 0.003, sv.shape)
+    slab = boxes([((0, 0, 0), (1.0, 0.3, 0.7))])
+    sigs = [signature(*quantized(v, f)), signature(*quantized(jit, sf)), signature(*slab)]
+    assert find_groups(sigs, ["a", "b", "c"]).group.tolist() == [0, 0, 2]
