@@ -493,8 +493,8 @@ static i64 popcount_and(const u32 *x, const u32 *y) {
  * (tb); precision counts them in a grown, recall counts a's cells in tb grown (growing commutes
  * with a signed permutation, so this is numpy's lookup of a in b grown, turned). */
 static double similar(const uint16_t *a, i64 na, const uint16_t *b, i64 nb, const float *asa,
-                      const float *asb, double stretch, int shortlist, const Perms *pm,
-                      const u32 *abits, const u32 *adil) {
+                      const float *asb, double stretch, double slack, int shortlist,
+                      const Perms *pm, const u32 *abits, const u32 *adil) {
     if (na == 0 || nb == 0) return 0.0;
     i64 am[3][VX], bm[3][VX];
     memset(am, 0, sizeof(am));
@@ -510,7 +510,7 @@ static double similar(const uint16_t *a, i64 na, const uint16_t *b, i64 nb, cons
             for (int j = 0; j < 3; j++) {
                 double x = (double)asa[j] > 1e-3 ? (double)asa[j] : 1e-3;
                 double y = (double)asb[o[j]] > 1e-3 ? (double)asb[o[j]] : 1e-3;
-                out |= y / x > stretch || x / y > stretch;
+                out |= (y / x > stretch || x / y > stretch) && (y - x > slack || x - y > slack);
             }
         if (out) continue;
         i64 cost = 0;
@@ -556,10 +556,10 @@ static double similar(const uint16_t *a, i64 na, const uint16_t *b, i64 nb, cons
 
 static PyObject *py_similarities(PyObject *self, PyObject *args) {
     PyObject *cobj, *oobj, *aobj, *pobj, *permobj;
-    double stretch;
+    double stretch, slack;
     int shortlist, use_aspect;
-    if (!PyArg_ParseTuple(args, "OOOOdiiO", &cobj, &oobj, &aobj, &pobj, &stretch, &shortlist,
-                          &use_aspect, &permobj))
+    if (!PyArg_ParseTuple(args, "OOOOddiiO", &cobj, &oobj, &aobj, &pobj, &stretch, &slack,
+                          &shortlist, &use_aspect, &permobj))
         return NULL;
     Perms pm;
     if (read_perms(permobj, &pm) < 0) return NULL;
@@ -607,7 +607,8 @@ static PyObject *py_similarities(PyObject *self, PyObject *args) {
         }
         score[i] = similar(cells + off[x], off[x + 1] - off[x], cells + off[y],
                            off[y + 1] - off[y], use_aspect ? asp + 3 * x : NULL,
-                           use_aspect ? asp + 3 * y : NULL, stretch, shortlist, &pm, abits, adil);
+                           use_aspect ? asp + 3 * y : NULL, stretch, slack, shortlist, &pm, abits,
+                           adil);
     }
     Py_END_ALLOW_THREADS
 done:
@@ -627,7 +628,8 @@ static PyMethodDef methods[] = {
      "aspect float32 bytes) per part; vertices (V, 3) float64, faces (F, 3) int64,\n"
      "cell_hash (COARSE**3,) uint64, perms (48, 6) int64 (axis order, flips), C-contiguous."},
     {"similarities", py_similarities, METH_VARARGS,
-     "similarities(cells, offsets, aspects, pairs, max_stretch, shortlist, use_aspect, perms)\n"
+     "similarities(cells, offsets, aspects, pairs, max_stretch, slack, shortlist, use_aspect,\n"
+     "perms)\n"
      "-> float64 bytes, one similarity per pair; cells uint16 (all parts' cells one after\n"
      "another), offsets (P + 1,) int64, aspects (P, 3) float32, pairs (M, 2) int64 part ids."},
     {"grid", py_grid, METH_NOARGS, "grid() -> (VOXELS, COARSE, HASHES) this build assumes."},

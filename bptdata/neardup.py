@@ -47,6 +47,10 @@ MATCH = 0.90
 #: the most an axis may be longer or shorter, relative to its part's largest, than the axis it
 #: is compared with (a part added or removed changes the proportions a little)
 MAX_STRETCH = 1.35
+#: ... unless the two differ by at most this share of their part's longest extent: about two
+#: steps of a 7-bit grid, so a thin mesh that a re-export's noise thickens by a step or two
+#: still compares
+ASPECT_SLACK = 0.02
 #: cells per axis of the grid the sketches are made on, and hashes per sketch
 COARSE, HASHES = 16, 100
 #: two spreads (or a skew and 0) closer than this leave the frame ambiguous
@@ -350,7 +354,10 @@ def similarity(
     if aspect_a is not None and aspect_b is not None:
         x = np.maximum(np.asarray(aspect_a, dtype=np.float64), 1e-3)
         y = np.maximum(np.asarray(aspect_b, dtype=np.float64), 1e-3)[_ORDERS]
-        allowed = ~((y / x > MAX_STRETCH) | (x / y > MAX_STRETCH)).any(axis=1)
+        off = ((y / x > MAX_STRETCH) | (x / y > MAX_STRETCH)) & (
+            (y - x > ASPECT_SLACK) | (x - y > ASPECT_SLACK)
+        )
+        allowed = ~off.any(axis=1)
     a_dil, b_dil = _dilate(_grid(axyz)), _dilate(_grid(bxyz))
     best = 0.0
     ranked = np.lexsort((np.arange(len(PERMS)), cost))
@@ -393,7 +400,7 @@ def similarities(
         np.cumsum([len(x) for x in voxels], out=offsets[1:])
         asp = np.ascontiguousarray(aspects, dtype=np.float32).reshape(-1, 3)
         out = _neardup.similarities(
-            cells, offsets, asp, pairs, MAX_STRETCH, shortlist, 1, _PERM_TABLE
+            cells, offsets, asp, pairs, MAX_STRETCH, ASPECT_SLACK, shortlist, 1, _PERM_TABLE
         )
         return np.frombuffer(out, dtype=np.float64)
     return np.array(

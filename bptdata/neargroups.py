@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .neardup import HASHES, MATCH, MAX_STRETCH, Signature, similarities
+from .neardup import ASPECT_SLACK, HASHES, MATCH, MAX_STRETCH, Signature, similarities
 
 #: LSH layout: bands of rows hashes each (BANDS * ROWS == HASHES)
 BANDS, ROWS = 20, 5
@@ -179,8 +179,9 @@ def find_groups(
     aspects = np.concatenate(
         [signatures[rank[o]].aspect[p : p + 1] for o, p in zip(owner, part)]
     )  # (parts, 3)
-    asp = np.log(np.maximum(np.sort(aspects, axis=1), 1e-3))
-    fits = (np.abs(asp[a] - asp[b]) <= np.log(MAX_STRETCH)).all(axis=1)
+    srt = np.maximum(np.sort(aspects, axis=1).astype(np.float64), 1e-3)
+    ratio = np.abs(np.log(srt[a]) - np.log(srt[b])) <= np.log(MAX_STRETCH)
+    fits = (ratio | (np.abs(srt[a] - srt[b]) <= ASPECT_SLACK)).all(axis=1)
     pairs, a, b = pairs[fits], a[fits], b[fits]
     agree = np.concatenate(
         [
