@@ -616,6 +616,41 @@ done:
     return out;
 }
 
+static PyObject *py_agreements(PyObject *self, PyObject *args) {
+    PyObject *sobj, *pobj;
+    if (!PyArg_ParseTuple(args, "OO", &sobj, &pobj)) return NULL;
+    Py_buffer sb, pb;
+    if (get_buf(sobj, &sb, 4, "sketches") < 0) return NULL;
+    if (get_buf(pobj, &pb, 8, "pairs") < 0) {
+        PyBuffer_Release(&sb);
+        return NULL;
+    }
+    const u32 *sk = sb.buf;
+    const i64 *pairs = pb.buf;
+    i64 rows = sb.len / (4 * NH), npairs = pb.len / 16;
+    PyObject *out = NULL;
+    int bad = sb.len % (4 * NH) || pb.len % 16;
+    for (i64 i = 0; !bad && i < 2 * npairs; i++) bad = pairs[i] < 0 || pairs[i] >= rows;
+    if (bad) {
+        PyErr_SetString(PyExc_ValueError, "agreements: (S, HASHES) sketches, pairs in range");
+        goto done;
+    }
+    out = PyBytes_FromStringAndSize(NULL, (Py_ssize_t)npairs * 8);
+    if (!out) goto done;
+    i64 *count = (i64 *)PyBytes_AS_STRING(out);
+    Py_BEGIN_ALLOW_THREADS
+    for (i64 i = 0; i < npairs; i++) {
+        const u32 *x = sk + pairs[2 * i] * NH, *y = sk + pairs[2 * i + 1] * NH;
+        i64 n = 0;
+        for (int h = 0; h < NH; h++) n += x[h] == y[h];
+        count[i] = n;
+    }
+    Py_END_ALLOW_THREADS
+done:
+    PyBuffer_Release(&sb), PyBuffer_Release(&pb);
+    return out;
+}
+
 static PyObject *py_grid(PyObject *self, PyObject *noargs) {
     return Py_BuildValue("(iii)", VX, CO, NH);
 }
@@ -632,6 +667,9 @@ static PyMethodDef methods[] = {
      "perms)\n"
      "-> float64 bytes, one similarity per pair; cells uint16 (all parts' cells one after\n"
      "another), offsets (P + 1,) int64, aspects (P, 3) float32, pairs (M, 2) int64 part ids."},
+    {"agreements", py_agreements, METH_VARARGS,
+     "agreements(sketches, pairs) -> int64 bytes: how many hashes each pair of sketch rows\n"
+     "shares; sketches (S, HASHES) uint32, pairs (M, 2) int64 row indices."},
     {"grid", py_grid, METH_NOARGS, "grid() -> (VOXELS, COARSE, HASHES) this build assumes."},
     {NULL, NULL, 0, NULL},
 };

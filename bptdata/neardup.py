@@ -410,3 +410,27 @@ def similarities(
         ],
         dtype=np.float64,
     )
+
+
+def agreements(sketches: np.ndarray, pairs: np.ndarray, impl: str = "auto") -> np.ndarray:
+    """How many of their ``HASHES`` hashes pairs of sketches share (the LSH's cheap filter).
+
+    Parameters
+    ----------
+    sketches : (S, HASHES) uint32
+    pairs : (M, 2) int
+        Row indices.
+
+    Returns
+    -------
+    (M,) int64
+    """
+    pairs = np.ascontiguousarray(np.asarray(pairs, dtype=np.int64).reshape(-1, 2))
+    sk = np.ascontiguousarray(sketches, dtype=np.uint32)
+    if impl == "auto" and _neardup is not None:
+        return np.frombuffer(_neardup.agreements(sk, pairs), dtype=np.int64)
+    out = [
+        (sk[pairs[k : k + 65536, 0]] == sk[pairs[k : k + 65536, 1]]).sum(axis=1)
+        for k in range(0, len(pairs), 65536)
+    ]
+    return np.concatenate(out).astype(np.int64) if out else np.zeros(0, dtype=np.int64)

@@ -26,13 +26,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .neardup import ASPECT_SLACK, HASHES, MATCH, MAX_STRETCH, Signature, similarities
+from .neardup import ASPECT_SLACK, HASHES, MATCH, MAX_STRETCH, Signature, agreements, similarities
 
 #: LSH layout: bands of rows hashes each (BANDS * ROWS == HASHES)
 BANDS, ROWS = 20, 5
 #: candidates whose sketches agree in fewer than this share of their hashes (an estimate of
 #: the Jaccard index of their coarse cells) skip the exact check
-MIN_AGREEMENT = 0.6
+MIN_AGREEMENT = 0.7
 #: buckets larger than this are walked as a window of this many neighbours in key order
 WINDOW = 32
 _MIX = np.random.default_rng(26).integers(1, 2**63, size=ROWS + 1, dtype=np.uint64) | np.uint64(1)
@@ -174,26 +174,18 @@ def find_groups(
     a, b = of[pairs[:, 0]], of[pairs[:, 1]]
     ok = (owner[a] != owner[b]) & ((part[a] == 0) | (part[b] == 0))
     pairs, a, b = pairs[ok], a[ok], b[ok]
+    ok = agreements(sk, pairs) / HASHES >= MIN_AGREEMENT
+    a, b = a[ok], b[ok]
     # the check rules out parts whose proportions differ by more than MAX_STRETCH under every
     # permutation: the sorted extents tell without trying them
     aspects = np.concatenate(
         [signatures[rank[o]].aspect[p : p + 1] for o, p in zip(owner, part)]
     )  # (parts, 3)
     srt = np.maximum(np.sort(aspects, axis=1).astype(np.float64), 1e-3)
-    ratio = np.abs(np.log(srt[a]) - np.log(srt[b])) <= np.log(MAX_STRETCH)
+    log = np.log(srt)
+    ratio = np.abs(log[a] - log[b]) <= np.log(MAX_STRETCH)
     fits = (ratio | (np.abs(srt[a] - srt[b]) <= ASPECT_SLACK)).all(axis=1)
-    pairs, a, b = pairs[fits], a[fits], b[fits]
-    agree = np.concatenate(
-        [
-            (sk[pairs[k : k + 65536, 0]] == sk[pairs[k : k + 65536, 1]]).mean(axis=1)
-            for k in range(0, len(pairs), 65536)
-        ]
-        or [np.zeros(0)]
-    )
-    code = _distinct(
-        np.minimum(a, b)[agree >= MIN_AGREEMENT] * len(sks)
-        + np.maximum(a, b)[agree >= MIN_AGREEMENT]
-    )
+    code = _distinct(np.minimum(a, b)[fits] * len(sks) + np.maximum(a, b)[fits])
     part_pairs = np.stack([code // len(sks), code % len(sks)], axis=1)
     vox = [signatures[rank[o]].voxels[p] for o, p in zip(owner, part)]
     sim = similarities(vox, aspects, part_pairs)

@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 
 from bptdata import neardup
-from bptdata.neardup import PERMS, coords, frames, signature, similarities, similarity
+from bptdata.neardup import (
+    PERMS,
+    agreements,
+    coords,
+    frames,
+    signature,
+    similarities,
+    similarity,
+)
 from bptdata.neargroups import band_keys, candidate_pairs, find_groups
 from bptdata.quantize import preprocess
 
@@ -294,6 +302,11 @@ def test_c_and_numpy_give_identical_similarities():
     c = similarities(vox, asp, pairs)
     assert np.array_equal(c, similarities(vox, asp, pairs, impl="numpy"))
     assert (c[pairs[:, 0] == pairs[:, 1]] == 1.0).all()
+    sk = np.concatenate([k for s in sigs for k in s.sketches])
+    rows = np.array([(i, j) for i in range(len(sk)) for j in range(len(sk))])
+    shared = agreements(sk, rows)
+    assert np.array_equal(shared, agreements(sk, rows, impl="numpy"))
+    assert (shared[rows[:, 0] == rows[:, 1]] == sk.shape[1]).all() and shared.min() < 50
 
 
 def test_copies_with_a_part_added_or_removed_are_grouped():
