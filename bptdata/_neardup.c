@@ -494,7 +494,8 @@ static i64 popcount_and(const u32 *x, const u32 *y) {
  * with a signed permutation, so this is numpy's lookup of a in b grown, turned). */
 static double similar(const uint16_t *a, i64 na, const uint16_t *b, i64 nb, const float *asa,
                       const float *asb, double stretch, double slack, int shortlist,
-                      const Perms *pm, const u32 *abits, const u32 *adil) {
+                      const Perms *pm, const int *align, int nalign, const u32 *abits,
+                      const u32 *adil) {
     if (na == 0 || nb == 0) return 0.0;
     i64 am[3][VX], bm[3][VX];
     memset(am, 0, sizeof(am));
@@ -550,19 +551,72 @@ static double similar(const uint16_t *a, i64 na, const uint16_t *b, i64 nb, cons
             double fs = 2 * precision * recall / (precision + recall);
             if (fs > best) best = fs;
         }
+        if (nb > 4096 || nalign < 2) continue;
+        /* each axis of b also slid or scaled onto a's where that fits the slice counts better */
+        const unsigned char *src[3] = {bc[o[0]], bc[o[1]], bc[o[2]]};
+        const int msk[3] = {f[0] ? VX - 1 : 0, f[1] ? VX - 1 : 0, f[2] ? VX - 1 : 0};
+        int choice[3], any = 0;
+        for (int j = 0; j < 3; j++) {
+            i64 h[VX];
+            for (int t = 0; t < VX; t++) h[t] = bm[o[j]][f[j] ? VX - 1 - t : t];
+            i64 bestc = -1;
+            choice[j] = 0;
+            for (int q = 0; q < nalign; q++) {
+                i64 mh[VX], c = 0;
+                memset(mh, 0, sizeof(mh));
+                for (int t = 0; t < VX; t++) mh[align[q * VX + t]] += h[t];
+                for (int t = 0; t < VX; t++) {
+                    i64 d = mh[t] * na - am[j][t] * nb;
+                    c += d < 0 ? -d : d;
+                }
+                if (bestc < 0 || c < bestc) bestc = c, choice[j] = q;
+            }
+            any |= choice[j] != 0;
+        }
+        if (!any) continue;
+        const int *t0 = align + choice[0] * VX, *t1 = align + choice[1] * VX,
+                  *t2 = align + choice[2] * VX;
+        memset(tb, 0, sizeof(tb));
+        for (i64 i = 0; i < nb; i++)
+            tb[t0[src[0][i] ^ msk[0]] * VX + t1[src[1][i] ^ msk[1]]] |= (u32)1
+                                                                       << t2[src[2][i] ^ msk[2]];
+        dilate(tb, tdil);
+        i64 cnt = popcount_and(tb, tb);
+        hp = popcount_and(tb, adil), hr = popcount_and(abits, tdil);
+        precision = (double)hp / (double)cnt, recall = (double)hr / (double)na;
+        if (precision + recall > 0) {
+            double fs = 2 * precision * recall / (precision + recall);
+            if (fs > best) best = fs;
+        }
     }
     return best;
 }
 
 static PyObject *py_similarities(PyObject *self, PyObject *args) {
-    PyObject *cobj, *oobj, *aobj, *pobj, *permobj;
+    PyObject *cobj, *oobj, *aobj, *pobj, *permobj, *alobj;
     double stretch, slack;
     int shortlist, use_aspect;
-    if (!PyArg_ParseTuple(args, "OOOOddiiO", &cobj, &oobj, &aobj, &pobj, &stretch, &slack,
-                          &shortlist, &use_aspect, &permobj))
+    if (!PyArg_ParseTuple(args, "OOOOddiiOO", &cobj, &oobj, &aobj, &pobj, &stretch, &slack,
+                          &shortlist, &use_aspect, &permobj, &alobj))
         return NULL;
     Perms pm;
     if (read_perms(permobj, &pm) < 0) return NULL;
+    int align[16 * VX], nalign = 0;
+    {
+        Py_buffer lb;
+        if (get_buf(alobj, &lb, 8, "alignments") < 0) return NULL;
+        const i64 *t = lb.buf;
+        int ok = lb.len % (8 * VX) == 0 && lb.len / (8 * VX) <= 16;
+        for (i64 i = 0; ok && i < lb.len / 8; i++) ok = t[i] >= 0 && t[i] < VX;
+        if (ok)
+            for (i64 i = 0; i < lb.len / 8; i++) align[i] = (int)t[i];
+        nalign = (int)(lb.len / (8 * VX));
+        PyBuffer_Release(&lb);
+        if (!ok) {
+            PyErr_SetString(PyExc_ValueError, "alignments must be (O <= 16, VOXELS) in 0..VOXELS-1");
+            return NULL;
+        }
+    }
     Py_buffer cb, ob, ab, pb;
     if (get_buf(cobj, &cb, 2, "cells") < 0) return NULL;
     if (get_buf(oobj, &ob, 8, "offsets") < 0) {
@@ -607,8 +661,8 @@ static PyObject *py_similarities(PyObject *self, PyObject *args) {
         }
         score[i] = similar(cells + off[x], off[x + 1] - off[x], cells + off[y],
                            off[y + 1] - off[y], use_aspect ? asp + 3 * x : NULL,
-                           use_aspect ? asp + 3 * y : NULL, stretch, slack, shortlist, &pm, abits,
-                           adil);
+                           use_aspect ? asp + 3 * y : NULL, stretch, slack, shortlist, &pm, align, nalign,
+                           abits, adil);
     }
     Py_END_ALLOW_THREADS
 done:
@@ -664,7 +718,7 @@ static PyMethodDef methods[] = {
      "cell_hash (COARSE**3,) uint64, perms (48, 6) int64 (axis order, flips), C-contiguous."},
     {"similarities", py_similarities, METH_VARARGS,
      "similarities(cells, offsets, aspects, pairs, max_stretch, slack, shortlist, use_aspect,\n"
-     "perms)\n"
+     "perms, alignments)\n"
      "-> float64 bytes, one similarity per pair; cells uint16 (all parts' cells one after\n"
      "another), offsets (P + 1,) int64, aspects (P, 3) float32, pairs (M, 2) int64 part ids."},
     {"agreements", py_agreements, METH_VARARGS,

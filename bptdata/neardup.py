@@ -1,13 +1,13 @@
-"""Near-duplicate signatures of quantized meshes and the exact check between two of them.
+"""Near-duplicate signatures of quantized meshes.
 
 Collections hold one asset many ways: turned by 90 degrees, mirrored, re-triangulated, jittered
 by a re-export, decimated to a lighter LOD, with a part added or removed, or merged into a kit
 scene. A :class:`Signature` is made to survive these:
 
-- *voxels*: the cells of a ``VOXELS``-cube (over the normalized bounding box, as the quantized
-  mesh is) that area-stratified surface samples fall in, so the triangulation does not matter;
-  :func:`similarity` compares two parts' cells under each of the 48 signed axis permutations
-  with a one-cell tolerance (the exact check);
+- *voxels*: the cells of a ``VOXELS``-cube (over the bounding box, each axis at least ``THIN``
+  of the longest) that area-stratified surface samples fall in, so the triangulation does not
+  matter; :func:`bptdata.nearcheck.similarity` compares two parts' cells under the signed axis
+  permutations with a one-cell tolerance (the exact check);
 - *sketches*: MinHash sketches of the cells coarsened to a ``COARSE``-cube and grown by a cell,
   one per canonical frame (axes by decreasing spread, each turned so its skew is positive;
   where two spreads or a skew are too close to call, every frame it could be), so a turned or
@@ -17,7 +17,8 @@ scene. A :class:`Signature` is made to survive these:
   gets one part per large cluster, normalized alone, so the scene is found from any asset in it.
 
 Everything is deterministic (samples from a fixed low-discrepancy sequence, hashes from a fixed
-seed), so the same mesh gives the same signature in any worker.
+seed), so the same mesh gives the same signature in any worker; the C fast path
+(bptdata/_neardup.c) gives the same arrays as the numpy code here, bit for bit.
 """
 
 from __future__ import annotations
@@ -42,15 +43,9 @@ SAMPLES = 4096
 MIN_PART_SHARE = 0.05
 #: at most this many cluster parts per mesh (the largest), besides the whole mesh
 MAX_PARTS = 8
-#: two meshes are near-duplicates when :func:`similarity` reaches this (the voxel F-score)
+#: two meshes are near-duplicates when :func:`~bptdata.nearcheck.similarity` reaches this
+#: (the F-score of their cells)
 MATCH = 0.90
-#: the most an axis may be longer or shorter, relative to its part's largest, than the axis it
-#: is compared with (a part added or removed changes the proportions a little)
-MAX_STRETCH = 1.35
-#: ... unless the two differ by at most this share of their part's longest extent: about two
-#: steps of a 7-bit grid, so a thin mesh that a re-export's noise thickens by a step or two
-#: still compares
-ASPECT_SLACK = 0.02
 #: cells per axis of the grid the sketches are made on, and hashes per sketch
 COARSE, HASHES = 16, 100
 #: two spreads (or a skew and 0) closer than this leave the frame ambiguous
@@ -67,22 +62,23 @@ PERMS = [
     for p in itertools.permutations(range(3))
     for s in itertools.product((False, True), repeat=3)
 ]
-_ORDERS = np.array([p for p, _ in PERMS])  # (48, 3)
-_FLIPS = np.array([s for _, s in PERMS])  # (48, 3)
+ORDERS = np.array([p for p, _ in PERMS])  # (48, 3)
+FLIPS = np.array([s for _, s in PERMS])  # (48, 3)
 
 
 def _coarse_maps() -> np.ndarray:
     """(48, COARSE**3) int64: where each signed permutation sends each coarse cell."""
     c = np.arange(COARSE**3)
     xyz = np.stack([c // (COARSE * COARSE), (c // COARSE) % COARSE, c % COARSE], axis=1)
-    t = xyz[:, _ORDERS]  # (cells, 48, 3)
-    t = np.where(_FLIPS[None], COARSE - 1 - t, t)
+    t = xyz[:, ORDERS]  # (cells, 48, 3)
+    t = np.where(FLIPS[None], COARSE - 1 - t, t)
     return ((t[..., 0] * COARSE + t[..., 1]) * COARSE + t[..., 2]).T
 
 
 _MAPS = _coarse_maps()
 _CELL_HASH = np.random.default_rng(_SEED).integers(0, 2**32, size=COARSE**3, dtype=np.uint64)
-_PERM_TABLE = np.ascontiguousarray(np.concatenate([_ORDERS, _FLIPS], axis=1), dtype=np.int64)
+#: (48, 6) int64: each signed permutation's axis order and flips, as the C fast path takes them
+PERM_TABLE = np.ascontiguousarray(np.concatenate([ORDERS, FLIPS], axis=1), dtype=np.int64)
 if _neardup is not None and _neardup.grid() != (VOXELS, COARSE, HASHES):
     _neardup = None  # built for other grid sizes: numpy
 
@@ -194,10 +190,10 @@ def frames(xyz: np.ndarray, aspect: np.ndarray) -> np.ndarray:
     e = 2 * xyz.astype(np.int64) - (VOXELS - 1)  # twice the offset from the centre: exact
     m2, m3 = (e * e).sum(axis=0) / len(e), (e * e * e).sum(axis=0) / len(e)
     skew = m3 / (m2 * np.sqrt(m2))
-    v = np.asarray(aspect, dtype=np.float64)[_ORDERS] + 1e-6  # (48, 3) in each frame's order
-    sk = skew[_ORDERS]
+    v = np.asarray(aspect, dtype=np.float64)[ORDERS] + 1e-6  # (48, 3) in each frame's order
+    sk = skew[ORDERS]
     ordered = (v[:, 1] <= v[:, 0] * (1 + AMBIGUOUS)) & (v[:, 2] <= v[:, 1] * (1 + AMBIGUOUS))
-    signs = np.where(_FLIPS, sk < AMBIGUOUS, sk > -AMBIGUOUS).all(axis=1)
+    signs = np.where(FLIPS, sk < AMBIGUOUS, sk > -AMBIGUOUS).all(axis=1)
     return np.nonzero(ordered & signs)[0]
 
 
@@ -244,7 +240,7 @@ def signature(vertices: np.ndarray, faces: np.ndarray, impl: str = "auto") -> Si
         return None
     if impl == "auto" and _neardup is not None:
         parts = _neardup.signature(
-            v, f, SAMPLES, MIN_PART_SHARE, MAX_PARTS, _CELL_HASH, _PERM_TABLE, AMBIGUOUS, THIN
+            v, f, SAMPLES, MIN_PART_SHARE, MAX_PARTS, _CELL_HASH, PERM_TABLE, AMBIGUOUS, THIN
         )
         if parts is None:
             return None
@@ -284,153 +280,3 @@ def signature_numpy(v: np.ndarray, f: np.ndarray) -> Signature | None:
                 parts.append(_part(cells, _aspect(plo, phi)))
     voxels, sk, aspect = zip(*parts)
     return Signature(list(voxels), list(sk), np.stack(aspect))
-
-
-# --- the exact check -------------------------------------------------------------------------
-
-
-def _grid(xyz: np.ndarray) -> np.ndarray:
-    g = np.zeros((VOXELS,) * 3, dtype=bool)
-    g[xyz[:, 0], xyz[:, 1], xyz[:, 2]] = True
-    return g
-
-
-def _dilate(g: np.ndarray) -> np.ndarray:
-    """The cells within one step (26-neighbourhood) of an occupied cell."""
-    out = g.copy()
-    for axis in range(3):
-        grown = out.copy()
-        lo = [slice(None)] * 3
-        hi = [slice(None)] * 3
-        lo[axis], hi[axis] = slice(1, None), slice(None, -1)
-        grown[tuple(lo)] |= out[tuple(hi)]
-        grown[tuple(hi)] |= out[tuple(lo)]
-        out = grown
-    return out
-
-
-def _apply(xyz: np.ndarray, k: int) -> np.ndarray:
-    """Cells (K, 3) under signed permutation ``k``: new axis j is old axis ``order[j]``."""
-    out = xyz[:, _ORDERS[k]]
-    return np.where(_FLIPS[k], VOXELS - 1 - out, out)
-
-
-def _apply_grid(grid: np.ndarray, k: int) -> np.ndarray:
-    """A (VOXELS,) * 3 grid under the same signed permutation as :func:`_apply` (a view)."""
-    g = grid.transpose(_ORDERS[k])
-    return g[tuple(slice(None, None, -1) if f else slice(None) for f in _FLIPS[k])]
-
-
-def similarity(
-    a: np.ndarray,
-    b: np.ndarray,
-    aspect_a: np.ndarray | None = None,
-    aspect_b: np.ndarray | None = None,
-    shortlist: int = 4,
-) -> float:
-    """How well two parts' cells agree under the best signed axis permutation: 0..1.
-
-    The F-score of the cells found within one cell of the other part's cells. Permutations
-    that put an axis of one part against an axis of the other more than ``MAX_STRETCH``
-    times longer or shorter (relative to each part's largest) are ruled out; the others are
-    ranked by how well the parts' slice counts along each axis agree (cheap, in integers),
-    and only the best ``shortlist`` are scored. Symmetric up to ties in that ranking.
-
-    Parameters
-    ----------
-    a, b : (K,) uint16
-        :attr:`Signature.voxels` entries.
-    aspect_a, aspect_b : (3,) float, optional
-        The parts' :attr:`Signature.aspect` rows (omitted: any proportions).
-    """
-    if len(a) == 0 or len(b) == 0:
-        return 0.0
-    axyz, bxyz = coords(a), coords(b)
-    am = np.stack([np.bincount(axyz[:, k], minlength=VOXELS) for k in range(3)])
-    bm = np.stack([np.bincount(bxyz[:, k], minlength=VOXELS) for k in range(3)])
-    pm = np.where(_FLIPS[..., None], bm[:, ::-1][_ORDERS], bm[_ORDERS])  # (48, 3, VOXELS)
-    cost = np.abs(pm * len(a) - am * len(b)).sum(axis=(1, 2))  # both shares, times |a| |b|
-    allowed = np.ones(len(PERMS), dtype=bool)
-    if aspect_a is not None and aspect_b is not None:
-        x = np.maximum(np.asarray(aspect_a, dtype=np.float64), 1e-3)
-        y = np.maximum(np.asarray(aspect_b, dtype=np.float64), 1e-3)[_ORDERS]
-        off = ((y / x > MAX_STRETCH) | (x / y > MAX_STRETCH)) & (
-            (y - x > ASPECT_SLACK) | (x - y > ASPECT_SLACK)
-        )
-        allowed = ~off.any(axis=1)
-    a_dil, b_dil = _dilate(_grid(axyz)), _dilate(_grid(bxyz))
-    best = 0.0
-    ranked = np.lexsort((np.arange(len(PERMS)), cost))
-    for k in ranked[allowed[ranked]][:shortlist]:
-        g = _apply(bxyz, k)
-        precision = a_dil[g[:, 0], g[:, 1], g[:, 2]].mean()
-        recall = _apply_grid(b_dil, k)[axyz[:, 0], axyz[:, 1], axyz[:, 2]].mean()
-        if precision + recall > 0:
-            best = max(best, float(2 * precision * recall / (precision + recall)))
-    return best
-
-
-def similarities(
-    voxels: list[np.ndarray],
-    aspects: np.ndarray,
-    pairs: np.ndarray,
-    shortlist: int = 4,
-    impl: str = "auto",
-) -> np.ndarray:
-    """:func:`similarity` of many pairs of parts at once (the exact check of a search).
-
-    Parameters
-    ----------
-    voxels : list of P (K,) uint16
-        The parts' cells.
-    aspects : (P, 3) float32
-        The parts' proportions.
-    pairs : (M, 2) int
-        Indices into ``voxels``; pairs sharing their first part are cheapest side by side.
-    impl : {"auto", "numpy"}
-
-    Returns
-    -------
-    (M,) float64
-    """
-    pairs = np.ascontiguousarray(np.asarray(pairs, dtype=np.int64).reshape(-1, 2))
-    if impl == "auto" and _neardup is not None:
-        cells = np.ascontiguousarray(np.concatenate(voxels or [np.zeros(0)]), dtype=np.uint16)
-        offsets = np.zeros(len(voxels) + 1, dtype=np.int64)
-        np.cumsum([len(x) for x in voxels], out=offsets[1:])
-        asp = np.ascontiguousarray(aspects, dtype=np.float32).reshape(-1, 3)
-        out = _neardup.similarities(
-            cells, offsets, asp, pairs, MAX_STRETCH, ASPECT_SLACK, shortlist, 1, _PERM_TABLE
-        )
-        return np.frombuffer(out, dtype=np.float64)
-    return np.array(
-        [
-            similarity(voxels[x], voxels[y], aspects[x], aspects[y], shortlist)
-            for x, y in pairs.tolist()
-        ],
-        dtype=np.float64,
-    )
-
-
-def agreements(sketches: np.ndarray, pairs: np.ndarray, impl: str = "auto") -> np.ndarray:
-    """How many of their ``HASHES`` hashes pairs of sketches share (the LSH's cheap filter).
-
-    Parameters
-    ----------
-    sketches : (S, HASHES) uint32
-    pairs : (M, 2) int
-        Row indices.
-
-    Returns
-    -------
-    (M,) int64
-    """
-    pairs = np.ascontiguousarray(np.asarray(pairs, dtype=np.int64).reshape(-1, 2))
-    sk = np.ascontiguousarray(sketches, dtype=np.uint32)
-    if impl == "auto" and _neardup is not None:
-        return np.frombuffer(_neardup.agreements(sk, pairs), dtype=np.int64)
-    out = [
-        (sk[pairs[k : k + 65536, 0]] == sk[pairs[k : k + 65536, 1]]).sum(axis=1)
-        for k in range(0, len(pairs), 65536)
-    ]
-    return np.concatenate(out).astype(np.int64) if out else np.zeros(0, dtype=np.int64)

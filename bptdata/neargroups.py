@@ -9,7 +9,7 @@ Nothing compares all pairs:
    window over its entries ordered by their next band's key (so copies sit side by side),
    never as all its pairs.
 2. A candidate whose sketches agree in fewer than ``MIN_AGREEMENT`` of their hashes is dropped;
-   the others get :func:`~bptdata.neardup.similarity`, and those reaching ``match`` are edges
+   the others get :func:`~bptdata.nearcheck.similarity`, and those reaching ``match`` are edges
    (a cluster part only ever matches another mesh's whole part: two scenes that share a prop
    are not copies of each other).
 3. Union-find over the edges; each group's representative is its member with the smallest key.
@@ -26,7 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .neardup import ASPECT_SLACK, HASHES, MATCH, MAX_STRETCH, Signature, agreements, similarities
+from .nearcheck import ASPECT_SLACK, MAX_STRETCH, agreements, similarities
+from .neardup import HASHES, MATCH, Signature
 
 #: LSH layout: bands of rows hashes each (BANDS * ROWS == HASHES)
 BANDS, ROWS = 20, 5

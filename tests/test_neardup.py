@@ -6,15 +6,8 @@ import numpy as np
 import pytest
 
 from bptdata import neardup
-from bptdata.neardup import (
-    PERMS,
-    agreements,
-    coords,
-    frames,
-    signature,
-    similarities,
-    similarity,
-)
+from bptdata.nearcheck import agreements, similarities, similarity
+from bptdata.neardup import PERMS, coords, frames, signature
 from bptdata.neargroups import band_keys, candidate_pairs, find_groups
 from bptdata.quantize import preprocess
 
@@ -328,3 +321,19 @@ def test_jittered_thin_plate_is_grouped_and_a_thicker_one_is_not():
     slab = boxes([((0, 0, 0), (1.0, 0.3, 0.7))])
     sigs = [signature(*quantized(v, f)), signature(*quantized(jit, sf)), signature(*slab)]
     assert find_groups(sigs, ["a", "b", "c"]).group.tolist() == [0, 0, 2]
+
+
+def test_the_check_slides_an_axis_whose_box_end_moved(monkeypatch):
+    from bptdata import nearcheck
+
+    v, f = lamp()
+    antenna = boxes([((0.49, 1.7, 0.49), (0.51, 1.9, 0.51))])  # the box grows 12% along y
+    grown = (np.concatenate([v, antenna[0]]), np.concatenate([f, antenna[1] + len(v)]))
+    a, b = signature(*quantized(v, f)), signature(*quantized(*grown))
+    score = similarity(a.voxels[0], b.voxels[0], a.aspect[0], b.aspect[0])
+    assert score >= 0.9
+    assert (
+        similarities(a.voxels + b.voxels, np.concatenate([a.aspect, b.aspect]), [[0, 1]]) == score
+    )
+    monkeypatch.setattr(nearcheck, "_ALIGN", nearcheck._ALIGN[:1])  # the identity alone
+    assert similarity(a.voxels[0], b.voxels[0], a.aspect[0], b.aspect[0]) < 0.9
