@@ -495,7 +495,7 @@ static i64 popcount_and(const u32 *x, const u32 *y) {
 static double similar(const uint16_t *a, i64 na, const uint16_t *b, i64 nb, const float *asa,
                       const float *asb, double stretch, double slack, int shortlist,
                       const Perms *pm, const int *align, int nalign, const u32 *abits,
-                      const u32 *adil) {
+                      const u32 *adil, unsigned char *work) {
     if (na == 0 || nb == 0) return 0.0;
     i64 am[3][VX], bm[3][VX];
     memset(am, 0, sizeof(am));
@@ -525,33 +525,28 @@ static double similar(const uint16_t *a, i64 na, const uint16_t *b, i64 nb, cons
     qsort(r, (size_t)m, sizeof(Rank), rank_cmp);
     double best = 0.0;
     u32 tb[VX * VX], tdil[VX * VX];
-    unsigned char bc[3][4096]; /* b's coordinates (a part has at most one cell per sample) */
-    for (i64 i = 0; i < nb && i < 4096; i++)
+    unsigned char *bc[3] = {work, work + nb, work + 2 * nb}; /* b's coordinates */
+    for (i64 i = 0; i < nb; i++)
         bc[0][i] = (unsigned char)(b[i] / (VX * VX)), bc[1][i] = (unsigned char)(b[i] / VX % VX),
         bc[2][i] = (unsigned char)(b[i] % VX);
     for (int s = 0; s < m && s < shortlist; s++) {
         const int *o = pm->order[r[s].k], *f = pm->flip[r[s].k];
         memset(tb, 0, sizeof(tb));
-        if (nb <= 4096) { /* VX - 1 - c == c ^ (VX - 1) on 0..VX - 1 */
+        { /* VX - 1 - c == c ^ (VX - 1) on 0..VX - 1 */
             const unsigned char *c0 = bc[o[0]], *c1 = bc[o[1]], *c2 = bc[o[2]];
             const int m0 = f[0] ? VX - 1 : 0, m1 = f[1] ? VX - 1 : 0, m2 = f[2] ? VX - 1 : 0;
             for (i64 i = 0; i < nb; i++)
                 tb[(c0[i] ^ m0) * VX + (c1[i] ^ m1)] |= (u32)1 << (c2[i] ^ m2);
-        } else {
-            for (i64 i = 0; i < nb; i++) {
-                int c[3] = {b[i] / (VX * VX), b[i] / VX % VX, b[i] % VX}, t[3];
-                for (int j = 0; j < 3; j++) t[j] = f[j] ? VX - 1 - c[o[j]] : c[o[j]];
-                tb[t[0] * VX + t[1]] |= (u32)1 << t[2];
-            }
         }
         dilate(tb, tdil);
+        i64 cnt = popcount_and(tb, tb);
         i64 hp = popcount_and(tb, adil), hr = popcount_and(abits, tdil);
-        double precision = (double)hp / (double)nb, recall = (double)hr / (double)na;
+        double precision = (double)hp / (double)cnt, recall = (double)hr / (double)na;
         if (precision + recall > 0) {
             double fs = 2 * precision * recall / (precision + recall);
             if (fs > best) best = fs;
         }
-        if (nb > 4096 || nalign < 2) continue;
+        if (nalign < 2) continue;
         /* each axis of b also slid or scaled onto a's where that fits the slice counts better */
         const unsigned char *src[3] = {bc[o[0]], bc[o[1]], bc[o[2]]};
         const int msk[3] = {f[0] ? VX - 1 : 0, f[1] ? VX - 1 : 0, f[2] ? VX - 1 : 0};
@@ -581,7 +576,7 @@ static double similar(const uint16_t *a, i64 na, const uint16_t *b, i64 nb, cons
             tb[t0[src[0][i] ^ msk[0]] * VX + t1[src[1][i] ^ msk[1]]] |= (u32)1
                                                                        << t2[src[2][i] ^ msk[2]];
         dilate(tb, tdil);
-        i64 cnt = popcount_and(tb, tb);
+        cnt = popcount_and(tb, tb);
         hp = popcount_and(tb, adil), hr = popcount_and(abits, tdil);
         precision = (double)hp / (double)cnt, recall = (double)hr / (double)na;
         if (precision + recall > 0) {
@@ -645,8 +640,19 @@ static PyObject *py_similarities(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "similarities: offsets, aspects or pairs out of range");
         goto done;
     }
+    i64 widest = 1;
+    for (i64 p = 0; p < parts; p++)
+        if (off[p + 1] - off[p] > widest) widest = off[p + 1] - off[p];
+    unsigned char *work = malloc((size_t)(3 * widest));
+    if (!work) {
+        PyErr_NoMemory();
+        goto done;
+    }
     out = PyBytes_FromStringAndSize(NULL, (Py_ssize_t)npairs * 8);
-    if (!out) goto done;
+    if (!out) {
+        free(work);
+        goto done;
+    }
     double *score = (double *)PyBytes_AS_STRING(out);
     /* pairs arrive grouped by their first part: its grown grid is made once per run */
     i64 last_a = -1;
@@ -662,9 +668,10 @@ static PyObject *py_similarities(PyObject *self, PyObject *args) {
         score[i] = similar(cells + off[x], off[x + 1] - off[x], cells + off[y],
                            off[y + 1] - off[y], use_aspect ? asp + 3 * x : NULL,
                            use_aspect ? asp + 3 * y : NULL, stretch, slack, shortlist, &pm, align, nalign,
-                           abits, adil);
+                           abits, adil, work);
     }
     Py_END_ALLOW_THREADS
+    free(work);
 done:
     PyBuffer_Release(&cb), PyBuffer_Release(&ob), PyBuffer_Release(&ab), PyBuffer_Release(&pb);
     return out;

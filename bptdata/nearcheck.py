@@ -76,14 +76,16 @@ def similarity(
 
     The F-score of the cells found within one cell of the other part's cells. Permutations
     that put an axis of one part against an axis of the other more than ``MAX_STRETCH``
-    times longer or shorter (relative to each part's largest) are ruled out; the others are
-    ranked by how well the parts' slice counts along each axis agree (cheap, in integers),
-    and only the best ``shortlist`` are scored. Symmetric up to ties in that ranking.
+    times longer or shorter (relative to each part's largest, and by more than
+    ``ASPECT_SLACK``) are ruled out; the others are ranked by how well the parts' slice
+    counts along each axis agree (cheap, in integers), and only the best ``shortlist`` are
+    scored, each also with b's axes mapped by the alignment (:data:`ALIGN_SCALES`) whose
+    slice counts fit a's best. Near symmetric (the alignment maps b onto a).
 
     Parameters
     ----------
     a, b : (K,) uint16
-        :attr:`Signature.voxels` entries.
+        :attr:`~bptdata.neardup.Signature.voxels` entries (distinct cells).
     aspect_a, aspect_b : (3,) float, optional
         The parts' :attr:`Signature.aspect` rows (omitted: any proportions).
     """

@@ -295,6 +295,13 @@ def test_c_and_numpy_give_identical_similarities():
     c = similarities(vox, asp, pairs)
     assert np.array_equal(c, similarities(vox, asp, pairs, impl="numpy"))
     assert (c[pairs[:, 0] == pairs[:, 1]] == 1.0).all()
+    rng = np.random.default_rng(0)  # parts wider than any signature's (4096 samples)
+    wide = [np.unique(rng.integers(0, 32**3, n)).astype(np.uint16) for n in (9000, 300, 20000)]
+    wide_asp = rng.uniform(0.5, 1, (3, 3)).astype(np.float32)
+    every = np.array([(i, j) for i in range(3) for j in range(3)])
+    assert np.array_equal(
+        similarities(wide, wide_asp, every), similarities(wide, wide_asp, every, impl="numpy")
+    )
     sk = np.concatenate([k for s in sigs for k in s.sketches])
     rows = np.array([(i, j) for i in range(len(sk)) for j in range(len(sk))])
     shared = agreements(sk, rows)
