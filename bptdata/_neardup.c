@@ -494,7 +494,8 @@ static i64 popcount_and(const u32 *x, const u32 *y) {
  * with a signed permutation, so this is numpy's lookup of a in b grown, turned). */
 static double similar(const uint16_t *a, i64 na, const uint16_t *b, i64 nb, const float *asa,
                       const float *asb, double stretch, double slack, int shortlist,
-                      const Perms *pm, const int *align, int nalign, const u32 *abits,
+                      const Perms *pm, const int *align, int nalign, double align_from,
+                      const u32 *abits,
                       const u32 *adil, unsigned char *work) {
     if (na == 0 || nb == 0) return 0.0;
     i64 am[3][VX], bm[3][VX];
@@ -542,11 +543,12 @@ static double similar(const uint16_t *a, i64 na, const uint16_t *b, i64 nb, cons
         i64 cnt = popcount_and(tb, tb);
         i64 hp = popcount_and(tb, adil), hr = popcount_and(abits, tdil);
         double precision = (double)hp / (double)cnt, recall = (double)hr / (double)na;
+        double plain = 0.0;
         if (precision + recall > 0) {
-            double fs = 2 * precision * recall / (precision + recall);
-            if (fs > best) best = fs;
+            plain = 2 * precision * recall / (precision + recall);
+            if (plain > best) best = plain;
         }
-        if (nalign < 2) continue;
+        if (nalign < 2 || plain < align_from) continue;
         /* each axis of b also slid or scaled onto a's where that fits the slice counts better */
         const unsigned char *src[3] = {bc[o[0]], bc[o[1]], bc[o[2]]};
         const int msk[3] = {f[0] ? VX - 1 : 0, f[1] ? VX - 1 : 0, f[2] ? VX - 1 : 0};
@@ -589,10 +591,10 @@ static double similar(const uint16_t *a, i64 na, const uint16_t *b, i64 nb, cons
 
 static PyObject *py_similarities(PyObject *self, PyObject *args) {
     PyObject *cobj, *oobj, *aobj, *pobj, *permobj, *alobj;
-    double stretch, slack;
+    double stretch, slack, align_from;
     int shortlist, use_aspect;
-    if (!PyArg_ParseTuple(args, "OOOOddiiOO", &cobj, &oobj, &aobj, &pobj, &stretch, &slack,
-                          &shortlist, &use_aspect, &permobj, &alobj))
+    if (!PyArg_ParseTuple(args, "OOOOddiiOOd", &cobj, &oobj, &aobj, &pobj, &stretch, &slack,
+                          &shortlist, &use_aspect, &permobj, &alobj, &align_from))
         return NULL;
     Perms pm;
     if (read_perms(permobj, &pm) < 0) return NULL;
@@ -668,7 +670,7 @@ static PyObject *py_similarities(PyObject *self, PyObject *args) {
         score[i] = similar(cells + off[x], off[x + 1] - off[x], cells + off[y],
                            off[y + 1] - off[y], use_aspect ? asp + 3 * x : NULL,
                            use_aspect ? asp + 3 * y : NULL, stretch, slack, shortlist, &pm, align, nalign,
-                           abits, adil, work);
+                           align_from, abits, adil, work);
     }
     Py_END_ALLOW_THREADS
     free(work);
@@ -725,7 +727,7 @@ static PyMethodDef methods[] = {
      "cell_hash (COARSE**3,) uint64, perms (48, 6) int64 (axis order, flips), C-contiguous."},
     {"similarities", py_similarities, METH_VARARGS,
      "similarities(cells, offsets, aspects, pairs, max_stretch, slack, shortlist, use_aspect,\n"
-     "perms, alignments)\n"
+     "perms, alignments, align_from)\n"
      "-> float64 bytes, one similarity per pair; cells uint16 (all parts' cells one after\n"
      "another), offsets (P + 1,) int64, aspects (P, 3) float32, pairs (M, 2) int64 part ids."},
     {"agreements", py_agreements, METH_VARARGS,

@@ -23,6 +23,9 @@ ASPECT_SLACK = 0.02
 #: the scales the exact check tries on an axis (about either end) when the slice counts say
 #: the box's ends moved: a part added or removed at the edge, a decimated rim
 ALIGN_SCALES = (0.9, 0.95, 1.05, 1.1)
+#: ... tried only where the permutation's plain F-score reaches this (most candidates are far
+#: from a match, and an alignment lifts a copy from about 0.85)
+ALIGN_FROM = 0.6
 
 
 def _align_tables() -> np.ndarray:
@@ -109,7 +112,10 @@ def similarity(
     ranked = np.lexsort((np.arange(len(PERMS)), cost))
     for k in ranked[allowed[ranked]][:shortlist]:
         g = _apply(bxyz, k)
-        best = max(best, _fscore(axyz, a_dil, g))
+        plain = _fscore(axyz, a_dil, g)
+        best = max(best, plain)
+        if plain < ALIGN_FROM:
+            continue
         # each axis of b also slid or scaled onto a's where that fits the slice counts
         # better (a part added or removed moves the box's ends)
         choice = []
@@ -164,7 +170,17 @@ def similarities(
         np.cumsum([len(x) for x in voxels], out=offsets[1:])
         asp = np.ascontiguousarray(aspects, dtype=np.float32).reshape(-1, 3)
         out = _neardup.similarities(
-            cells, offsets, asp, pairs, MAX_STRETCH, ASPECT_SLACK, shortlist, 1, PERM_TABLE, _ALIGN
+            cells,
+            offsets,
+            asp,
+            pairs,
+            MAX_STRETCH,
+            ASPECT_SLACK,
+            shortlist,
+            1,
+            PERM_TABLE,
+            _ALIGN,
+            ALIGN_FROM,
         )
         return np.frombuffer(out, dtype=np.float64)
     return np.array(
