@@ -334,7 +334,7 @@ def test_the_check_slides_an_axis_whose_box_end_moved(monkeypatch):
     from bptdata import nearcheck
 
     v, f = lamp()
-    antenna = boxes([((0.49, 1.7, 0.49), (0.51, 1.9, 0.51))])  # the box grows 12% along y
+    antenna = boxes([((0.49, 1.7, 0.49), (0.51, 1.85, 0.51))])  # the box grows 9% along y
     grown = (np.concatenate([v, antenna[0]]), np.concatenate([f, antenna[1] + len(v)]))
     a, b = signature(*quantized(v, f)), signature(*quantized(*grown))
     score = similarity(a.voxels[0], b.voxels[0], a.aspect[0], b.aspect[0])
