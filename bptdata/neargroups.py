@@ -61,12 +61,16 @@ def candidate_pairs(
 ) -> np.ndarray:
     """(M, 2) int64 unique pairs ``i < j`` of ids that share a bucket key.
 
-    ``keys`` (E,) uint64 and ``ids`` (E,) int64: one entry per (part, key). ``near`` (E,),
-    optional: the order inside a bucket (an entry's key in another band, so that a large
-    bucket's window pairs entries that agree beyond this band); then ids break ties, so the
-    pairs depend on the entries alone.
+    ``keys`` (E,) uint64 and ``ids`` (E,) int64: one entry per (part, key). ``near`` (E,) or
+    (E, m), optional: the order inside a bucket, most significant column first (an entry's
+    keys in other bands, so that a large bucket's window pairs entries that agree beyond this
+    band); then ids break ties, so the pairs depend on the entries alone.
     """
-    order = np.lexsort((ids, keys) if near is None else (ids, near, keys))
+    if near is None:
+        order = np.lexsort((ids, keys))
+    else:
+        near = near.reshape(len(keys), -1)
+        order = np.lexsort((ids, *near.T[::-1], keys))
     k, who = keys[order], ids[order]
     n = int(ids.max()) + 1 if len(ids) else 0
     found = []
@@ -167,11 +171,17 @@ def find_groups(
     sk = np.concatenate(sks)  # (E, BANDS * ROWS): one entry per (part, frame)
     of = np.repeat(np.arange(len(sks)), [len(x) for x in sks])  # entry -> part
     keys = band_keys(sk)
-    near = np.roll(keys, -1, axis=1)  # inside a band's bucket: by the next band's key
+    # inside a band's bucket: by the next two bands' keys, then by the whole sketch
+    with np.errstate(over="ignore"):
+        whole = keys.sum(axis=1, dtype=np.uint64) * _MIX[0]
+    near = np.stack(
+        [np.roll(keys, -1, axis=1), np.roll(keys, -2, axis=1), np.repeat(whole[:, None], BANDS, 1)],
+        axis=2,
+    )  # (E, BANDS, 3)
     # a band of empty bins (a small part leaves most bins empty) says nothing: no bucket
     told = ~(sk.reshape(len(sk), BANDS, ROWS) == EMPTY).all(axis=2).ravel()
     entry = np.repeat(np.arange(len(sk)), BANDS)
-    pairs = candidate_pairs(keys.ravel()[told], entry[told], near=near.ravel()[told])
+    pairs = candidate_pairs(keys.ravel()[told], entry[told], near=near.reshape(-1, 3)[told])
     a, b = of[pairs[:, 0]], of[pairs[:, 1]]
     ok = (owner[a] != owner[b]) & ((part[a] == 0) | (part[b] == 0))
     pairs, a, b = pairs[ok], a[ok], b[ok]
