@@ -5,11 +5,13 @@ mesh (its source label: the order the representative is chosen in) and returns t
 Nothing compares all pairs:
 
 1. Each part's MinHash sketches are cut into ``BANDS`` bands of ``ROWS`` hashes; two parts
-   sharing a band's bucket are candidates. A bucket larger than ``WINDOW`` is walked as a
-   window over its entries ordered by their next band's key (so copies sit side by side),
-   never as all its pairs.
-2. A candidate whose sketches agree in fewer than ``MIN_AGREEMENT`` of their hashes is dropped;
-   the others get :func:`~bptdata.nearcheck.similarity`, and those reaching ``match`` are edges
+   sharing a band's bucket are candidates (a band of empty bins makes no bucket). A bucket
+   larger than ``WINDOW`` is walked as a window over its entries ordered by their next two
+   bands' keys and their whole sketch (so copies sit side by side), never as all its pairs.
+2. A candidate whose sketches agree in fewer than ``MIN_AGREEMENT`` of their hashes
+   (:func:`~bptdata.nearcheck.agreements`), or whose proportions differ too much, is dropped;
+   the others get :func:`~bptdata.nearcheck.similarity` (all in one
+   :func:`~bptdata.nearcheck.similarities` call), and those reaching ``match`` are edges
    (a cluster part only ever matches another mesh's whole part: two scenes that share a prop
    are not copies of each other).
 3. Union-find over the edges; each group's representative is its member with the smallest key.
