@@ -86,6 +86,14 @@ def corpus_overhead(root: Path) -> None:
     print(f"  process_file (load, quantize, measure, filter): {base / n * 1e3:.2f} ms")
     print(f"  near-duplicate signature: {sig / n * 1e3:.2f} ms; search: {search / n * 1e3:.2f} ms")
     print(f"  overhead: {(sig + search) / base:.1%} of process_file")
+    sizes = [
+        sum(x.nbytes for x in r.signature.voxels + r.signature.sketches) + r.signature.aspect.nbytes
+        for r in rows
+        if r.signature is not None
+    ]
+    print(
+        f"  signature size: {np.mean(sizes) / 1e3:.1f} KB a kept file ({max(sizes) / 1e3:.0f} KB most)"
+    )
 
 
 def main() -> None:
