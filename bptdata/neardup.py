@@ -1,13 +1,13 @@
-"""Near-duplicate signatures of quantized meshes and the exact check between two of them.
+"""Near-duplicate signatures of quantized meshes.
 
 Collections hold one asset many ways: turned by 90 degrees, mirrored, re-triangulated, jittered
 by a re-export, decimated to a lighter LOD, with a part added or removed, or merged into a kit
 scene. A :class:`Signature` is made to survive these:
 
-- *voxels*: the cells of a ``VOXELS``-cube (over the normalized bounding box, as the quantized
-  mesh is) that area-stratified surface samples fall in, so the triangulation does not matter;
-  :func:`similarity` compares two parts' cells under each of the 48 signed axis permutations
-  with a one-cell tolerance (the exact check);
+- *voxels*: the cells of a ``VOXELS``-cube (over the bounding box, each axis at least ``THIN``
+  of the longest) that area-stratified surface samples fall in, so the triangulation does not
+  matter; :func:`bptdata.nearcheck.similarity` compares two parts' cells under the signed axis
+  permutations with a one-cell tolerance (the exact check);
 - *sketches*: MinHash sketches of the cells coarsened to a ``COARSE``-cube and grown by a cell,
   one per canonical frame (axes by decreasing spread, each turned so its skew is positive;
   where two spreads or a skew are too close to call, every frame it could be), so a turned or
@@ -17,7 +17,8 @@ scene. A :class:`Signature` is made to survive these:
   gets one part per large cluster, normalized alone, so the scene is found from any asset in it.
 
 Everything is deterministic (samples from a fixed low-discrepancy sequence, hashes from a fixed
-seed), so the same mesh gives the same signature in any worker.
+seed), so the same mesh gives the same signature in any worker; the C fast path
+(bptdata/_neardup.c) gives the same arrays as the numpy code here, bit for bit.
 """
 
 from __future__ import annotations
@@ -28,6 +29,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+try:  # the C fast path (bptdata/_neardup.c): the same signatures and scores bit for bit
+    from . import _neardup
+except ImportError:  # no compiler at install: numpy below
+    _neardup = None
+
 #: cells per axis of the grid the exact check compares (1/32 of the longest extent)
 VOXELS = 32
 #: surface samples per part (about 0.7 per surface cell of a cube; the check's one-cell
@@ -37,15 +43,17 @@ SAMPLES = 4096
 MIN_PART_SHARE = 0.05
 #: at most this many cluster parts per mesh (the largest), besides the whole mesh
 MAX_PARTS = 8
-#: two meshes are near-duplicates when :func:`similarity` reaches this (the voxel F-score)
+#: two meshes are near-duplicates when :func:`~bptdata.nearcheck.similarity` reaches this
+#: (the F-score of their cells)
 MATCH = 0.90
-#: the most an axis may be longer or shorter, relative to its part's largest, than the axis it
-#: is compared with (a part added or removed changes the proportions a little)
-MAX_STRETCH = 1.35
 #: cells per axis of the grid the sketches are made on, and hashes per sketch
 COARSE, HASHES = 16, 100
 #: two spreads (or a skew and 0) closer than this leave the frame ambiguous
 AMBIGUOUS = 0.15
+#: each axis of the grid spans at least this share of the box's longest extent, centred on
+#: the part: a thin part keeps some detail across its thickness, but its noise (a
+#: re-export's jitter, a quantization step) is not stretched over the whole grid
+THIN = 0.5
 _SEED = 25
 
 #: the 48 signed permutations: (axis order, flipped axes), identity first
@@ -54,21 +62,25 @@ PERMS = [
     for p in itertools.permutations(range(3))
     for s in itertools.product((False, True), repeat=3)
 ]
-_ORDERS = np.array([p for p, _ in PERMS])  # (48, 3)
-_FLIPS = np.array([s for _, s in PERMS])  # (48, 3)
+ORDERS = np.array([p for p, _ in PERMS])  # (48, 3)
+FLIPS = np.array([s for _, s in PERMS])  # (48, 3)
 
 
 def _coarse_maps() -> np.ndarray:
     """(48, COARSE**3) int64: where each signed permutation sends each coarse cell."""
     c = np.arange(COARSE**3)
     xyz = np.stack([c // (COARSE * COARSE), (c // COARSE) % COARSE, c % COARSE], axis=1)
-    t = xyz[:, _ORDERS]  # (cells, 48, 3)
-    t = np.where(_FLIPS[None], COARSE - 1 - t, t)
+    t = xyz[:, ORDERS]  # (cells, 48, 3)
+    t = np.where(FLIPS[None], COARSE - 1 - t, t)
     return ((t[..., 0] * COARSE + t[..., 1]) * COARSE + t[..., 2]).T
 
 
 _MAPS = _coarse_maps()
 _CELL_HASH = np.random.default_rng(_SEED).integers(0, 2**32, size=COARSE**3, dtype=np.uint64)
+#: (48, 6) int64: each signed permutation's axis order and flips, as the C fast path takes them
+PERM_TABLE = np.ascontiguousarray(np.concatenate([ORDERS, FLIPS], axis=1), dtype=np.int64)
+if _neardup is not None and _neardup.grid() != (VOXELS, COARSE, HASHES):
+    _neardup = None  # built for other grid sizes: numpy
 
 
 @dataclass(slots=True)
@@ -140,8 +152,9 @@ def _cells(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """The cell index of each point (N,) in the box ``lo..hi``, each axis stretched over the
     grid (a thin part keeps detail across its thickness; :attr:`Signature.aspect` keeps the
     proportions)."""
-    ext = np.maximum(hi - lo, 1e-3 * max(float((hi - lo).max()), 1e-12))
-    q = np.clip((points - lo) / ext * VOXELS, 0, VOXELS - 1).astype(np.int64)
+    ext = np.maximum(hi - lo, THIN * max(float((hi - lo).max()), 1e-12))
+    org = lo - (ext - (hi - lo)) * 0.5  # a thin axis centred in its longer span
+    q = np.clip((points - org) / ext * VOXELS, 0, VOXELS - 1).astype(np.int64)
     return (q[:, 0] * VOXELS + q[:, 1]) * VOXELS + q[:, 2]
 
 
@@ -174,11 +187,13 @@ def frames(xyz: np.ndarray, aspect: np.ndarray) -> np.ndarray:
     """Indices into :data:`PERMS` of the canonical frames of cells (K, 3) of a part with
     proportions ``aspect`` (3,): axes by decreasing extent, each turned so its skew is
     positive; every frame where two extents or a skew are too close to call."""
-    d = xyz - (VOXELS - 1) / 2
-    skew = (d**3).mean(axis=0) / ((d * d).mean(axis=0) + 1e-9) ** 1.5
-    v, sk = aspect[_ORDERS] + 1e-6, skew[_ORDERS]  # (48, 3) in each frame's axis order
+    e = 2 * xyz.astype(np.int64) - (VOXELS - 1)  # twice the offset from the centre: exact
+    m2, m3 = (e * e).sum(axis=0) / len(e), (e * e * e).sum(axis=0) / len(e)
+    skew = m3 / (m2 * np.sqrt(m2))
+    v = np.asarray(aspect, dtype=np.float64)[ORDERS] + 1e-6  # (48, 3) in each frame's order
+    sk = skew[ORDERS]
     ordered = (v[:, 1] <= v[:, 0] * (1 + AMBIGUOUS)) & (v[:, 2] <= v[:, 1] * (1 + AMBIGUOUS))
-    signs = np.where(_FLIPS, sk < AMBIGUOUS, sk > -AMBIGUOUS).all(axis=1)
+    signs = np.where(FLIPS, sk < AMBIGUOUS, sk > -AMBIGUOUS).all(axis=1)
     return np.nonzero(ordered & signs)[0]
 
 
@@ -208,7 +223,7 @@ def _part(cells: np.ndarray, aspect: np.ndarray) -> tuple:
     return cells.astype(np.uint16), sketches(coords(cells), aspect), aspect
 
 
-def signature(vertices: np.ndarray, faces: np.ndarray) -> Signature | None:
+def signature(vertices: np.ndarray, faces: np.ndarray, impl: str = "auto") -> Signature | None:
     """The near-duplicate signature of a quantized mesh (None: no face has area).
 
     Parameters
@@ -216,11 +231,29 @@ def signature(vertices: np.ndarray, faces: np.ndarray) -> Signature | None:
     vertices : (V, 3) int
         Quantized coordinates (any bits: only their ratios matter).
     faces : (F, 3) int
+    impl : {"auto", "numpy"}
+        ``"auto"``: the C fast path where it is built (the same arrays), else numpy.
     """
-    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    if len(f) == 0:
+    v = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64).reshape(-1, 3))
+    f = np.ascontiguousarray(np.asarray(faces, dtype=np.int64).reshape(-1, 3))
+    if len(f) == 0 or len(v) == 0:
         return None
+    if impl == "auto" and _neardup is not None:
+        parts = _neardup.signature(
+            v, f, SAMPLES, MIN_PART_SHARE, MAX_PARTS, _CELL_HASH, PERM_TABLE, AMBIGUOUS, THIN
+        )
+        if parts is None:
+            return None
+        return Signature(
+            [np.frombuffer(c, dtype=np.uint16) for c, _, _ in parts],
+            [np.frombuffer(k, dtype=np.uint32).reshape(-1, HASHES) for _, k, _ in parts],
+            np.stack([np.frombuffer(a, dtype=np.float32) for _, _, a in parts]),
+        )
+    return signature_numpy(v, f)
+
+
+def signature_numpy(v: np.ndarray, f: np.ndarray) -> Signature | None:
+    """:func:`signature` in numpy (the reference the C fast path is tested against)."""
     corners = v[f]
     pts, _ = surface_samples(corners, SAMPLES)
     if len(pts) == 0:
@@ -238,92 +271,12 @@ def signature(vertices: np.ndarray, faces: np.ndarray) -> Signature | None:
             face_label = label[_cells(corners.mean(axis=1), lo, hi)]
             for c in sorted(big):
                 part = corners[face_label == c + 1]
-                if len(part) == 0:  # no face centre in the cluster's cells
+                p, _ = surface_samples(part, SAMPLES)
+                if len(p) == 0:  # no face of area has its centre in the cluster's cells
                     continue
                 flat = part.reshape(-1, 3)
-                p, _ = surface_samples(part, SAMPLES)
                 plo, phi = flat.min(axis=0), flat.max(axis=0)
                 cells = np.flatnonzero(_occupied(_cells(p, plo, phi)))
                 parts.append(_part(cells, _aspect(plo, phi)))
     voxels, sk, aspect = zip(*parts)
     return Signature(list(voxels), list(sk), np.stack(aspect))
-
-
-# --- the exact check -------------------------------------------------------------------------
-
-
-def _grid(xyz: np.ndarray) -> np.ndarray:
-    g = np.zeros((VOXELS,) * 3, dtype=bool)
-    g[xyz[:, 0], xyz[:, 1], xyz[:, 2]] = True
-    return g
-
-
-def _dilate(g: np.ndarray) -> np.ndarray:
-    """The cells within one step (26-neighbourhood) of an occupied cell."""
-    out = g.copy()
-    for axis in range(3):
-        grown = out.copy()
-        lo = [slice(None)] * 3
-        hi = [slice(None)] * 3
-        lo[axis], hi[axis] = slice(1, None), slice(None, -1)
-        grown[tuple(lo)] |= out[tuple(hi)]
-        grown[tuple(hi)] |= out[tuple(lo)]
-        out = grown
-    return out
-
-
-def _apply(xyz: np.ndarray, k: int) -> np.ndarray:
-    """Cells (K, 3) under signed permutation ``k``: new axis j is old axis ``order[j]``."""
-    out = xyz[:, _ORDERS[k]]
-    return np.where(_FLIPS[k], VOXELS - 1 - out, out)
-
-
-def _apply_grid(grid: np.ndarray, k: int) -> np.ndarray:
-    """A (VOXELS,) * 3 grid under the same signed permutation as :func:`_apply` (a view)."""
-    g = grid.transpose(_ORDERS[k])
-    return g[tuple(slice(None, None, -1) if f else slice(None) for f in _FLIPS[k])]
-
-
-def similarity(
-    a: np.ndarray,
-    b: np.ndarray,
-    aspect_a: np.ndarray | None = None,
-    aspect_b: np.ndarray | None = None,
-    shortlist: int = 4,
-) -> float:
-    """How well two parts' cells agree under the best signed axis permutation: 0..1.
-
-    The F-score of the cells found within one cell of the other part's cells. Permutations
-    that put an axis of one part against an axis of the other more than ``MAX_STRETCH``
-    times longer or shorter (relative to each part's largest) are ruled out; the others are
-    ranked by how well the parts' slice counts along each axis agree (cheap), and only the
-    best ``shortlist`` are scored. Symmetric.
-
-    Parameters
-    ----------
-    a, b : (K,) uint16
-        :attr:`Signature.voxels` entries.
-    aspect_a, aspect_b : (3,) float, optional
-        The parts' :attr:`Signature.aspect` rows (omitted: any proportions).
-    """
-    if len(a) == 0 or len(b) == 0:
-        return 0.0
-    axyz, bxyz = coords(a), coords(b)
-    am = np.stack([np.bincount(axyz[:, k], minlength=VOXELS) for k in range(3)]) / len(a)
-    bm = np.stack([np.bincount(bxyz[:, k], minlength=VOXELS) for k in range(3)]) / len(b)
-    pm = np.where(_FLIPS[..., None], bm[:, ::-1][_ORDERS], bm[_ORDERS])  # (48, 3, VOXELS)
-    cost = np.abs(pm - am).sum(axis=(1, 2))
-    if aspect_a is not None and aspect_b is not None:
-        ratio = np.log(np.maximum(aspect_b[_ORDERS], 1e-3) / np.maximum(aspect_a, 1e-3))
-        cost[np.abs(ratio).max(axis=1) > np.log(MAX_STRETCH)] = np.inf
-    a_dil, b_dil = _dilate(_grid(axyz)), _dilate(_grid(bxyz))
-    best = 0.0
-    for k in np.argsort(cost, kind="stable")[:shortlist]:
-        if not np.isfinite(cost[k]):
-            break
-        g = _apply(bxyz, k)
-        precision = a_dil[g[:, 0], g[:, 1], g[:, 2]].mean()
-        recall = _apply_grid(b_dil, k)[axyz[:, 0], axyz[:, 1], axyz[:, 2]].mean()
-        if precision + recall > 0:
-            best = max(best, float(2 * precision * recall / (precision + recall)))
-    return best

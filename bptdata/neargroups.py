@@ -5,11 +5,13 @@ mesh (its source label: the order the representative is chosen in) and returns t
 Nothing compares all pairs:
 
 1. Each part's MinHash sketches are cut into ``BANDS`` bands of ``ROWS`` hashes; two parts
-   sharing a band's bucket are candidates. A bucket larger than ``WINDOW`` is walked as a
-   window over its entries ordered by their next band's key (so copies sit side by side),
-   never as all its pairs.
-2. A candidate whose sketches agree in fewer than ``MIN_AGREEMENT`` of their hashes is dropped;
-   the others get :func:`~bptdata.neardup.similarity`, and those reaching ``match`` are edges
+   sharing a band's bucket are candidates (a band of empty bins makes no bucket). A bucket
+   larger than ``WINDOW`` is walked as a window over its entries ordered by their next two
+   bands' keys and their whole sketch (so copies sit side by side), never as all its pairs.
+2. A candidate whose sketches agree in fewer than ``MIN_AGREEMENT`` of their hashes
+   (:func:`~bptdata.nearcheck.agreements`), or whose proportions differ too much, is dropped;
+   the others get :func:`~bptdata.nearcheck.similarity` (all in one
+   :func:`~bptdata.nearcheck.similarities` call), and those reaching ``match`` are edges
    (a cluster part only ever matches another mesh's whole part: two scenes that share a prop
    are not copies of each other).
 3. Union-find over the edges; each group's representative is its member with the smallest key.
@@ -26,17 +28,26 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .neardup import HASHES, MATCH, MAX_STRETCH, Signature, similarity
+from .nearcheck import ASPECT_SLACK, MAX_STRETCH, agreements, similarities
+from .neardup import HASHES, MATCH, Signature
 
 #: LSH layout: bands of rows hashes each (BANDS * ROWS == HASHES)
 BANDS, ROWS = 20, 5
 #: candidates whose sketches agree in fewer than this share of their hashes (an estimate of
 #: the Jaccard index of their coarse cells) skip the exact check
-MIN_AGREEMENT = 0.6
+MIN_AGREEMENT = 0.7
 #: buckets larger than this are walked as a window of this many neighbours in key order
 WINDOW = 32
 _MIX = np.random.default_rng(26).integers(1, 2**63, size=ROWS + 1, dtype=np.uint64) | np.uint64(1)
 assert BANDS * ROWS == HASHES
+#: a MinHash bin no cell fell in
+EMPTY = np.uint32(2**32 - 1)
+
+
+def _distinct(x: np.ndarray) -> np.ndarray:
+    """The sorted distinct values of int64 codes (a sort: numpy's hashed unique is slower)."""
+    x = np.sort(x)
+    return x[np.concatenate([[True], x[1:] != x[:-1]])] if len(x) else x
 
 
 def band_keys(sk: np.ndarray) -> np.ndarray:
@@ -52,12 +63,16 @@ def candidate_pairs(
 ) -> np.ndarray:
     """(M, 2) int64 unique pairs ``i < j`` of ids that share a bucket key.
 
-    ``keys`` (E,) uint64 and ``ids`` (E,) int64: one entry per (part, key). ``near`` (E,),
-    optional: the order inside a bucket (an entry's key in another band, so that a large
-    bucket's window pairs entries that agree beyond this band); then ids break ties, so the
-    pairs depend on the entries alone.
+    ``keys`` (E,) uint64 and ``ids`` (E,) int64: one entry per (part, key). ``near`` (E,) or
+    (E, m), optional: the order inside a bucket, most significant column first (an entry's
+    keys in other bands, so that a large bucket's window pairs entries that agree beyond this
+    band); then ids break ties, so the pairs depend on the entries alone.
     """
-    order = np.lexsort((ids, keys) if near is None else (ids, near, keys))
+    if near is None:
+        order = np.lexsort((ids, keys))
+    else:
+        near = near.reshape(len(keys), -1)
+        order = np.lexsort((ids, *near.T[::-1], keys))
     k, who = keys[order], ids[order]
     n = int(ids.max()) + 1 if len(ids) else 0
     found = []
@@ -69,7 +84,7 @@ def candidate_pairs(
         found.append(np.minimum(i, j) * n + np.maximum(i, j))
     if not found:
         return np.zeros((0, 2), dtype=np.int64)
-    code = np.unique(np.concatenate(found))
+    code = _distinct(np.concatenate(found))
     code = code[code // n != code % n]
     return np.stack([code // n, code % n], axis=1)
 
@@ -158,36 +173,38 @@ def find_groups(
     sk = np.concatenate(sks)  # (E, BANDS * ROWS): one entry per (part, frame)
     of = np.repeat(np.arange(len(sks)), [len(x) for x in sks])  # entry -> part
     keys = band_keys(sk)
-    near = np.roll(keys, -1, axis=1)  # inside a band's bucket: by the next band's key
-    pairs = candidate_pairs(keys.ravel(), np.repeat(np.arange(len(sk)), BANDS), near=near.ravel())
+    # inside a band's bucket: by the next two bands' keys, then by the whole sketch
+    with np.errstate(over="ignore"):
+        whole = keys.sum(axis=1, dtype=np.uint64) * _MIX[0]
+    near = np.stack(
+        [np.roll(keys, -1, axis=1), np.roll(keys, -2, axis=1), np.repeat(whole[:, None], BANDS, 1)],
+        axis=2,
+    )  # (E, BANDS, 3)
+    # a band of empty bins (a small part leaves most bins empty) says nothing: no bucket
+    told = ~(sk.reshape(len(sk), BANDS, ROWS) == EMPTY).all(axis=2).ravel()
+    entry = np.repeat(np.arange(len(sk)), BANDS)
+    pairs = candidate_pairs(keys.ravel()[told], entry[told], near=near.reshape(-1, 3)[told])
     a, b = of[pairs[:, 0]], of[pairs[:, 1]]
     ok = (owner[a] != owner[b]) & ((part[a] == 0) | (part[b] == 0))
     pairs, a, b = pairs[ok], a[ok], b[ok]
+    ok = agreements(sk, pairs) / HASHES >= MIN_AGREEMENT
+    a, b = a[ok], b[ok]
     # the check rules out parts whose proportions differ by more than MAX_STRETCH under every
     # permutation: the sorted extents tell without trying them
-    asp = np.concatenate([signatures[rank[o]].aspect[p : p + 1] for o, p in zip(owner, part)])
-    asp = np.log(np.maximum(np.sort(asp, axis=1), 1e-3))
-    fits = (np.abs(asp[a] - asp[b]) <= np.log(MAX_STRETCH)).all(axis=1)
-    pairs, a, b = pairs[fits], a[fits], b[fits]
-    agree = np.concatenate(
-        [
-            (sk[pairs[k : k + 65536, 0]] == sk[pairs[k : k + 65536, 1]]).mean(axis=1)
-            for k in range(0, len(pairs), 65536)
-        ]
-        or [np.zeros(0)]
-    )
-    code = np.unique(
-        np.minimum(a, b)[agree >= MIN_AGREEMENT] * len(sks)
-        + np.maximum(a, b)[agree >= MIN_AGREEMENT]
-    )
+    aspects = np.concatenate(
+        [signatures[rank[o]].aspect[p : p + 1] for o, p in zip(owner, part)]
+    )  # (parts, 3)
+    srt = np.maximum(np.sort(aspects, axis=1).astype(np.float64), 1e-3)
+    log = np.log(srt)
+    ratio = np.abs(log[a] - log[b]) <= np.log(MAX_STRETCH)
+    fits = (ratio | (np.abs(srt[a] - srt[b]) <= ASPECT_SLACK)).all(axis=1)
+    code = _distinct(np.minimum(a, b)[fits] * len(sks) + np.maximum(a, b)[fits])
     part_pairs = np.stack([code // len(sks), code % len(sks)], axis=1)
+    vox = [signatures[rank[o]].voxels[p] for o, p in zip(owner, part)]
+    sim = similarities(vox, aspects, part_pairs)
     best: dict[tuple[int, int], float] = {}
-    for x, y in part_pairs:
+    for (x, y), s in zip(part_pairs.tolist(), sim.tolist()):
         ox, oy = int(owner[x]), int(owner[y])
-        sx, sy = signatures[rank[ox]], signatures[rank[oy]]
-        s = similarity(
-            sx.voxels[part[x]], sy.voxels[part[y]], sx.aspect[part[x]], sy.aspect[part[y]]
-        )
         k = (min(ox, oy), max(ox, oy))
         best[k] = max(best.get(k, 0.0), s)
     edges = sorted((x, y, s) for (x, y), s in best.items() if s >= match)

@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bptdata.neardup import PERMS, coords, frames, signature, similarity
+from bptdata import neardup
+from bptdata.nearcheck import agreements, similarities, similarity
+from bptdata.neardup import PERMS, coords, frames, signature
 from bptdata.neargroups import band_keys, candidate_pairs, find_groups
 from bptdata.quantize import preprocess
 
@@ -280,3 +282,89 @@ def test_signatures_round_trip_through_their_file(tmp_path):
                     assert p.dtype == q.dtype and np.array_equal(p, q)
             else:
                 assert x.dtype == y.dtype and np.array_equal(x, y)
+
+
+def _meshes_for_parity():
+    (cv, cf), (tv, tf), (lv, lf) = chair(), table(), lamp()
+    scene_v = np.concatenate([cv, tv + [2.5, 0, 0], lv + [5.0, 0, 0]])
+    scene_f = np.concatenate([cf, tf + len(cv), lf + len(cv) + len(tv)])
+    sv, sf = subdivided(*stairs())
+    jit = sv + np.random.default_rng(3).normal(0, 0.01, sv.shape)
+    return [
+        quantized(cv, cf),
+        quantized(turned(tv, 21), tf),
+        quantized(lv, lf),
+        quantized(scene_v, scene_f),
+        quantized(jit, sf),
+        (np.array([[0, 0, 0], [9, 0, 0], [0, 9, 0], [0, 0, 1]]), np.array([[0, 1, 2], [0, 1, 3]])),
+    ]
+
+
+@pytest.mark.skipif(neardup._neardup is None, reason="the C fast path is not built")
+def test_c_and_numpy_give_identical_signatures():
+    for v, f in _meshes_for_parity():
+        c, n = signature(v, f), signature(v, f, impl="numpy")
+        assert c.parts == n.parts
+        for x, y in zip(c.voxels + c.sketches, n.voxels + n.sketches):
+            assert x.dtype == y.dtype and np.array_equal(x, y)
+        assert c.aspect.dtype == n.aspect.dtype and np.array_equal(c.aspect, n.aspect)
+
+
+@pytest.mark.skipif(neardup._neardup is None, reason="the C fast path is not built")
+def test_c_and_numpy_give_identical_similarities():
+    sigs = [signature(*m) for m in _meshes_for_parity()]
+    vox = [v for s in sigs for v in s.voxels]
+    asp = np.concatenate([s.aspect for s in sigs])
+    pairs = np.array([(i, j) for i in range(len(vox)) for j in range(len(vox))])
+    c = similarities(vox, asp, pairs)
+    assert np.array_equal(c, similarities(vox, asp, pairs, impl="numpy"))
+    assert (c[pairs[:, 0] == pairs[:, 1]] == 1.0).all()
+    rng = np.random.default_rng(0)  # parts wider than any signature's (4096 samples)
+    wide = [np.unique(rng.integers(0, 32**3, n)).astype(np.uint16) for n in (9000, 300, 20000)]
+    wide_asp = rng.uniform(0.5, 1, (3, 3)).astype(np.float32)
+    every = np.array([(i, j) for i in range(3) for j in range(3)])
+    assert np.array_equal(
+        similarities(wide, wide_asp, every), similarities(wide, wide_asp, every, impl="numpy")
+    )
+    sk = np.concatenate([k for s in sigs for k in s.sketches])
+    rows = np.array([(i, j) for i in range(len(sk)) for j in range(len(sk))])
+    shared = agreements(sk, rows)
+    assert np.array_equal(shared, agreements(sk, rows, impl="numpy"))
+    assert (shared[rows[:, 0] == rows[:, 1]] == sk.shape[1]).all() and shared.min() < 50
+
+
+def test_copies_with_a_part_added_or_removed_are_grouped():
+    legs = [((x, 0, z), (x + 0.1, 0.5, z + 0.1)) for x in (0, 0.5) for z in (0, 0.5)]
+    body = [((0, 0.5, 0), (0.6, 0.6, 0.6)), ((0, 0.6, 0), (0.6, 1.3, 0.08))]
+    variants = [
+        boxes(legs + body),
+        boxes(legs + body + [((0.2, 0.6, 0.2), (0.35, 0.7, 0.35))]),  # a cushion added
+        boxes(legs[1:] + body),  # a leg removed
+    ]
+    g = find_groups([signature(*quantized(v, f)) for v, f in variants], ["a", "b", "c"])
+    assert g.group.tolist() == [0, 0, 0]
+
+
+def test_jittered_thin_plate_is_grouped_and_a_thicker_one_is_not():
+    v, f = boxes([((0, 0, 0), (1.0, 0.02, 0.7))])
+    sv, sf = subdivided(*subdivided(v, f))
+    jit = sv + np.random.default_rng(1).normal(0, 0.003, sv.shape)
+    slab = boxes([((0, 0, 0), (1.0, 0.3, 0.7))])
+    sigs = [signature(*quantized(v, f)), signature(*quantized(jit, sf)), signature(*slab)]
+    assert find_groups(sigs, ["a", "b", "c"]).group.tolist() == [0, 0, 2]
+
+
+def test_the_check_slides_an_axis_whose_box_end_moved(monkeypatch):
+    from bptdata import nearcheck
+
+    v, f = lamp()
+    antenna = boxes([((0.49, 1.7, 0.49), (0.51, 1.85, 0.51))])  # the box grows 9% along y
+    grown = (np.concatenate([v, antenna[0]]), np.concatenate([f, antenna[1] + len(v)]))
+    a, b = signature(*quantized(v, f)), signature(*quantized(*grown))
+    score = similarity(a.voxels[0], b.voxels[0], a.aspect[0], b.aspect[0])
+    assert score >= 0.9
+    assert (
+        similarities(a.voxels + b.voxels, np.concatenate([a.aspect, b.aspect]), [[0, 1]]) == score
+    )
+    monkeypatch.setattr(nearcheck, "_ALIGN", nearcheck._ALIGN[:1])  # the identity alone
+    assert similarity(a.voxels[0], b.voxels[0], a.aspect[0], b.aspect[0]) < 0.9
