@@ -97,7 +97,8 @@ def test_same_seed_same_bytes_other_seed_other_shapes(tmp_path, corpus):
 
 
 def test_ingest_default_preset_sorts_the_demo_corpus(corpus, tmp_path):
-    """Every artist-like asset kept, every scan-like and broken file rejected, the copy deduped."""
+    """Every artist-like asset kept or a near-duplicate of a kept one (one of each kind kept),
+    every scan-like and broken file rejected, the copy deduped."""
     ingest = pytest.importorskip("bptdata.ingest.stage")
     import pyarrow.parquet as pq
 
@@ -107,7 +108,15 @@ def test_ingest_default_preset_sorts_the_demo_corpus(corpus, tmp_path):
     kept = {r["source"] for r in iter_records(tmp_path / "meshes", columns=["source"])}
     rejects = pq.read_table(tmp_path / "meshes" / "rejects" / "rejects.parquet").to_pylist()
     reason = {r["source"]: r["reason"] for r in rejects}
-    assert kept == set(corpus.artist)
+    # a builder's seeds vary proportions, and some variants come out within the near-duplicate
+    # tolerance of another: those are rejected naming a kept asset of their kind
+    near = {rel for rel in corpus.artist if reason.get(rel) == "near_duplicate"}
+    assert kept == set(corpus.artist) - near
+    details = {r["source"]: r["detail"] for r in rejects}
+    for rel in near:
+        of = details[rel].split("near-duplicate of ", 1)[1].split(" (kept)")[0]
+        assert of in kept and of.split("/")[1].split("-")[0] == rel.split("/")[1].split("-")[0]
+    assert {p.split("/")[1].split("-")[0] for p in kept} == set(BUILDERS)
     for rel in corpus.scan:
         assert reason[rel] in {"dense_uniform", "mc_lattice", "noisy_surface", "overtessellated"}
     assert reason[corpus.duplicate[0]] == "duplicate"
