@@ -99,6 +99,17 @@ section "Release model, GPU memory estimate" \
     "The 500M model at 9,600 tokens, computed: parameters and KV cache counted off the model, activations of one full-width block measured (bytes saved for backward, bf16 autocast) and extrapolated ([release.md](release.md#gpu-memory-at-9600-tokens))." \
     bench/bench_release.py --estimate
 
+section "Near-duplicate search" \
+    "\`find_groups\` over 100,000 synthetic signatures with planted copies: CPU seconds, copies found, wrong edges." \
+    bench/bench_neardup.py
+if [ -d "$CORPUS/artist" ]; then
+    section "Near-duplicates in ingest" \
+        "The default preset on the artist corpus with \`[neardup] mode\` reject and off, alternated, each run a fresh process (CPU of it and its children): CPU per file and the ratio." \
+        bench/bench_ingest_neardup.py "$CORPUS/artist" --repeat 2
+else
+    skipped "Near-duplicates in ingest" "the corpus ($CORPUS) is absent"
+fi
+
 section "Engines" \
     "Ingest and tokenize, local engine against Ray, 1 and 2 workers: 3 copies of each artist file (dedup rejects the copies), then tokenize of the kept meshes with 50k points; best of 3 interleaved rounds; every run's shards checked byte-identical." \
     bench/bench_engines.py
