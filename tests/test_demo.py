@@ -109,7 +109,7 @@ def test_ingest_default_preset_sorts_the_demo_corpus(corpus, tmp_path):
     rejects = pq.read_table(tmp_path / "meshes" / "rejects" / "rejects.parquet").to_pylist()
     reason = {r["source"]: r["reason"] for r in rejects}
     # a builder's seeds vary proportions, and some variants come out within the near-duplicate
-    # tolerance of another: those are rejected naming a kept asset of their kind
+    # tolerance of another: where a preset rejects them they name a kept asset of their kind
     near = {rel for rel in corpus.artist if reason.get(rel) == "near_duplicate"}
     assert kept == set(corpus.artist) - near
     details = {r["source"]: r["detail"] for r in rejects}

@@ -138,7 +138,7 @@ class NeardupConfig:
     discovery order) and rejects the others as ``near_duplicate``; ``group`` keeps them all;
     both write the ``group`` column. ``off``: no search, no column."""
 
-    mode: str = choice("reject", ("reject", "group", "off"))
+    mode: str = choice("group", ("reject", "group", "off"))
 
 
 @dataclass(frozen=True)

@@ -213,11 +213,11 @@ def test_a_unit_without_its_signatures_runs_again(assets, tmp_path):
 
 
 def test_corpus_near_duplicates_name_a_kept_row(tmp_path):
-    """On a real asset kit: every near_duplicate names a kept source of its group, and every
-    group is the uid of a kept row."""
+    """On a real asset kit with the strict preset (which rejects near-duplicates): every
+    near_duplicate names a kept source of its group, and every group is the uid of a kept row."""
     need_shared()
     out = tmp_path / "kit"
-    ingest([CORPUS / "artist" / "kenney-platformer-kit"], out, "default", workers=2)
+    ingest([CORPUS / "artist" / "kenney-platformer-kit"], out, "strict", workers=2)
     kept = {r["uid"]: r for r in iter_records(out, ["uid", "source", "group"])}
     assert all(r["group"] in kept for r in kept.values())
     near = [r for r in read_rejects(out).to_pylist() if r["reason"] == "near_duplicate"]
