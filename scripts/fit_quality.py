@@ -3,6 +3,8 @@
 The data is scripts/quality_data.py's: every artist file of ../shared/corpus (label 1) and the
 reduced scans, sculpts and remeshes it makes (label 0), each in a group: an artist pack or kit
 with everything made from its files, a scan or sculpt source with every mesh derived from it.
+The generated positives (scripts/quality_primitives.py: an editor's primitives made organic)
+join every training fold and are never held out or scored (``--no-generated`` leaves them out).
 Validation holds out one group at a time, fits on the rest and scores the group; the tables
 (scripts/quality_tables.py) report per class, per artist pack and per reduction tool, beside a
 public baseline (a random forest over 18 topology features, UV islands among them) fitted on
@@ -18,6 +20,7 @@ it (``[filters] quality_model = "FILE"``).
 
 Usage: python scripts/fit_quality.py [--cache /work/cache-q] [--baseline] [--write]
        python scripts/fit_quality.py --cached --without local   (an ablation; --evidence)
+       python scripts/fit_quality.py --cached --no-generated --seed 25   (an ablation, a seed)
        python scripts/fit_quality.py --cache DIR --decisions DATASET/review.jsonl --out model.json
 """
 
@@ -69,13 +72,13 @@ def matrix(rows: list[dict], without=()) -> np.ndarray:
     return np.where(np.isnan(x), MISSING, x)
 
 
-def forest(x: np.ndarray, y: np.ndarray, w: np.ndarray):
+def forest(x: np.ndarray, y: np.ndarray, w: np.ndarray, seed: int = SEED):
     """An extremely randomized forest (scikit-learn) on rows ``x`` weighted by ``w``: random
     split points generalize to unseen packs better than a random forest's best ones."""
     from sklearn.ensemble import ExtraTreesClassifier
 
     f = ExtraTreesClassifier(
-        n_estimators=TREES, max_depth=DEPTH, min_samples_leaf=LEAF, random_state=SEED
+        n_estimators=TREES, max_depth=DEPTH, min_samples_leaf=LEAF, random_state=seed
     )
     return f.fit(x, y, sample_weight=w)
 
@@ -132,10 +135,11 @@ def weights(rows: list[dict]) -> np.ndarray:
 
 
 def held_out(rows, fit_one, score_one) -> np.ndarray:
-    """Each group's rows scored by a model fitted without that group (N,)."""
+    """Each group's rows scored by a model fitted without that group (N,); the generated rows
+    are never held out (they train every fold) and score 0."""
     groups = np.array([r["group"] for r in rows])
     out = np.zeros(len(rows))
-    for g in sorted(set(groups)):
+    for g in sorted({r["group"] for r in rows if r["kind"] != "generated"}):
         held = groups == g
         model = fit_one([r for r, h in zip(rows, held) if not h], ~held)
         out[held] = score_one(model, held)
@@ -158,11 +162,11 @@ def platt(s: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     return float(a), float(b)
 
 
-def ours(rows, x, y, weigh=weights):
-    """Held-out logits of the forest."""
+def ours(rows, x, y, weigh=weights, seed=SEED):
+    """Held-out logits of the forest (``seed`` its random state)."""
 
     def fit_one(train, mask):
-        return forest(x[mask], y[mask], weigh(train))
+        return forest(x[mask], y[mask], weigh(train), seed)
 
     return held_out(rows, fit_one, lambda m, held: vote(x[held], m))
 
@@ -186,44 +190,58 @@ def main(argv=None) -> int:
         "--without", action="append", default=[], choices=sorted(GROUPS), help="ablation"
     )
     ap.add_argument(
+        "--no-generated",
+        action="store_true",
+        help="without scripts/quality_primitives.py's positives (an ablation)",
+    )
+    ap.add_argument("--seed", type=int, default=SEED, help="the forest's seed (fold noise)")
+    ap.add_argument(
         "--evidence", action="store_true", help="fit on the file's evidence too (not shipped)"
     )
     args = ap.parse_args(argv)
     if not args.evidence:  # held out it buys nothing (docs/pipeline.md): the shipped fit
         args.without.append("evidence")
     rows = samples(args.corpus, args.cache, make=not args.cached)
+    # the generated positives train every fold and are never validated: after the corpus's rows
+    gen = [r for r in rows if r["kind"] == "generated"]
+    rows = [r for r in rows if r["kind"] != "generated"]
+    n = len(rows)
+    rows = rows + ([] if args.no_generated else gen)
     x = matrix(rows, args.without)
     y = np.array([r["label"] for r in rows], dtype=np.float64)
-    print(f"{len(rows)} samples: {int(y.sum())} artist, {int(len(y) - y.sum())} poor")
-    raw = ours(rows, x, y)
-    a, b = platt(raw, y)
+    print(f"{n} samples: {int(y[:n].sum())} artist, {int(n - y[:n].sum())} poor")
+    if not args.no_generated:
+        print(f"{len(rows) - n} generated positives (training only)")
+    raw = ours(rows, x, y, seed=args.seed)[:n]
+    a, b = platt(raw, y[:n])
     s = 1.0 / (1.0 + np.exp(-np.clip(a * raw + b, -60, 60)))
     base = None
     if args.baseline:
         from quality_baseline import forest_held_out
 
-        base = forest_held_out(rows, args.corpus, args.cache, held_out)
+        base = forest_held_out(rows[:n], args.corpus, args.cache, held_out)
     if args.decisions:
         print("\n=== before: the corpus alone ===")
-    cuts = report(rows, s, base, args.default, args.strict)
+    cuts = report(rows[:n], s, base, args.default, args.strict)
     weigh = weights
     if args.decisions:
         mine = decided_rows(args.decisions, args.dataset or args.decisions.parent)
         if not mine:
             print(f"{args.decisions}: no decided mesh could be measured", file=sys.stderr)
             return 1
-        weigh, n = with_decisions(weights, args.decision_share), len(rows)
+        weigh, m = with_decisions(weights, args.decision_share), len(rows)
         rows = rows + mine
         x = matrix(rows, args.without)
         y = np.array([r["label"] for r in rows], dtype=np.float64)
         print(f"\n=== after: with {len(mine)} decided meshes ({args.decisions}) ===")
-        raw = ours(rows, x, y, weigh)
-        a, b = platt(raw, y)
+        val = np.array([r.get("kind") != "generated" for r in rows])
+        raw = ours(rows, x, y, weigh, args.seed)
+        a, b = platt(raw[val], y[val])
         s = 1.0 / (1.0 + np.exp(-np.clip(a * raw + b, -60, 60)))
         report(rows[:n], s[:n], None, cuts["default"], cuts["strict"])
-        shipped = score_features(x[n:], json.loads(MODEL_PATH.read_text()))
-        decided_table(rows[n:], shipped, s[n:], cuts["default"])
-    final = forest(x, y, weigh(rows))
+        shipped = score_features(x[m:], json.loads(MODEL_PATH.read_text()))
+        decided_table(rows[m:], shipped, s[m:], cuts["default"])
+    final = forest(x, y, weigh(rows), args.seed)
     model = export(final)
     model["calibration"] = [a, b]
     gap = np.abs(score_features(x, model) - 1 / (1 + np.exp(-(a * vote(x, final) + b))))

@@ -6,6 +6,8 @@ and sculpt sources and from isotropic remeshes of a seeded sample of artist file
 reduction tools of scripts/quality_tools.py to face counts from 300 to 10,000; each negative belongs to
 its source's group (a scan with every mesh derived from it; an artist remesh with its pack), so
 that a group held out takes everything made from it along.
+The generated positives of scripts/quality_primitives.py (kind ``generated``, label 1, a group
+per primitive kind) are rows too; scripts/fit_quality.py trains on them and never validates them.
 
 The meshes made are cached under ``--cache`` (outside the repository: ``meshes/*.npz``), so a
 second run only measures; :func:`samples` measures each with bptdata's own preprocessing and
@@ -31,6 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
+from quality_primitives import generated  # noqa: E402
 from quality_tools import TOOLS, fs_quadric, isotropic  # noqa: E402
 
 from bptdata.ingest.config import MetricsConfig  # noqa: E402
@@ -179,6 +182,30 @@ def jobs(corpus: Path, cache: Path) -> tuple[list, list]:
     return rows, out
 
 
+def generated_rows(cache: Path) -> list[dict]:
+    """The generated positives' rows (scripts/quality_primitives.py), their meshes written to
+    the cache where it lacks them: kind ``generated``, a group per primitive kind."""
+    rows = []
+    # the generator's code in the names: a changed generator makes (and measures) new meshes
+    code = hashlib.sha1((ROOT / "scripts" / "quality_primitives.py").read_bytes()).hexdigest()
+    for name, kind, v, f in generated(SEED):
+        name = name.replace("gen__", f"gen-{code[:8]}__")
+        path = cache / "meshes" / (name + ".npz")
+        if not path.exists():
+            np.savez_compressed(path, v=v, f=f.astype(np.int32))
+        rows.append(
+            {
+                "id": name,
+                "group": "gen:" + kind,
+                "kind": "generated",
+                "tool": "",
+                "target": len(f),
+                "src": name,
+            }
+        )
+    return rows
+
+
 def code_hash() -> str:
     """A hash of the code that measures: a change re-measures everything."""
     h = hashlib.sha256()
@@ -255,6 +282,7 @@ def samples(corpus: Path, cache: Path, procs: int = 2, make: bool = True) -> lis
     made and measured where the cache lacks them (``make=False``: only those already made)."""
     (cache / "meshes").mkdir(parents=True, exist_ok=True)
     rows, todo = jobs(corpus, cache)
+    rows.extend(generated_rows(cache))
     if make:
         with Pool(procs) as pool:
             for made in pool.imap_unordered(_job, todo):
@@ -276,7 +304,7 @@ def samples(corpus: Path, cache: Path, procs: int = 2, make: bool = True) -> lis
     for r in rows:
         m = known[r["id"]]
         if m is not None:
-            out.append({**m, **r, "label": int(r["kind"] == "artist")})
+            out.append({**m, **r, "label": int(r["kind"] in ("artist", "generated"))})
     return with_evidence(out)
 
 

@@ -56,16 +56,18 @@ def _pct(m: np.ndarray) -> str:
 
 
 def pick_cuts(rows, s, out: Outcome) -> tuple[float, float]:
-    """The default cut (the highest that keeps ARTIST_KEEP of the artist files) and the strict
-    one (the lowest that rejects STRICT_REJECT of the scan-derived meshes), on a 0.01 grid of
-    the held-out scores (so the figures at these cuts are slightly optimistic); the packs under
-    PACK_KEEP at the default cut are printed, not used to pick it."""
+    """The default cut (the highest that keeps ARTIST_KEEP of the artist files and PACK_KEEP of
+    every pack of PACK_MIN files or more; where none does, the highest that keeps ARTIST_KEEP)
+    and the strict one (the lowest that rejects STRICT_REJECT of the scan-derived meshes), on
+    a 0.01 grid of the held-out scores (so the figures at these cuts are slightly optimistic)."""
     y = np.array([r["label"] for r in rows])
     scan = np.array([r["group"].startswith("scan:") for r in rows])
+    g = np.array([r["group"] for r in rows])
+    packs = [m for p in set(g[y == 1]) if (m := (g == p) & (y == 1)).sum() >= PACK_MIN]
     grid = np.round(np.arange(0.01, 0.99, 0.01), 2)
-    default = max(
-        (float(c) for c in grid if out.kept(s, c)[y == 1].mean() >= ARTIST_KEEP), default=0.01
-    )
+    artist = [float(c) for c in grid if out.kept(s, c)[y == 1].mean() >= ARTIST_KEEP]
+    every = [c for c in artist if all(out.kept(s, c)[m].mean() >= PACK_KEEP for m in packs)]
+    default = max(every or artist, default=0.01)
     strict = next((float(c) for c in grid if (~out.kept(s, c))[scan].mean() >= STRICT_REJECT), 0.98)
     return default, strict
 
