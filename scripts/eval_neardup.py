@@ -145,10 +145,16 @@ def jitter(v, f, rng):
 
 
 def lod(v, f, rng):
+    """Half the faces, decimated as a LOD tool does: on the welded surface (a file's vertices
+    split at every UV seam; decimated apart, each island collapses on its own and the "LOD"
+    moves by a tenth of the extent)."""
     import fast_simplification
 
     if len(f) < 40:
         return v, f
+    v, inv = np.unique(v, axis=0, return_inverse=True)
+    f = inv.reshape(-1)[f]
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
     pv, pf = fast_simplification.simplify(v.astype(np.float32), f.astype(np.int32), 0.5)
     return np.asarray(pv, np.float64), np.asarray(pf, np.int64)
 
