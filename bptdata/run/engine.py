@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
 
@@ -67,11 +68,10 @@ def run_units(
             if threads:
                 pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="bptdata-unit")
             else:
-                # fork keeps start-up cheap; the workers are non-daemonic, so a unit may run
-                # its own supervised child process
+                # the workers are non-daemonic, so a unit may run its own supervised child
                 pool = ProcessPoolExecutor(
                     max_workers=workers,
-                    mp_context=mp.get_context("fork"),
+                    mp_context=_context(),
                     initializer=die_with_parent,  # not left running after a SIGKILL
                     initargs=(os.getpid(),),
                 )
@@ -94,3 +94,13 @@ def run_units(
     finally:
         bar.close()
     return [results[u.index] for u in units]
+
+
+def _context():
+    """The local pool's start method: fork keeps start-up cheap, but not in a process that has
+    started Ray (a notebook, a test session): a forked child holds copies of Ray's client
+    threads and sockets and crashes when a garbage collection tears them down; spawn."""
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        return mp.get_context("spawn")
+    return mp.get_context("fork")

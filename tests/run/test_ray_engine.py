@@ -144,6 +144,18 @@ def test_ray_and_local_give_identical_bytes(tmp_path, ray_session):
     assert len(manifest["shards"]) == 5
 
 
+def ray_in_worker(unit: Unit) -> dict:
+    return {"ray": bool(sys.modules.get("ray") and sys.modules["ray"].is_initialized())}
+
+
+def test_local_workers_do_not_inherit_a_started_ray(ray_session):
+    # forked from a process that started Ray, a worker crashes now and then when a garbage
+    # collection tears down its copy of Ray's client (SIGSEGV in grpc): the local engine spawns
+    assert ray.is_initialized()
+    units = [Unit(i, [i]) for i in range(2)]
+    assert run_units(ray_in_worker, units, workers=2) == [{"ray": False}] * 2
+
+
 def test_ray_one_worker_and_resume_skip(tmp_path, ray_session):
     m1 = run_tiny(tmp_path / "a", "ray", 1)
     m2 = run_tiny(tmp_path / "b", "local", 1)
