@@ -9,11 +9,13 @@ that a group held out takes everything made from it along.
 The generated positives of scripts/quality_primitives.py (kind ``generated``, label 1, a group
 per primitive kind) are rows too; scripts/fit_quality.py trains on them and never validates them.
 
-The meshes made are cached under ``--cache`` (outside the repository: ``meshes/*.npz``), so a
-second run only measures; :func:`samples` measures each with bptdata's own preprocessing and
-measures and caches those too (``features-<hash of the measuring code>.json``), and gives each
-row the file evidence a real file of its kind would carry (:func:`with_evidence`). Seeded: the
-same corpus gives the same meshes. Used by scripts/fit_quality.py.
+The meshes made are cached under ``--cache`` (outside the repository: ``meshes-<hash of the
+making code>/*.npz``), so a second run only measures; :func:`samples` measures each with
+bptdata's own preprocessing and measures and caches those too (``features-<hash of the
+measuring code>-<hash of the making code>.json``), and gives each row the file evidence a real
+file of its kind would carry (:func:`with_evidence`). Seeded, each source made in a fresh
+process, each mesh stored in one order: the same corpus gives the same meshes, byte for byte,
+and the same model. Used by scripts/fit_quality.py.
 """
 
 from __future__ import annotations
@@ -118,7 +120,7 @@ def _job(job):
             if target >= 0.9 * len(base[1]) and tool not in ("poisson", "voxel_mc", "isotropic"):
                 continue
             name = f"{tool}__{src.replace('/', '_')}__{target}"
-            path = cache / "meshes" / (name + ".npz")
+            path = meshes_dir(cache) / (name + ".npz")
             if path.exists():
                 z = np.load(path)
                 ov, of = z["v"], z["f"]
@@ -128,8 +130,8 @@ def _job(job):
                 except Exception as e:  # a tool failing on one source: reported, not fatal
                     print(f"  {name}: {type(e).__name__}: {e}", file=sys.stderr)
                     continue
-                ov, of = np.asarray(ov, np.float64), np.asarray(of, np.int32)
-                np.savez_compressed(path, v=ov, f=of)
+                ov, of = canonical(ov, of)
+                np.savez_compressed(path, v=ov, f=of.astype(np.int32))
             if tool in CHAINED:
                 v, f = ov, of
             written.append(
@@ -190,7 +192,7 @@ def generated_rows(cache: Path) -> list[dict]:
     code = hashlib.sha1((ROOT / "scripts" / "quality_primitives.py").read_bytes()).hexdigest()
     for name, kind, v, f in generated(SEED):
         name = name.replace("gen__", f"gen-{code[:8]}__")
-        path = cache / "meshes" / (name + ".npz")
+        path = meshes_dir(cache) / (name + ".npz")
         if not path.exists():
             np.savez_compressed(path, v=v, f=f.astype(np.int32))
         rows.append(
@@ -204,6 +206,34 @@ def generated_rows(cache: Path) -> list[dict]:
             }
         )
     return rows
+
+
+def tools_hash() -> str:
+    """A hash of the code that makes the meshes: a change makes them anew (meshes an older
+    script made, read back under the same names, would fit another model)."""
+    h = hashlib.sha256()
+    for name in ("quality_tools.py", "quality_data.py", "quality_primitives.py"):
+        h.update((ROOT / "scripts" / name).read_bytes())
+    return h.hexdigest()[:8]
+
+
+def meshes_dir(cache: Path) -> Path:
+    """Where the meshes this code makes are cached."""
+    return cache / f"meshes-{tools_hash()}"
+
+
+def canonical(v, f) -> tuple[np.ndarray, np.ndarray]:
+    """A mesh in one order whatever order a tool gives (MeshLab's vertex clustering walks a
+    hash table): vertices sorted, each face rotated to start at its smallest index (its
+    orientation kept), faces sorted."""
+    v, f = np.asarray(v, np.float64), np.asarray(f, np.int64)
+    order = np.lexsort(v.T[::-1])
+    rank = np.empty(len(v), dtype=np.int64)
+    rank[order] = np.arange(len(v))
+    f = rank[f]
+    k = np.argmin(f, axis=1)[:, None]
+    f = np.take_along_axis(f, (k + np.arange(3)) % 3, axis=1)
+    return v[order], f[np.lexsort(f.T[::-1])]
 
 
 def code_hash() -> str:
@@ -253,7 +283,7 @@ def _measure(job):
     if row["target"] in (0, -1):
         raw = load_mesh(corpus / row["src"])
         return row["id"], measured(raw.vertices, raw.faces, raw.mesh_nodes, raw.materials)
-    z = np.load(cache / "meshes" / (row["id"] + ".npz"))
+    z = np.load(meshes_dir(cache) / (row["id"] + ".npz"))
     return row["id"], measured(z["v"], z["f"])
 
 
@@ -262,7 +292,7 @@ def _cached(job) -> list[dict]:
     cache, _, src, group, kind, tools, _ = job
     out = []
     for tool in tools:
-        for path in sorted((cache / "meshes").glob(f"{tool}__{src.replace('/', '_')}__*.npz")):
+        for path in sorted(meshes_dir(cache).glob(f"{tool}__{src.replace('/', '_')}__*.npz")):
             target = int(path.stem.rsplit("__", 1)[1])
             out.append(
                 {
@@ -280,17 +310,19 @@ def _cached(job) -> list[dict]:
 def samples(corpus: Path, cache: Path, procs: int = 2, make: bool = True) -> list[dict]:
     """Every sample's metrics with ``label``, ``group``, ``kind``, ``tool``, ``target``, ``id``;
     made and measured where the cache lacks them (``make=False``: only those already made)."""
-    (cache / "meshes").mkdir(parents=True, exist_ok=True)
+    meshes_dir(cache).mkdir(parents=True, exist_ok=True)
     rows, todo = jobs(corpus, cache)
     rows.extend(generated_rows(cache))
     if make:
-        with Pool(procs) as pool:
+        # a fresh process per source: in a reused one, MeshLab's quadric collapse gave other
+        # meshes (17 of 1,197) depending on the sources that process had made before
+        with Pool(procs, maxtasksperchild=1) as pool:
             for made in pool.imap_unordered(_job, todo):
                 rows.extend(made)
     else:
         rows.extend(r for job in todo for r in _cached(job))
     rows.sort(key=lambda r: r["id"])
-    feats = cache / f"features-{code_hash()}.json"
+    feats = cache / f"features-{code_hash()}-{tools_hash()}.json"
     known = json.loads(feats.read_text()) if feats.exists() else {}
     need = [(r, corpus, cache) for r in rows if r["id"] not in known]
     with Pool(procs) as pool:

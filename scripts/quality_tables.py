@@ -17,7 +17,14 @@ from bptdata.ingest.filters import apply_filters
 
 #: the cuts the ROC table shows
 CUTS = [0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9]
-#: the default cut keeps this share of artist files at least, and of each pack of 10 or more
+#: the default preset's cut. A cut picked by a rule on the held-out scores moves with single
+#: files (keep 95% of every pack of 10 or more, where a pack of 21 loses 5 points to one file:
+#: 0.08 to 0.14 in five fits on regenerated meshes; keep 98% of the artist files: 0.27, where
+#: 0.20 keeps five files more), while at 0.20 those five fits kept 98.5 to 98.8% of the artist
+#: files and rejected 96.8 to 97.3% of the scan-derived meshes: so a fixed cut
+DEFAULT_CUT = 0.20
+#: the targets the tables are read against: this share of artist files kept, and of each pack
+#: of 10 or more
 ARTIST_KEEP, PACK_KEEP, PACK_MIN = 0.98, 0.95, 10
 #: the strict cut rejects this share of scan-derived meshes at least
 STRICT_REJECT = 0.98
@@ -56,10 +63,9 @@ def _pct(m: np.ndarray) -> str:
 
 
 def pick_cuts(rows, s, out: Outcome) -> tuple[float, float]:
-    """The default cut (the highest that keeps ARTIST_KEEP of the artist files and PACK_KEEP of
-    every pack of PACK_MIN files or more; where none does, the highest that keeps ARTIST_KEEP)
-    and the strict one (the lowest that rejects STRICT_REJECT of the scan-derived meshes), on
-    a 0.01 grid of the held-out scores (so the figures at these cuts are slightly optimistic)."""
+    """The default cut (DEFAULT_CUT; the cuts two rules would pick are printed beside it) and
+    the strict one (the lowest that rejects STRICT_REJECT of the scan-derived meshes), on a
+    0.01 grid of the held-out scores (so the figures at it are slightly optimistic)."""
     y = np.array([r["label"] for r in rows])
     scan = np.array([r["group"].startswith("scan:") for r in rows])
     g = np.array([r["group"] for r in rows])
@@ -67,9 +73,12 @@ def pick_cuts(rows, s, out: Outcome) -> tuple[float, float]:
     grid = np.round(np.arange(0.01, 0.99, 0.01), 2)
     artist = [float(c) for c in grid if out.kept(s, c)[y == 1].mean() >= ARTIST_KEEP]
     every = [c for c in artist if all(out.kept(s, c)[m].mean() >= PACK_KEEP for m in packs)]
-    default = max(every or artist, default=0.01)
+    print(
+        f"highest cut keeping {ARTIST_KEEP:.0%} of the artist files: {max(artist, default=0)}; "
+        f"and {PACK_KEEP:.0%} of every pack of {PACK_MIN}+: {max(every, default=0)}"
+    )
     strict = next((float(c) for c in grid if (~out.kept(s, c))[scan].mean() >= STRICT_REJECT), 0.98)
-    return default, strict
+    return DEFAULT_CUT, strict
 
 
 def report(rows, s, base, default=None, strict=None) -> dict:

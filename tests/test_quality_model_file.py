@@ -35,3 +35,30 @@ def test_exported_forest_votes_as_scikit_learn():
     ours = _walk(rows, model, False)[0]
     theirs = f.predict_proba(rows.astype(np.float32))[:, 1]
     assert np.abs(ours - theirs).max() < 1e-4  # the stored shares are rounded to 4 places
+
+
+def test_meshes_made_for_the_fit_are_stored_in_one_order():
+    # MeshLab's vertex clustering returns its vertices in a hash table's order, which changed
+    # from run to run: the fit stores every mesh canonically, so a refit gives the same model
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from quality_data import canonical
+
+    rng = np.random.default_rng(5)
+    v = rng.integers(0, 50, size=(30, 3)).astype(np.float64)
+    f = np.array([rng.choice(30, 3, replace=False) for _ in range(40)])
+    cv, cf = canonical(v, f)
+    perm = rng.permutation(30)  # vertices reordered, faces reordered and rotated
+    inv = np.argsort(perm)
+    g = np.roll(inv[f], rng.integers(3), axis=1)[rng.permutation(40)]
+    pv, pf = canonical(v[perm], g)
+    assert np.array_equal(cv, pv) and np.array_equal(cf, pf)
+
+    # the same vertices, and the same triangles each facing the same way
+    def oriented(v, f):
+        p = v[f]
+        n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+        return sorted(map(tuple, np.round(np.c_[p.mean(axis=1), n], 6)))
+
+    assert sorted(map(tuple, cv)) == sorted(map(tuple, v))
+    assert oriented(cv, cf) == oriented(v, f)
+    assert ((cf[:, 0] < cf[:, 1]) & (cf[:, 0] < cf[:, 2])).all()

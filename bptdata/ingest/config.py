@@ -121,7 +121,7 @@ class FilterConfig:
     min_decimation_residual: float = 0.0045
     overtessellated_max_edge_cv: float = 0.65
     quality_min_faces: int = 150
-    min_quality: float = 0.14
+    min_quality: float = 0.20
     # the quality model's file ("": the shipped one); scripts/fit_quality.py --out writes one
     quality_model: str = ""
     quality_model_sha256: str = ""  # filled when read: a resume compares the model's bytes
