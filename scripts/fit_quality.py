@@ -59,6 +59,14 @@ TREES, DEPTH, LEAF = 80, 12, 2
 GROUPS = {"local": LOCAL_NAMES, "topology": TOPOLOGY_NAMES, "evidence": EVIDENCE}
 #: the artist rows' share of the total weight (each group an equal part of it)
 ARTIST_WEIGHT = 0.5
+#: the scan and sculpt sources' share of the poor rows' weight (each source an equal part of
+#: it), the artist remeshes' groups the rest: 8 sources among 28 poor groups, they had 29 %
+#: when every poor group weighed the same, and they are the poor meshes the world has
+SCAN_SHARE = 0.5
+#: the share of the inputs each split draws from (scikit-learn's max_features): with this
+#: and SCAN_SHARE, five seeds rejected more scan-derived meshes held out than with the square
+#: root and equal poor groups (97.6 against 97.3 %, the worst tool 95.4 against 93.9 %)
+MAX_FEATURES = 0.3
 #: a poor group's weight on its corpus files as they are
 CORPUS_SHARE = 0.5
 SEED = 24
@@ -78,7 +86,11 @@ def forest(x: np.ndarray, y: np.ndarray, w: np.ndarray, seed: int = SEED):
     from sklearn.ensemble import ExtraTreesClassifier
 
     f = ExtraTreesClassifier(
-        n_estimators=TREES, max_depth=DEPTH, min_samples_leaf=LEAF, random_state=seed
+        n_estimators=TREES,
+        max_depth=DEPTH,
+        min_samples_leaf=LEAF,
+        max_features=MAX_FEATURES,
+        random_state=seed,
     )
     return f.fit(x, y, sample_weight=w)
 
@@ -113,18 +125,25 @@ def vote(x: np.ndarray, model) -> np.ndarray:
 
 
 def weights(rows: list[dict]) -> np.ndarray:
-    """Each artist group an equal share of ARTIST_WEIGHT (its files equal within it), each
-    poor group an equal share of the rest: a big pack or a scan with many reductions does not
-    outweigh the others. Within a poor group its corpus files as they are take CORPUS_SHARE
-    (real meshes, not what the script made of them)."""
+    """Each artist group an equal share of ARTIST_WEIGHT (its files equal within it); of the
+    rest, each scan or sculpt source an equal share of SCAN_SHARE and each other poor group
+    (an artist pack's remeshes) an equal share of what is left: a big pack or a scan with
+    many reductions does not outweigh the others. Within a poor group its corpus files as
+    they are take CORPUS_SHARE (real meshes, not what the script made of them)."""
     y = np.array([r["label"] for r in rows])
     groups = np.array([r["group"] for r in rows])
     orig = np.array([r["target"] == -1 for r in rows])
+    scan = np.char.startswith(groups.astype(str), "scan:")
+    poor = 1 - ARTIST_WEIGHT
     w = np.zeros(len(rows))
-    for lab, share in ((1, ARTIST_WEIGHT), (0, 1 - ARTIST_WEIGHT)):
-        gs = sorted(set(groups[y == lab]))
+    for lab, sel, share in (
+        (1, y == 1, ARTIST_WEIGHT),
+        (0, (y == 0) & scan, poor * SCAN_SHARE),
+        (0, (y == 0) & ~scan, poor * (1 - SCAN_SHARE)),
+    ):
+        gs = sorted(set(groups[sel]))
         for g in gs:
-            m = (groups == g) & (y == lab)
+            m = (groups == g) & sel
             part = share / len(gs)
             if lab == 0 and (m & orig).any() and (m & ~orig).any():
                 w[m & orig] = CORPUS_SHARE * part / (m & orig).sum()

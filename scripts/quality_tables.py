@@ -64,8 +64,9 @@ def _pct(m: np.ndarray) -> str:
 
 def pick_cuts(rows, s, out: Outcome) -> tuple[float, float]:
     """The default cut (DEFAULT_CUT; the cuts two rules would pick are printed beside it) and
-    the strict one (the lowest that rejects STRICT_REJECT of the scan-derived meshes), on a
-    0.01 grid of the held-out scores (so the figures at it are slightly optimistic)."""
+    the strict one (the lowest that rejects STRICT_REJECT of the scan-derived meshes, the
+    default at least), on a 0.01 grid of the held-out scores (so the figures at it are
+    slightly optimistic)."""
     y = np.array([r["label"] for r in rows])
     scan = np.array([r["group"].startswith("scan:") for r in rows])
     g = np.array([r["group"] for r in rows])
@@ -78,7 +79,7 @@ def pick_cuts(rows, s, out: Outcome) -> tuple[float, float]:
         f"and {PACK_KEEP:.0%} of every pack of {PACK_MIN}+: {max(every, default=0)}"
     )
     strict = next((float(c) for c in grid if (~out.kept(s, c))[scan].mean() >= STRICT_REJECT), 0.98)
-    return DEFAULT_CUT, strict
+    return DEFAULT_CUT, max(strict, DEFAULT_CUT)  # never looser than the default
 
 
 def report(rows, s, base, default=None, strict=None) -> dict:

@@ -62,3 +62,39 @@ def test_meshes_made_for_the_fit_are_stored_in_one_order():
     assert sorted(map(tuple, cv)) == sorted(map(tuple, v))
     assert oriented(cv, cf) == oriented(v, f)
     assert ((cf[:, 0] < cf[:, 1]) & (cf[:, 0] < cf[:, 2])).all()
+
+
+def test_fit_weighs_groups_and_scan_sources_as_documented():
+    pytest.importorskip("sklearn")
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import fit_quality as fq
+
+    def rows(group, label, n, corpus_files=0):
+        return [
+            {"group": group, "label": label, "target": -1 if i < corpus_files else 300}
+            for i in range(n)
+        ]
+
+    data = (
+        rows("kit-a", 1, 30)
+        + rows("kit-b", 1, 3)
+        + rows("scan:bunny", 0, 40, corpus_files=2)
+        + rows("scan:camel", 0, 5)
+        + rows("kit-a", 0, 9)  # a pack's remeshes: poor rows in an artist group
+        + rows("kit-c", 0, 2)
+        + rows("kit-d", 0, 7)
+    )
+    w = fq.weights(data) / len(data)
+    g = np.array([f"{r['group']}/{r['label']}" for r in data])
+    total = {k: w[g == k].sum() for k in set(g)}
+    poor = 1 - fq.ARTIST_WEIGHT
+    assert total["kit-a/1"] == pytest.approx(fq.ARTIST_WEIGHT / 2)
+    assert total["kit-b/1"] == pytest.approx(fq.ARTIST_WEIGHT / 2)
+    # the scan sources share SCAN_SHARE of the poor weight, however many remesh groups there are
+    for s in ("scan:bunny/0", "scan:camel/0"):
+        assert total[s] == pytest.approx(poor * fq.SCAN_SHARE / 2)
+    for k in ("kit-a/0", "kit-c/0", "kit-d/0"):
+        assert total[k] == pytest.approx(poor * (1 - fq.SCAN_SHARE) / 3)
+    # within a source its corpus files as they are weigh CORPUS_SHARE of it
+    bunny = w[g == "scan:bunny/0"]
+    assert bunny[:2].sum() == pytest.approx(fq.CORPUS_SHARE * total["scan:bunny/0"])
