@@ -147,8 +147,11 @@ def quality_score(m: dict, model: str = "") -> float:
 
 
 def explain(m: dict, top: int = 3, model: dict | None = None) -> str:
-    """The inputs that pushed the score down most, with their values (for a reject's detail)."""
-    x = np.array(features(m))
+    """The inputs that pushed the score down most, with their values (for a reject's detail);
+    those of the part that gave the score where one did (``m["quality_part"]``)."""
+    part = m.get("quality_part")
+    x = np.array(features(part or m))
     t = _walk(x, model or load_model(), True)[1][0]
     order = [i for i in np.argsort(t, kind="stable")[:top] if t[i] < 0]
-    return ", ".join(f"{FEATURES[i]}={x[i]:.3g}" for i in order)
+    said = ", ".join(f"{FEATURES[i]}={x[i]:.3g}" for i in order)
+    return f"its best part ({part['num_faces']} faces) {said}" if part else said

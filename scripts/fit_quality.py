@@ -181,13 +181,31 @@ def platt(s: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     return float(a), float(b)
 
 
-def ours(rows, x, y, weigh=weights, seed=SEED):
-    """Held-out logits of the forest (``seed`` its random state)."""
+def part_matrix(rows: list[dict], without=()) -> tuple[np.ndarray, np.ndarray]:
+    """The inputs of every row's sizeable parts (P, len(FEATURES)) and each part's row (P,)."""
+    own = [(i, p) for i, r in enumerate(rows) for p in r.get("parts", ())]
+    if not own:
+        return np.zeros((0, len(FEATURES))), np.zeros(0, dtype=np.int64)
+    return matrix([p for _, p in own], without), np.array([i for i, _ in own])
+
+
+def ours(rows, x, y, weigh=weights, seed=SEED, parts=None):
+    """Held-out logits of the forest (``seed`` its random state): a row's is the best of its
+    own and its parts' (``parts``: :func:`part_matrix`'s), as ingest scores a file."""
+    px, owner = parts if parts is not None else part_matrix(rows)
 
     def fit_one(train, mask):
         return forest(x[mask], y[mask], weigh(train), seed)
 
-    return held_out(rows, fit_one, lambda m, held: vote(x[held], m))
+    def score_one(model, held):
+        s = np.full(len(rows), -np.inf)
+        s[held] = vote(x[held], model)
+        mine = held[owner]
+        if mine.any():
+            np.maximum.at(s, owner[mine], vote(px[mine], model))
+        return s[held]
+
+    return held_out(rows, fit_one, score_one)
 
 
 def main(argv=None) -> int:
@@ -231,7 +249,7 @@ def main(argv=None) -> int:
     print(f"{n} samples: {int(y[:n].sum())} artist, {int(n - y[:n].sum())} poor")
     if not args.no_generated:
         print(f"{len(rows) - n} generated positives (training only)")
-    raw = ours(rows, x, y, seed=args.seed)[:n]
+    raw = ours(rows, x, y, seed=args.seed, parts=part_matrix(rows, args.without))[:n]
     a, b = platt(raw, y[:n])
     s = 1.0 / (1.0 + np.exp(-np.clip(a * raw + b, -60, 60)))
     base = None
@@ -254,7 +272,7 @@ def main(argv=None) -> int:
         y = np.array([r["label"] for r in rows], dtype=np.float64)
         print(f"\n=== after: with {len(mine)} decided meshes ({args.decisions}) ===")
         val = np.array([r.get("kind") != "generated" for r in rows])
-        raw = ours(rows, x, y, weigh, args.seed)
+        raw = ours(rows, x, y, weigh, args.seed, part_matrix(rows, args.without))
         a, b = platt(raw[val], y[val])
         s = 1.0 / (1.0 + np.exp(-np.clip(a * raw + b, -60, 60)))
         report(rows[:n], s[:n], None, cuts["default"], cuts["strict"])

@@ -41,6 +41,7 @@ from quality_tools import TOOLS, fs_quadric, isotropic  # noqa: E402
 from bptdata.ingest.config import MetricsConfig  # noqa: E402
 from bptdata.io.load import load_mesh  # noqa: E402
 from bptdata.metrics import measure  # noqa: E402
+from bptdata.quality_parts import part_metrics, sizeable_parts  # noqa: E402
 from bptdata.quantize import preprocess  # noqa: E402
 
 SEED = 24
@@ -248,6 +249,7 @@ def code_hash() -> str:
         "_quality.c",
         "_mesh.c",
         "io/scene.py",
+        "quality_parts.py",
     ):
         h.update((ROOT / "bptdata" / name).read_bytes())
     return h.hexdigest()[:12]
@@ -255,7 +257,7 @@ def code_hash() -> str:
 
 def measured(v, f, mesh_nodes: int = 0, materials: int = 0) -> dict | None:
     """The metrics ingest would store for this mesh (its preprocessing and measures; the file's
-    evidence as given)."""
+    evidence as given), and in ``parts`` its sizeable parts' (each measured alone)."""
     q = preprocess(np.asarray(v, np.float64), np.asarray(f, np.int64), 7, True)
     if len(q.faces) < 4:
         return None
@@ -275,6 +277,9 @@ def measured(v, f, mesh_nodes: int = 0, materials: int = 0) -> dict | None:
         materials=materials,
     )
     m["num_faces"], m["num_vertices"] = len(q.faces), len(q.vertices)
+    # each sizeable part measured alone, as ingest scores it (bptdata.quality_parts)
+    parts = (part_metrics(v, pf, 7) for pf in sizeable_parts(v, f, q.vertices, q.faces, 7))
+    m["parts"] = [p for p in parts if p]
     return m
 
 

@@ -98,3 +98,32 @@ def test_fit_weighs_groups_and_scan_sources_as_documented():
     # within a source its corpus files as they are weigh CORPUS_SHARE of it
     bunny = w[g == "scan:bunny/0"]
     assert bunny[:2].sum() == pytest.approx(fq.CORPUS_SHARE * total["scan:bunny/0"])
+
+
+def test_held_out_scores_take_each_file_s_best_part():
+    pytest.importorskip("sklearn")
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import fit_quality as fq
+
+    rng = np.random.default_rng(0)
+    n = 120
+    y = (np.arange(n) % 2).astype(float)
+    x = rng.random((n, len(fq.FEATURES)))
+    x[:, 0] = np.where(y == 1, 0.6, 0.0) + 0.4 * rng.random(n)  # input 0 tells them apart
+    rows = [
+        {
+            "group": f"g{i % 6}",
+            "kind": "artist" if y[i] else "scan",
+            "label": int(y[i]),
+            "target": -1,
+        }
+        for i in range(n)
+    ]
+    px = x[[1, 2, 2]].copy()
+    px[:, 0] = [0.95, 0.95, 0.05]  # row 1 (artist) and row 2 (poor) get a made-looking part
+    owner = np.array([1, 2, 2])
+    whole = fq.ours(rows, x, y, parts=(np.zeros((0, x.shape[1])), np.zeros(0, dtype=int)))
+    best = fq.ours(rows, x, y, parts=(px, owner))
+    others = np.setdiff1d(np.arange(n), owner)
+    assert np.array_equal(best[others], whole[others])  # files without parts: as scored whole
+    assert best[1] >= whole[1] and whole[2] < 0 < best[2]  # the best part's vote wins

@@ -20,6 +20,7 @@ from ..io.load import LoadError, load_mesh_safe, precheck
 from ..io.members import load_member, member_bytes, split_member
 from ..io.open import Refused, inside, read_inside
 from ..metrics import add_quality, measure
+from ..quality_parts import add_part_scores
 from ..quantize import preprocess
 from ..record import MeshRecord, Reject
 from ..schema import (
@@ -174,8 +175,21 @@ def process_file(path: str, cfg: Pipeline, root: str | None = None, timer=None):
     m["num_faces"] = len(q.faces)
     try:
         with step("filter"):  # the quality measures too, where a rule or the kept row needs them
-            model = cfg.filters.quality_model
-            measure_quality = lambda: add_quality(m, q.vertices, q.faces, model=model)  # noqa: E731
+            qc, model = cfg.quantize, cfg.filters.quality_model
+
+            def measure_quality():  # each sizeable part is scored too, from the raw mesh
+                add_quality(m, q.vertices, q.faces, model=model)
+                add_part_scores(
+                    m,
+                    raw.vertices,
+                    raw.faces,
+                    q.vertices,
+                    q.faces,
+                    qc.bits,
+                    qc.drop_duplicate_faces,
+                    model=model,
+                )
+
             verdict = apply_filters(m, cfg.filters, measure_quality)
             outcome = apply_review(verdict, file_sha256, m, cfg.review, measure_quality)
     except MemoryError:

@@ -13,6 +13,7 @@ from bptdata.ingest.config import FilterConfig
 from bptdata.ingest.filters import RULES, apply_filters
 from bptdata.io.load import load_mesh
 from bptdata.metrics import measure
+from bptdata.quality_parts import add_part_scores
 from bptdata.quantize import preprocess
 
 from ..conftest import CORPUS, corpus_labels, need_shared
@@ -22,7 +23,8 @@ CFG = FilterConfig()  # the default preset's thresholds
 
 
 def metrics_of(vertices, faces, raw_vertices=None) -> dict:
-    """Quantize like ingest does and measure; ``raw_vertices`` overrides the lattice input."""
+    """Quantize like ingest does and measure (the score over the mesh's parts too, as ingest's);
+    ``raw_vertices`` overrides the lattice input."""
     vertices = np.asarray(vertices, dtype=np.float64)
     q = preprocess(vertices, faces, drop_duplicate_faces=True)
     dup = len(faces) - q.collapsed - len(q.faces)
@@ -34,6 +36,8 @@ def metrics_of(vertices, faces, raw_vertices=None) -> dict:
         q.collapsed,
         duplicate_faces=dup,
     )
+    if raw_vertices is None:
+        add_part_scores(m, vertices, faces, q.vertices, q.faces, 7)
     m["num_faces"], m["num_vertices"] = len(q.faces), len(q.vertices)
     return m
 
